@@ -1,0 +1,50 @@
+"""memgps: guided policy search with continuous memory states.
+
+Zhang, McCarthy, Finn, Levine, Abbeel, "Learning Deep Neural Network Policies
+with Continuous Memory States", ICRA 2016.
+
+* :mod:`memgps.core` -- the numeric core (NumPy/SciPy only);
+* :mod:`memgps.policies` -- neural-network policies (the only PyTorch code);
+* :mod:`memgps.algorithms` -- trajectory optimization alone and BADMM GPS;
+* :mod:`memgps.tasks` -- Gymnasium environments (``memgps/Nav2D-v0``, ``memgps/PegSort-v0``);
+* :mod:`memgps.experiments` -- configs, the runner, plots and the ``memgps`` CLI.
+
+Heavy modules load on first use, so ``import memgps.core`` stays light.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    "load_policy": ("memgps.experiments.runner", "load_policy"),
+    "evaluate_policy": ("memgps.experiments.evaluation", "evaluate_policy"),
+    "rollout_policy_in_env": ("memgps.experiments.evaluation", "rollout_policy_in_env"),
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'memgps' has no attribute {name!r}")
+
+
+def _register_envs() -> None:
+    import gymnasium
+
+    specs = {
+        "memgps/Nav2D-v0": "memgps.tasks.nav2d:Nav2DEnv",
+        "memgps/PegSort-v0": "memgps.tasks.peg_sort:PegSortEnv",
+    }
+    for env_id, entry_point in specs.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(env_id, entry_point=entry_point)
+
+
+try:  # Registration is by entry-point string: it imports neither torch nor mujoco.
+    _register_envs()
+except ImportError:  # pragma: no cover - gymnasium is a hard dependency
+    pass

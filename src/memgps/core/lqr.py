@@ -1,0 +1,645 @@
+r"""KL-constrained LQR: the trajectory-optimization step of guided policy search.
+
+Problem (``y = [x; u]``, one condition; conditions are batched along a leading
+axis ``B`` and solved together):
+
+.. math::
+    \min_p\ \sum_t E_p\big[\ell_t(y_t) + \nu_t\,\mathrm{KL}(p(u_t|x_t)\,\|\,\pi(u_t|x_t))\big]
+    \quad\text{s.t.}\quad \mathrm{KL}(p(\tau)\,\|\,\bar p(\tau)) \le \epsilon
+
+under fitted linear-Gaussian dynamics, with ``p`` and the reference ``pbar``
+linear-Gaussian controllers and ``pi`` an optional second linear-Gaussian
+(the linearized policy, weighted per step by ``nu_t``; BADMM uses it,
+trajectory optimization alone does not). ``ell_t`` is quadratic
+(``0.5 y^T C_t y + c_t^T y``).
+
+With a multiplier ``eta`` on the constraint, step ``t`` of the Lagrangian divided
+by ``eta + nu_t`` is a maximum-entropy LQR with cost
+
+.. math::
+    \tilde\ell_t = \frac{\ell_t - \eta \log \bar p_t - \nu_t \log \pi_t}{\eta + \nu_t},
+
+whose optimum is ``p(u|x) ∝ exp(-Q_t(x, u))``: the LQR gains with covariance
+``Q_uu^{-1}``. Because each step is divided by a different ``eta + nu_t``, the
+value function passed back from step ``t+1`` is multiplied by
+``(eta + nu_{t+1}) / (eta + nu_t)``.
+
+The dual search on ``eta`` (:func:`solve_kl_constrained`) finds ``eta`` with
+``|KL - epsilon| <= tol * epsilon``; ``KL(eta)`` decreases with ``eta``, and the
+search runs a safeguarded secant (false position, Illinois variant) on
+``log KL`` against ``log eta``, which is close to linear, inside a bracket grown
+geometrically from the warm start. A non-positive-definite ``Q_uu`` at any step
+raises ``eta`` (which pulls ``p`` towards ``pbar``, whose precision is PD) until
+the sweep succeeds; if none succeeds below ``eta_max`` the solver returns the
+reference controller with status ``NOT_POSITIVE_DEFINITE`` rather than raise.
+
+Shapes: ``C (B, T, D, D)``, ``c (B, T, D)``, ``D = dX + dU``; controllers and
+dynamics carry the same leading ``B`` (see :mod:`memgps.core.lingauss`,
+:mod:`memgps.core.dynamics`). Unbatched inputs are accepted and returned
+unbatched.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from memgps.core.dynamics import LinearGaussianDynamics, check_finite
+from memgps.core.lingauss import LinearGaussianController
+
+
+def _sym(a: np.ndarray) -> np.ndarray:
+    return 0.5 * (a + np.swapaxes(a, -1, -2))
+
+
+# --------------------------------------------------------------------------- #
+# Results
+# --------------------------------------------------------------------------- #
+class SolveStatus(str, enum.Enum):
+    """How an eta search ended."""
+
+    CONVERGED = "converged"
+    """``|KL - epsilon| <= tol * epsilon``."""
+    CONSTRAINT_INACTIVE = "constraint_inactive"
+    """``KL < epsilon`` even at ``eta_min``: the (nearly) unconstrained optimum."""
+    MAX_ITERATIONS = "max_iterations"
+    """The search ended without meeting the tolerance; the best feasible
+    controller found (``KL <= (1 + tol) epsilon``) is returned, or the
+    reference controller if there was none."""
+    NOT_POSITIVE_DEFINITE = "not_positive_definite"
+    """No PD ``Q_uu`` even at ``eta_max``; the reference controller is returned."""
+
+
+@dataclass(frozen=True)
+class TrajOptReport:
+    """What one condition's eta search did.
+
+    Attributes:
+        status: how the search ended.
+        eta: the multiplier of the returned controller.
+        kl: its KL to the reference (trajectory distributions).
+        kl_target: ``epsilon``.
+        backward_passes: backward sweeps run (including those redone to make
+            ``Q_uu`` positive definite).
+        iterations: eta values tried.
+    """
+
+    status: SolveStatus
+    eta: float
+    kl: float
+    kl_target: float
+    backward_passes: int
+    iterations: int
+
+    @property
+    def ok(self) -> bool:
+        return self.status in (SolveStatus.CONVERGED, SolveStatus.CONSTRAINT_INACTIVE)
+
+
+@dataclass(frozen=True)
+class Marginals:
+    """State-action marginals ``y_t ~ N(mean_t, covar_t)`` of a controller under dynamics.
+
+    Attributes:
+        mean: ``(..., T, D)``; covar: ``(..., T, D, D)``.
+    """
+
+    mean: np.ndarray
+    covar: np.ndarray
+
+
+@dataclass(frozen=True)
+class QuadraticTerm:
+    """``0.5 y^T C_t y + c_t^T y + cc_t`` per step.
+
+    Attributes:
+        C: ``(..., T, D, D)``; c: ``(..., T, D)``; cc: ``(..., T)`` (optional constant).
+    """
+
+    C: np.ndarray
+    c: np.ndarray
+    cc: np.ndarray | None = None
+
+
+# --------------------------------------------------------------------------- #
+# Building blocks
+# --------------------------------------------------------------------------- #
+def forward_pass(controller: LinearGaussianController, dynamics: LinearGaussianDynamics) -> Marginals:
+    """Propagate ``x_0 ~ N(x0_mean, x0_covar)`` through controller and dynamics.
+
+    ``y_t = [x_t; K_t x_t + k_t + noise]``, ``x_{t+1} = Fm_t y_t + fv_t + noise``.
+    Leading batch dimensions of controller and dynamics must agree.
+    """
+    K, k, Sig = controller.K, controller.k, controller.covar
+    Fm, fv, W = dynamics.Fm, dynamics.fv, dynamics.covar
+    T, dU, dX = K.shape[-3:]
+    lead = K.shape[:-3]
+    mean = np.empty(lead + (T, dX + dU))
+    covar = np.empty(lead + (T, dX + dU, dX + dU))
+    mx = np.array(dynamics.x0_mean, dtype=float)
+    Sx = np.array(dynamics.x0_covar, dtype=float)
+    for t in range(T):
+        Kt = K[..., t, :, :]
+        SKt = Sx @ np.swapaxes(Kt, -1, -2)
+        mean[..., t, :dX] = mx
+        mean[..., t, dX:] = np.einsum("...ux,...x->...u", Kt, mx) + k[..., t, :]
+        covar[..., t, :dX, :dX] = Sx
+        covar[..., t, :dX, dX:] = SKt
+        covar[..., t, dX:, :dX] = np.swapaxes(SKt, -1, -2)
+        covar[..., t, dX:, dX:] = Kt @ SKt + Sig[..., t, :, :]
+        if t + 1 < T:
+            Ft = Fm[..., t, :, :]
+            mx = np.einsum("...xy,...y->...x", Ft, mean[..., t, :]) + fv[..., t, :]
+            Sx = _sym(Ft @ covar[..., t, :, :] @ np.swapaxes(Ft, -1, -2) + W[..., t, :, :])
+    return Marginals(mean, covar)
+
+
+def gaussian_log_det(chol: np.ndarray) -> np.ndarray:
+    """``log|Sigma|`` from a Cholesky factor ``(..., n, n) -> (...)``."""
+    return 2.0 * np.sum(np.log(np.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+
+
+def controller_kl(
+    new: LinearGaussianController, reference: LinearGaussianController, marginals: Marginals
+) -> np.ndarray:
+    r"""Per-step ``E_{x_t}[KL(new(u|x_t) || reference(u|x_t))]`` under ``marginals``.
+
+    With ``dK = K - Kr``, ``dk_t = dK mu_x + k - kr`` and the state marginal
+    ``N(mu_x, S)``:
+
+    .. math::
+        \tfrac12\big[\mathrm{tr}(P_r\Sigma) - d_U + \log|\Sigma_r| - \log|\Sigma|
+        + dk^\top P_r dk + \mathrm{tr}(dK^\top P_r dK\, S)\big].
+
+    Summed over ``t`` under ``new``'s own marginals this is the KL between the
+    two trajectory distributions (the dynamics terms cancel).
+
+    Returns:
+        ``(..., T)``, clipped at 0 against round-off.
+    """
+    dX = new.dX
+    mu_x = marginals.mean[..., :dX]
+    S = marginals.covar[..., :dX, :dX]
+    Pr = reference.precision
+    dK = new.K - reference.K
+    dk = np.einsum("...ux,...x->...u", dK, mu_x) + new.k - reference.k
+    tr_cov = np.einsum("...ij,...ji->...", Pr, new.covar)
+    quad = np.einsum("...i,...ij,...j->...", dk, Pr, dk)
+    PdK = Pr @ dK
+    tr_fb = np.einsum("...ux,...uy,...yx->...", dK, PdK, S)
+    logdets = gaussian_log_det(reference.chol) - gaussian_log_det(new.chol)
+    kl = 0.5 * (tr_cov - new.dU + logdets + quad + tr_fb)
+    return np.maximum(kl, 0.0)
+
+
+def kl_penalty_term(reference: LinearGaussianController) -> QuadraticTerm:
+    """``-log reference(u|x)`` as a quadratic in ``y = [x; u]`` (constant included).
+
+    ``C = [[K^T P K, -K^T P], [-P K, P]]``, ``c = [K^T P k; -P k]``,
+    ``cc = 0.5 k^T P k + 0.5 log|2 pi Sigma|``.
+    """
+    K, k, P = reference.K, reference.k, reference.precision
+    KtP = np.swapaxes(K, -1, -2) @ P
+    top = np.concatenate([KtP @ K, -KtP], axis=-1)
+    bottom = np.concatenate([-np.swapaxes(KtP, -1, -2), P], axis=-1)
+    C = np.concatenate([top, bottom], axis=-2)
+    Pk = np.einsum("...ij,...j->...i", P, k)
+    c = np.concatenate([np.einsum("...xu,...u->...x", KtP, k), -Pk], axis=-1)
+    cc = 0.5 * np.sum(k * Pk, axis=-1) + 0.5 * (reference.dU * math.log(2 * math.pi) + gaussian_log_det(reference.chol))
+    return QuadraticTerm(C, c, cc)
+
+
+def expected_cost(term: QuadraticTerm, marginals: Marginals) -> np.ndarray:
+    """Laplace estimate ``E[0.5 y^T C y + c^T y + cc]`` per step, ``(..., T)``."""
+    mu, Sig = marginals.mean, marginals.covar
+    value = (
+        0.5 * np.einsum("...i,...ij,...j->...", mu, term.C, mu)
+        + np.sum(term.c * mu, axis=-1)
+        + 0.5 * np.einsum("...ij,...ji->...", term.C, Sig)
+    )
+    if term.cc is not None:
+        value = value + term.cc
+    return value
+
+
+def backward_pass(
+    dynamics: LinearGaussianDynamics,
+    C: np.ndarray,
+    c: np.ndarray,
+    value_scale: np.ndarray | None = None,
+) -> tuple[LinearGaussianController, np.ndarray]:
+    """Maximum-entropy LQR backward sweep from ``V_T = 0``.
+
+    ``Q_t = C_t + s_t Fm_t^T V_{t+1} Fm_t``, ``q_t = c_t + s_t Fm_t^T (v_{t+1} + V_{t+1} fv_t)``,
+    ``K = -Q_uu^{-1} Q_ux``, ``k = -Q_uu^{-1} q_u``, covariance ``Q_uu^{-1}``,
+    ``V = Q_xx + Q_xu K``, ``v = q_x + Q_xu k``.
+
+    Args:
+        dynamics: batched ``(B, ...)``.
+        C: ``(B, T, D, D)``; c: ``(B, T, D)``.
+        value_scale: ``(B, T)`` the factor ``s_t`` (1 if ``None``).
+
+    Returns:
+        The controller ``(B, ...)`` and a ``(B,)`` bool mask of conditions whose
+        sweep failed (``Q_uu`` not positive definite at some step, or a
+        non-finite result); failed conditions hold placeholder values.
+    """
+    B, T, D, _ = C.shape
+    dX = dynamics.dX
+    dU = D - dX
+    Fm, fv = dynamics.Fm, dynamics.fv
+    FmT = np.swapaxes(Fm, -1, -2)
+    K = np.zeros((B, T, dU, dX))
+    k = np.zeros((B, T, dU))
+    covar = np.zeros((B, T, dU, dU))
+    precision = np.zeros((B, T, dU, dU))
+    failed = np.zeros(B, dtype=bool)
+    eye = np.eye(dU)
+    V = np.zeros((B, dX, dX))
+    v = np.zeros((B, dX))
+    for t in range(T - 1, -1, -1):
+        Q = C[:, t]
+        q = c[:, t]
+        if t + 1 < T:
+            FTV = FmT[:, t] @ V
+            s = 1.0 if value_scale is None else value_scale[:, t, None, None]
+            Q = Q + s * (FTV @ Fm[:, t])
+            w = v + np.einsum("bij,bj->bi", V, fv[:, t])
+            q = q + (s if value_scale is None else s[:, :, 0]) * np.einsum("bij,bj->bi", FmT[:, t], w)
+        Q = _sym(Q)
+        Quu = Q[:, dX:, dX:]
+        try:
+            np.linalg.cholesky(Quu)
+        except np.linalg.LinAlgError:
+            Quu = Quu.copy()
+            for b in range(B):
+                try:
+                    np.linalg.cholesky(Quu[b])
+                except np.linalg.LinAlgError:
+                    failed[b] = True
+            Quu[failed] = eye  # placeholder so the other conditions carry on
+        Quu_inv = _sym(np.linalg.inv(Quu))
+        Kt = -Quu_inv @ Q[:, dX:, :dX]
+        kt = -np.einsum("bij,bj->bi", Quu_inv, q[:, dX:])
+        Qxu = Q[:, :dX, dX:]
+        V = _sym(Q[:, :dX, :dX] + Qxu @ Kt)
+        v = q[:, :dX] + np.einsum("bij,bj->bi", Qxu, kt)
+        K[:, t], k[:, t], covar[:, t], precision[:, t] = Kt, kt, Quu_inv, Quu
+    finite = (
+        np.isfinite(K).all(axis=(1, 2, 3)) & np.isfinite(k).all(axis=(1, 2)) & np.isfinite(covar).all(axis=(1, 2, 3))
+    )
+    failed |= ~finite
+    covar[failed] = eye
+    precision[failed] = eye
+    K[failed] = 0.0
+    k[failed] = 0.0
+    try:
+        chol = np.linalg.cholesky(covar)
+    except np.linalg.LinAlgError:
+        # Q_uu passed its test but its inverse lost definiteness to round-off.
+        chol = np.empty_like(covar)
+        for b in range(B):
+            try:
+                chol[b] = np.linalg.cholesky(covar[b])
+            except np.linalg.LinAlgError:
+                failed[b] = True
+                covar[b] = precision[b] = eye
+                chol[b] = eye
+    return LinearGaussianController(K, k, covar, chol, precision), failed
+
+
+# --------------------------------------------------------------------------- #
+# The dual search on eta
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class PolicyTerm:
+    """The BADMM term ``nu_t KL(p(u|x) || pi(u|x))`` of the trajectory objective.
+
+    Attributes:
+        policy: the linearized policy ``pi`` (``(B, ...)`` controller).
+        nu: ``(B, T)`` per-step weights, ``>= 0``.
+    """
+
+    policy: LinearGaussianController
+    nu: np.ndarray
+
+
+@dataclass
+class _Search:
+    """Per-condition bracket state of the eta search (log-eta coordinates)."""
+
+    target: float
+    lo: float = -math.inf  # log eta with KL > target
+    hi: float = math.inf  # log eta with KL <= target
+    h_lo: float = math.nan  # log(KL/target) at lo
+    h_hi: float = math.nan
+    side: int = 0  # Illinois bookkeeping: which end was kept last
+    done: bool = False
+    status: SolveStatus = SolveStatus.MAX_ITERATIONS
+    iterations: int = 0
+    last: tuple[float, float] | None = None  # (log eta, h) of the latest evaluation
+    prev: tuple[float, float] | None = None
+
+
+def _augment(
+    cost: QuadraticTerm,
+    kl_term: QuadraticTerm,
+    eta: np.ndarray,
+    policy_terms: tuple[QuadraticTerm, np.ndarray] | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(C + eta Ckl + nu Cpol) / (eta + nu)`` and the value scale."""
+    e = eta[:, None]
+    if policy_terms is None:
+        C = cost.C / e[..., None, None] + kl_term.C
+        c = cost.c / e[..., None] + kl_term.c
+        return C, c, None
+    pol, nu = policy_terms
+    denom = e + nu  # (B, T)
+    C = (cost.C + e[..., None, None] * kl_term.C + nu[..., None, None] * pol.C) / denom[..., None, None]
+    c = (cost.c + e[..., None] * kl_term.c + nu[..., None] * pol.c) / denom[..., None]
+    scale = np.ones_like(denom)
+    scale[:, :-1] = denom[:, 1:] / denom[:, :-1]
+    return C, c, scale
+
+
+def solve_kl_constrained(
+    cost: QuadraticTerm,
+    dynamics: LinearGaussianDynamics,
+    reference: LinearGaussianController,
+    kl_target: np.ndarray | float,
+    eta0: np.ndarray | float = 1.0,
+    *,
+    policy_term: PolicyTerm | None = None,
+    eta_min: float = 1e-8,
+    eta_max: float = 1e16,
+    tol: float = 0.1,
+    max_iterations: int = 50,
+    pd_initial_increase: float = 1e-4,
+) -> tuple[LinearGaussianController, list[TrajOptReport]]:
+    """Minimize the cost subject to ``KL(p || reference) <= kl_target``.
+
+    Args:
+        cost: quadratic cost ``C (B, T, D, D)``, ``c (B, T, D)`` (the BADMM
+            Lagrange-multiplier term already folded in).
+        dynamics: fitted dynamics ``(B, ...)``.
+        reference: the controller the KL is measured against, ``(B, ...)``.
+        kl_target: ``epsilon`` per condition, ``(B,)`` or scalar, ``> 0``.
+        eta0: warm start per condition.
+        policy_term: the BADMM ``nu_t KL(p || pi)`` term, or ``None``.
+        eta_min, eta_max: the search bracket.
+        tol: relative tolerance on the KL.
+        max_iterations: eta values tried per condition at most.
+        pd_initial_increase: first increment of eta when ``Q_uu`` is not
+            positive definite; it doubles (and is at least a quarter of eta)
+            on every retry.
+
+    Returns:
+        The new controllers ``(B, ...)`` and one :class:`TrajOptReport` per
+        condition. A condition that could not be solved gets the reference
+        controller back with status ``NOT_POSITIVE_DEFINITE``; a returned
+        controller is always finite.
+
+    Raises:
+        ValueError: non-finite or mis-shaped inputs (naming the field).
+    """
+    unbatched = reference.K.ndim == 3
+    if unbatched:
+        cost = QuadraticTerm(cost.C[None], cost.c[None], None if cost.cc is None else cost.cc[None])
+        dynamics = dynamics_batch(dynamics)
+        reference = controller_batch(reference)
+        if policy_term is not None:
+            policy_term = PolicyTerm(controller_batch(policy_term.policy), np.asarray(policy_term.nu)[None])
+    B, T, dU, dX = reference.K.shape
+    D = dX + dU
+    _check_inputs(cost, dynamics, reference, policy_term, B, T, D)
+    target = np.broadcast_to(np.asarray(kl_target, float), (B,)).copy()
+    if np.any(~(target > 0)):
+        raise ValueError(f"kl_target must be > 0 for every condition; got {target}")
+    eta = np.clip(np.broadcast_to(np.asarray(eta0, float), (B,)).copy(), eta_min, eta_max)
+
+    kl_term = kl_penalty_term(reference)
+    pol_terms = None
+    if policy_term is not None:
+        pol_terms = (kl_penalty_term(policy_term.policy), np.asarray(policy_term.nu, float))
+
+    searches = [_Search(target=float(target[b])) for b in range(B)]
+    # The returned controller per condition: the best feasible one found
+    # (KL <= (1 + tol) * target, closest to the target); the reference until then.
+    out = {f: getattr(reference, f).copy() for f in ("K", "k", "covar", "chol", "precision")}
+    out_eta = np.full(B, np.nan)
+    out_kl = np.zeros(B)
+    best_gap = np.full(B, np.inf)
+    passes = np.zeros(B, dtype=int)
+
+    def evaluate(eta_try: np.ndarray, active: np.ndarray):
+        """Backward passes (raising eta where Q_uu is not PD), forward pass, KL."""
+        eta_eff = eta_try.copy()
+        delta = np.maximum(pd_initial_increase, 0.25 * eta_eff)
+        pending = active.copy()
+        ctrl = None
+        hopeless = np.zeros(B, dtype=bool)
+        while True:
+            C, c, scale = _augment(cost, kl_term, eta_eff, pol_terms)
+            new, failed = backward_pass(dynamics, C, c, scale)
+            passes[pending] += 1
+            ctrl = new if ctrl is None else _merge(ctrl, new, pending)
+            failed &= pending
+            raise_to = eta_eff + delta
+            hopeless |= failed & (raise_to > eta_max)
+            retry = failed & ~hopeless
+            if not retry.any():
+                break
+            eta_eff[retry] = raise_to[retry]
+            delta[retry] *= 2.0
+            pending = retry
+        kl = controller_kl(ctrl, reference, forward_pass(ctrl, dynamics)).sum(axis=-1)
+        kl[hopeless | ~np.isfinite(kl)] = np.inf
+        return ctrl, eta_eff, kl, hopeless
+
+    active = np.ones(B, dtype=bool)
+    eta_next = eta.copy()
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for _ in range(max_iterations):
+            if not active.any():
+                break
+            ctrl, eta_eff, kl, hopeless = evaluate(eta_next, active)
+            for b in np.flatnonzero(active):
+                s = searches[b]
+                s.iterations += 1
+                if hopeless[b]:
+                    s.done, s.status = True, SolveStatus.NOT_POSITIVE_DEFINITE
+                    continue
+                gap = abs(kl[b] - s.target)
+                if kl[b] <= s.target * (1 + tol) and gap < best_gap[b]:
+                    best_gap[b] = gap
+                    for f in out:
+                        out[f][b] = getattr(ctrl, f)[b]
+                    out_eta[b], out_kl[b] = eta_eff[b], kl[b]
+                if gap <= tol * s.target:
+                    s.done, s.status = True, SolveStatus.CONVERGED
+                    continue
+                if kl[b] < s.target and eta_eff[b] <= eta_min * (1 + 1e-12):
+                    s.done, s.status = True, SolveStatus.CONSTRAINT_INACTIVE
+                    continue
+                # The sweep may have raised eta to reach a PD solution: no
+                # solution exists below the eta asked for, a lower bound.
+                if eta_eff[b] > eta_next[b]:
+                    s.lo = max(s.lo, math.log(eta_next[b]))
+                _update_bracket(s, math.log(eta_eff[b]), math.log(max(kl[b], 1e-300) / s.target))
+                nxt = _next_log_eta(s, math.log(eta_min), math.log(eta_max))
+                if nxt is None:
+                    s.done = True
+                else:
+                    eta_next[b] = math.exp(nxt)
+            active = np.array([not s.done for s in searches])
+
+    reports = []
+    for b, s in enumerate(searches):
+        status = s.status
+        if status == SolveStatus.NOT_POSITIVE_DEFINITE and np.isfinite(best_gap[b]):
+            status = SolveStatus.MAX_ITERATIONS  # a feasible controller was found before
+        reports.append(
+            TrajOptReport(
+                status=status,
+                eta=float(out_eta[b]) if np.isfinite(best_gap[b]) else float(eta_next[b]),
+                kl=float(out_kl[b]),
+                kl_target=float(s.target),
+                backward_passes=int(passes[b]),
+                iterations=s.iterations,
+            )
+        )
+    result = LinearGaussianController(**out)
+    if unbatched:
+        result = result[0]
+    return result, reports
+
+
+def _update_bracket(s: _Search, le: float, h: float) -> None:
+    """Record an evaluation ``h = log(KL / target)`` at ``le = log eta``."""
+    if h > 0:  # KL too large: eta is a lower bound
+        if le >= s.lo:
+            s.lo, s.h_lo = le, h
+            if s.side == -1 and math.isfinite(s.hi):
+                s.h_hi *= 0.5  # Illinois: the same end moved twice
+            s.side = -1
+    elif le <= s.hi:
+        s.hi, s.h_hi = le, h
+        if s.side == 1 and math.isfinite(s.lo):
+            s.h_lo *= 0.5
+        s.side = 1
+    s.prev, s.last = s.last, (le, h)
+
+
+def _next_log_eta(s: _Search, lmin: float, lmax: float) -> float | None:
+    """Next log-eta to try, or ``None`` when the bracket has collapsed."""
+    le, h = s.last
+    if math.isfinite(s.lo) and math.isfinite(s.hi):
+        width = s.hi - s.lo
+        if width < 1e-9:
+            return None
+        if math.isnan(s.h_lo) or math.isnan(s.h_hi):
+            return 0.5 * (s.lo + s.hi)
+        # False position on (log eta, log KL/target), kept off the ends.
+        x = s.lo + width * s.h_lo / (s.h_lo - s.h_hi)
+        margin = 0.02 * width
+        if not (s.lo + margin < x < s.hi - margin):
+            x = 0.5 * (s.lo + s.hi)
+        return x
+    # No bracket yet: secant extrapolation from the last two points, at most a
+    # factor 1e3 (and at least 2) in eta per step; a factor 10 from one point.
+    step = math.log(10.0)
+    if s.prev is not None and s.prev[0] != le and s.prev[1] != h:
+        slope = (h - s.prev[1]) / (le - s.prev[0])
+        if slope < 0:
+            step = min(max(abs(h / slope), math.log(2.0)), math.log(1e3))
+    if h > 0:  # KL too large: increase eta
+        x = le + step
+        if math.isfinite(s.hi):
+            x = min(x, s.hi)
+        if le >= lmax:
+            return None
+        return min(x, lmax)
+    x = le - step
+    if math.isfinite(s.lo):
+        x = max(x, s.lo)
+    return max(x, lmin)
+
+
+def _merge(old: LinearGaussianController, new: LinearGaussianController, rows: np.ndarray) -> LinearGaussianController:
+    fields = []
+    for f in ("K", "k", "covar", "chol", "precision"):
+        a = getattr(old, f).copy()
+        a[rows] = getattr(new, f)[rows]
+        fields.append(a)
+    return LinearGaussianController(*fields)
+
+
+def _check_inputs(cost, dynamics, reference, policy_term, B, T, D) -> None:
+    if cost.C.shape != (B, T, D, D) or cost.c.shape != (B, T, D):
+        raise ValueError(
+            f"cost.C must be {(B, T, D, D)} and cost.c {(B, T, D)} to match the reference controller; "
+            f"got {cost.C.shape} and {cost.c.shape}"
+        )
+    if dynamics.Fm.shape != (B, T, D - reference.dU, D):
+        raise ValueError(f"dynamics.Fm must be {(B, T, D - reference.dU, D)}; got {dynamics.Fm.shape}")
+    check_finite("cost.C", cost.C)
+    check_finite("cost.c", cost.c)
+    dynamics.check_finite()
+    for f in ("K", "k", "covar", "precision", "chol"):
+        check_finite(f"reference.{f}", getattr(reference, f))
+    if policy_term is not None:
+        nu = np.asarray(policy_term.nu)
+        if nu.shape != (B, T):
+            raise ValueError(f"policy_term.nu must be {(B, T)}; got {nu.shape}")
+        check_finite("policy_term.nu", nu)
+        if np.any(nu < 0):
+            raise ValueError("policy_term.nu must be >= 0")
+        for f in ("K", "k", "precision"):
+            check_finite(f"policy_term.policy.{f}", getattr(policy_term.policy, f))
+
+
+def controller_batch(c: LinearGaussianController) -> LinearGaussianController:
+    """Add a leading batch axis of size 1."""
+    return LinearGaussianController(c.K[None], c.k[None], c.covar[None], c.chol[None], c.precision[None])
+
+
+def dynamics_batch(d: LinearGaussianDynamics) -> LinearGaussianDynamics:
+    """Add a leading batch axis of size 1."""
+    return LinearGaussianDynamics(d.Fm[None], d.fv[None], d.covar[None], d.x0_mean[None], d.x0_covar[None])
+
+
+# --------------------------------------------------------------------------- #
+# Step-size adaptation
+# --------------------------------------------------------------------------- #
+def adapt_step_multiplier(
+    previous: float,
+    predicted: float,
+    actual: float,
+    multiplier: float,
+    *,
+    min_multiplier: float = 0.01,
+    max_multiplier: float = 10.0,
+) -> float:
+    """The KL step multiplier after one iteration.
+
+    Models the cost improvement as ``I(eps) = a eps + b eps^2`` from the
+    predicted improvement ``previous - predicted`` (the new controller under the
+    old model) and the actual one ``previous - actual`` (under the new model);
+    the maximizer is ``eps* = predicted_gain / (2 (predicted_gain - actual_gain)) eps``.
+    The factor is clipped to ``[0.1, 5]`` and the multiplier to
+    ``[min_multiplier, max_multiplier]``.
+
+    Args:
+        previous: Laplace cost of the previous controller under the previous model.
+        predicted: Laplace cost of the sampled controller under the previous model.
+        actual: Laplace cost of the sampled controller under the new model.
+        multiplier: current step multiplier.
+    """
+    predicted_gain = previous - predicted
+    actual_gain = previous - actual
+    factor = predicted_gain / (2.0 * max(1e-4, predicted_gain - actual_gain))
+    factor = min(max(factor, 0.1), 5.0)
+    return float(min(max(factor * multiplier, min_multiplier), max_multiplier))

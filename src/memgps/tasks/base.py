@@ -1,0 +1,190 @@
+"""What every task provides, and the one stepping loop they all share.
+
+A task is split in three parts, as in the dm_control suite:
+
+* **physics** -- a *batched* simulator of ``B`` independent copies of the system
+  (:class:`BatchedSystem`), with named read-outs;
+* **task logic** -- the conditions (initial states, targets), what the policy
+  observes at which time step, the cost, and the metric (:class:`Task`);
+* **the stepping loop** -- :func:`rollout`, shared by every task and by every
+  kind of controller (linear-Gaussian teachers, neural policies, with or
+  without memory).
+
+Conventions (shapes; ``B`` copies, ``T`` steps):
+
+* ``x_t`` (``(B, dX)``) is the full state *before* action ``u_t`` is applied; a
+  rollout records ``x_0 .. x_{T-1}`` and ``u_0 .. u_{T-1}``. The last action
+  ``u_{T-1}`` is recorded (the cost sees it) but never applied, so every
+  recorded state has an action and vice versa.
+* ``o_t`` (``(B, dO)``) is what the policy sees at step ``t``; the
+  linear-Gaussian teachers see ``x_t``.
+* ``extras`` hold per-step read-outs that a cost needs besides ``x`` and ``u``
+  (for instance a point Jacobian ``(B, T, 3P, dX)``).
+
+Each task also offers a Gymnasium environment built on the same physics and task
+logic (``B = 1``), for users who want the standard ``reset``/``step`` API.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from memgps.core.costs import Cost
+
+ActFn = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
+"""``act(t, x (B, dX), o (B, dO)) -> u (B, dU)``: the controller in a rollout."""
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """Trajectories of ``B`` copies, stacked along time.
+
+    Attributes:
+        states: ``(B, T, dX)`` full states ``x_t`` (before ``u_t``).
+        actions: ``(B, T, dU)`` the actions ``u_t`` the controller chose.
+        observations: ``(B, T, dO)`` what the policy saw, ``o_t``.
+        conditions: ``(B,)`` the condition index of each copy.
+        extras: per-step read-outs, each ``(B, T, ...)``.
+    """
+
+    states: np.ndarray
+    actions: np.ndarray
+    observations: np.ndarray
+    conditions: np.ndarray
+    extras: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+    def select(self, mask: np.ndarray) -> Rollout:
+        """The copies where ``mask`` (``(B,)`` bool or index array) holds."""
+        return Rollout(
+            states=self.states[mask],
+            actions=self.actions[mask],
+            observations=self.observations[mask],
+            conditions=self.conditions[mask],
+            extras={k: v[mask] for k, v in self.extras.items()},
+        )
+
+
+class BatchedSystem(ABC):
+    """``B`` independent copies of a task's system, stepped together.
+
+    Subclasses implement the physics; the task decides what is observed.
+    """
+
+    def __init__(self, batch_size: int):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.batch_size = batch_size
+
+    @abstractmethod
+    def reset(self, conditions: np.ndarray) -> None:
+        """Put copy ``b`` in the initial state of condition ``conditions[b]``."""
+
+    @abstractmethod
+    def state(self) -> np.ndarray:
+        """The full state ``x_t``, ``(B, dX)`` (a copy, safe to keep)."""
+
+    @abstractmethod
+    def observation(self, t: int) -> np.ndarray:
+        """What the policy sees at step ``t``, ``(B, dO)``."""
+
+    @abstractmethod
+    def step(self, t: int, actions: np.ndarray) -> None:
+        """Apply ``actions`` (``(B, dU)``) chosen at step ``t``."""
+
+    def extras(self) -> dict[str, np.ndarray]:
+        """Per-step read-outs for the cost, each ``(B, ...)``; none by default."""
+        return {}
+
+
+class Task(ABC):
+    """A task: its conditions, its system, its cost, and its metric.
+
+    Attributes set by subclasses:
+        name: registry name, e.g. ``"nav2d"``.
+        horizon: ``T``, the number of time steps of an episode.
+        dt: seconds per control step.
+        state_dim, action_dim, obs_dim: ``dX``, ``dU``, ``dO``.
+        num_conditions: ``M``, how many training conditions the task defines.
+    """
+
+    name: str
+    horizon: int
+    dt: float
+    state_dim: int
+    action_dim: int
+    obs_dim: int
+    num_conditions: int
+
+    @abstractmethod
+    def make_system(self, batch_size: int) -> BatchedSystem:
+        """A fresh batched simulator for ``batch_size`` copies."""
+
+    @abstractmethod
+    def initial_state(self, condition: int) -> np.ndarray:
+        """``x_0`` of ``condition``, ``(dX,)``."""
+
+    @abstractmethod
+    def cost(self, condition: int) -> Cost:
+        """The cost of ``condition`` (on physical states and actions)."""
+
+    @abstractmethod
+    def distance(self, states: np.ndarray, conditions: np.ndarray) -> np.ndarray:
+        """The task metric of each trajectory: ``(B, T, dX)``, ``(B,)`` -> ``(B,)``."""
+
+    @property
+    @abstractmethod
+    def success_threshold(self) -> float:
+        """A trajectory succeeds when its distance is below this value."""
+
+    def success(self, states: np.ndarray, conditions: np.ndarray) -> np.ndarray:
+        """``(B,)`` bool: distance below :attr:`success_threshold`."""
+        return self.distance(states, conditions) < self.success_threshold
+
+    def trace_points(self, states: np.ndarray) -> np.ndarray:
+        """Points to draw in trajectory plots, ``(B, T, 2 or 3)``.
+
+        By default the first two state entries (a planar position).
+        """
+        return states[..., :2]
+
+
+def rollout(task: Task, conditions: np.ndarray, act: ActFn) -> Rollout:
+    """Run ``act`` on ``len(conditions)`` copies of ``task`` for ``T`` steps.
+
+    Args:
+        task: the task.
+        conditions: ``(B,)`` int, the condition of each copy.
+        act: the controller, ``act(t, x (B, dX), o (B, dO)) -> u (B, dU)``.
+
+    Returns:
+        The :class:`Rollout`; ``u_{T-1}`` is recorded but not applied.
+    """
+    conditions = np.asarray(conditions, dtype=int)
+    B, T = len(conditions), task.horizon
+    system = task.make_system(B)
+    system.reset(conditions)
+    X = np.empty((B, T, task.state_dim))
+    U = np.empty((B, T, task.action_dim))
+    O = np.empty((B, T, task.obs_dim))
+    extras: dict[str, np.ndarray] = {}
+    for t in range(T):
+        X[:, t] = system.state()
+        O[:, t] = system.observation(t)
+        for key, value in system.extras().items():
+            if key not in extras:
+                extras[key] = np.empty((B, T) + value.shape[1:])
+            extras[key][:, t] = value
+        u = np.asarray(act(t, X[:, t], O[:, t]), dtype=float)
+        if u.shape != (B, task.action_dim):
+            raise ValueError(
+                f"the controller returned actions of shape {u.shape} at t={t}; "
+                f"expected {(B, task.action_dim)}"
+            )
+        U[:, t] = u
+        if t + 1 < T:
+            system.step(t, u)
+    return Rollout(states=X, actions=U, observations=O, conditions=conditions, extras=extras)

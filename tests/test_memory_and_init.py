@@ -1,0 +1,114 @@
+"""Memory-state augmentation, controller initialization, and the core's imports."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from memgps.core.costs import ActionCost, StateCost, quadratize
+from memgps.core.dynamics import LinearGaussianDynamics
+from memgps.core.initialization import double_integrator_guess, init_lqr, init_pd
+from memgps.core.lingauss import LinearGaussianController, sample_noise
+from memgps.core.lqr import forward_pass
+from memgps.core.memory import MemoryLayout, augment_cost, augment_dynamics, memory_rollout, pad_controller
+
+
+def test_core_imports_neither_torch_nor_mujoco():
+    code = "import sys, memgps.core; bad = [m for m in ('torch', 'mujoco') if m in sys.modules]; print(bad); assert not bad"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def _physical(rng, dX=3, dU=2, T=6):
+    Fm = 0.5 * rng.normal(size=(T, dX, dX + dU))
+    fv = rng.normal(size=(T, dX))
+    covar = np.broadcast_to(0.01 * np.eye(dX), (T, dX, dX)).copy()
+    return LinearGaussianDynamics(Fm, fv, covar, rng.normal(size=dX), 0.01 * np.eye(dX))
+
+
+def test_augmented_dynamics_move_memory_by_the_memory_action():
+    rng = np.random.default_rng(0)
+    layout = MemoryLayout(state_dim=3, obs_dim=2, action_dim=2, memory_dim=4)
+    phys = _physical(rng)
+    aug = augment_dynamics(phys, layout)
+    x, h = rng.normal(size=3), rng.normal(size=4)
+    u, a = rng.normal(size=2), rng.normal(size=4)
+    y = np.concatenate([x, h, u, a])
+    nxt = aug.Fm[2] @ y + aug.fv[2]
+    np.testing.assert_allclose(nxt[:3], phys.Fm[2] @ np.concatenate([x, u]) + phys.fv[2])
+    np.testing.assert_allclose(nxt[3:], h + a)
+    np.testing.assert_allclose(aug.covar[2, 3:, 3:], 1e-6 * np.eye(4))
+    np.testing.assert_allclose(aug.covar[2, :3, :3], phys.covar[2])
+    np.testing.assert_allclose(aug.x0_mean[3:], 0.0)
+    assert aug.Fm.shape == (6, 7, 13)
+
+
+def test_padded_controller_keeps_the_physical_marginals():
+    rng = np.random.default_rng(1)
+    layout = MemoryLayout(state_dim=3, obs_dim=3, action_dim=2, memory_dim=2)
+    phys_dyn = _physical(rng)
+    ctrl = init_pd(np.zeros(3), 2, 6, init_var=0.5, pos_gains=0.3, num_positions=2)
+    aug_ctrl = pad_controller(ctrl, layout, memory_action_var=0.1)
+    m_phys = forward_pass(ctrl, phys_dyn)
+    m_aug = forward_pass(aug_ctrl, augment_dynamics(phys_dyn, layout))
+    idx = layout.y_physical_index()
+    np.testing.assert_allclose(m_aug.mean[:, idx], m_phys.mean, atol=1e-12)
+    np.testing.assert_allclose(m_aug.covar[:, idx[:, None], idx[None, :]], m_phys.covar, atol=1e-12)
+    # Memory actions are noise of the requested variance.
+    np.testing.assert_allclose(np.diagonal(aug_ctrl.covar[:, 2:, 2:], axis1=1, axis2=2), 0.1)
+
+
+def test_augmented_cost_charges_memory_actions_only():
+    rng = np.random.default_rng(2)
+    layout = MemoryLayout(state_dim=2, obs_dim=2, action_dim=1, memory_dim=2)
+    X, U = rng.normal(size=(3, 4, 2)), rng.normal(size=(3, 4, 1))
+    cost = StateCost(indices=[0, 1], target=[1.0, 0.0]) + ActionCost(weights=0.5)
+    q = augment_cost(quadratize(cost.evaluate(X, U), X, U), layout, memory_action_weight=0.01)
+    assert q.C.shape == (4, 7, 7)
+    np.testing.assert_allclose(np.diag(q.C[0])[[2, 3]], 0.0)  # memory states are free
+    np.testing.assert_allclose(np.diag(q.C[0])[[5, 6]], 0.01)
+
+
+def test_memory_rollout_integrates_actions():
+    A = np.ones((2, 4, 3))
+    H = memory_rollout(np.zeros((2, 3)), A)
+    np.testing.assert_allclose(H[:, :, 0], [[0, 1, 2, 3]] * 2)
+
+
+def test_init_lqr_holds_a_double_integrator_at_x0():
+    dU, T, dt = 2, 50, 0.05
+    x0 = np.array([0.3, -0.2, 0.0, 0.0])
+    ctrl = init_lqr(x0, dU, T, dt, init_var=0.1, stiffness=10.0)
+    Fm, fv = double_integrator_guess(4, dU, dt, T)
+    dyn = LinearGaussianDynamics(Fm, fv, np.zeros((T, 4, 4)), x0 + np.array([0.1, 0.1, 0, 0]), np.zeros((4, 4)))
+    m = forward_pass(ctrl, dyn)
+    # Started 0.1 off, the LQR stabilizer pulls the positions back to x0.
+    assert np.abs(m.mean[-1, :2] - x0[:2]).max() < 0.02
+    assert np.linalg.eigvalsh(ctrl.covar).max() <= 0.1 + 1e-12
+
+
+def test_init_pd_gains():
+    ctrl = init_pd(np.array([1.0, 2.0, 0.0, 0.0]), 2, 3, init_var=2.0, pos_gains=5.0, vel_gains_mult=0.1)
+    np.testing.assert_allclose(ctrl.K[0], [[-5, 0, -0.5, 0], [0, -5, 0, -0.5]])
+    np.testing.assert_allclose(ctrl.act(0, np.array([[1.0, 2.0, 0.0, 0.0]])), [[0.0, 0.0]])
+    np.testing.assert_allclose(ctrl.covar, 2.0 * np.broadcast_to(np.eye(2), (3, 2, 2)))
+
+
+def test_smoothed_noise_is_unit_variance_and_correlated_in_time():
+    rng = np.random.default_rng(3)
+    n = sample_noise(rng, (200, 100, 2), smooth_sigma=2.0)
+    np.testing.assert_allclose(n.std(axis=1), 1.0)  # each series renormalized over time
+    lag1 = np.mean(n[:, 1:] * n[:, :-1])
+    assert lag1 > 0.8
+    white = sample_noise(np.random.default_rng(3), (200, 100, 2))
+    assert abs(np.mean(white[:, 1:] * white[:, :-1])) < 0.02
+
+
+def test_controller_factorizations_agree():
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(5, 3, 3))
+    S = A @ np.swapaxes(A, 1, 2) + np.eye(3)
+    c = LinearGaussianController.from_covariance(np.zeros((5, 3, 2)), np.zeros((5, 3)), S)
+    np.testing.assert_allclose(c.chol @ np.swapaxes(c.chol, 1, 2), S)
+    np.testing.assert_allclose(c.precision @ S, np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-10)
