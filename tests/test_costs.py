@@ -48,6 +48,14 @@ COSTS = {
         penalty=Penalty("l1l2", l2=0.5, l1=2.0, alpha=1e-2),
         ramp=Ramp("quadratic", final_multiplier=3.0),
     ),
+    "state_relative_window": StateCost(
+        indices=[0, 1],
+        target=[0.1, 0.0],
+        weights=[1.0, 2.0],
+        relative_to=[2, 3],
+        penalty=Penalty("l1l2", l2=1.0, l1=0.5, alpha=1e-2),
+        ramp=Ramp("constant", start=1, stop=4),
+    ),
     "state_logl2_exact": StateCost(
         indices=[0, 1],
         target=[0.2, 0.2],
@@ -113,8 +121,11 @@ def test_ramps():
     np.testing.assert_allclose(Ramp("quadratic").weights(T_), [0.0625, 0.25, 0.5625, 1.0])
     np.testing.assert_allclose(Ramp("final_only", final_multiplier=5).weights(T_), [0, 0, 0, 5])
     np.testing.assert_allclose(Ramp("constant", final_multiplier=2).weights(T_), [1, 1, 1, 2])
+    np.testing.assert_allclose(Ramp("linear", start=1, stop=3).weights(T_), [0, 0.5, 0.75, 0])
     with pytest.raises(ValueError, match="Ramp.kind"):
         Ramp("cubic")
+    with pytest.raises(ValueError, match="window"):
+        Ramp(start=3, stop=2)
 
 
 def test_quadratic_model_is_exact_for_a_quadratic_cost():

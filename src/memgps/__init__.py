@@ -18,7 +18,7 @@ __version__ = "0.1.0"
 
 _LAZY = {
     "load_policy": ("memgps.experiments.runner", "load_policy"),
-    "evaluate_policy": ("memgps.experiments.evaluation", "evaluate_policy"),
+    "TrainedPolicy": ("memgps.experiments.evaluation", "TrainedPolicy"),
     "rollout_policy_in_env": ("memgps.experiments.evaluation", "rollout_policy_in_env"),
 }
 
@@ -38,6 +38,7 @@ def _register_envs() -> None:
     specs = {
         "memgps/Nav2D-v0": "memgps.tasks.nav2d:Nav2DEnv",
         "memgps/PegSort-v0": "memgps.tasks.peg_sort:PegSortEnv",
+        "memgps/PointMass-v0": "memgps.tasks.pointmass:PointMassEnv",
     }
     for env_id, entry_point in specs.items():
         if env_id not in gymnasium.registry:

@@ -117,17 +117,20 @@ class QuadraticCost:
 # --------------------------------------------------------------------------- #
 @dataclass(frozen=True)
 class Ramp:
-    """Per-step multiplier ``w_t``; the last step is also multiplied by
-    ``final_multiplier``.
+    """Per-step multiplier ``w_t``.
 
     Attributes:
         kind: ``"constant"`` (1), ``"linear"`` ((t+1)/T), ``"quadratic"``
             (((t+1)/T)^2) or ``"final_only"`` (0 except 1 at t = T-1).
-        final_multiplier: extra factor on step T-1.
+        final_multiplier: extra factor on step ``T-1``.
+        start, stop: the cost is active on steps ``start <= t < stop`` only
+            (``stop=None``: to the end); a window for tasks with phases.
     """
 
     kind: RampKind = "constant"
     final_multiplier: float = 1.0
+    start: int = 0
+    stop: int | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("constant", "linear", "quadratic", "final_only"):
@@ -135,6 +138,8 @@ class Ramp:
                 f"Ramp.kind must be one of 'constant', 'linear', 'quadratic', "
                 f"'final_only'; got {self.kind!r}"
             )
+        if self.start < 0 or (self.stop is not None and self.stop <= self.start):
+            raise ValueError(f"Ramp window needs 0 <= start < stop; got start={self.start}, stop={self.stop}")
 
     def weights(self, T: int) -> np.ndarray:
         """``(T,)`` multipliers."""
@@ -149,6 +154,9 @@ class Ramp:
             w = np.zeros(T)
             w[-1] = 1.0
         w[-1] *= self.final_multiplier
+        w[: self.start] = 0.0
+        if self.stop is not None:
+            w[self.stop :] = 0.0
         return w
 
 
@@ -280,7 +288,7 @@ class ActionCost(Cost):
 
 @dataclass(frozen=True)
 class StateCost(Cost):
-    """A penalty on ``x[indices] - target``.
+    """A penalty on ``x[indices] - x[relative_to] - target``.
 
     Attributes:
         indices: which state entries the residual reads (``D`` of them).
@@ -288,6 +296,8 @@ class StateCost(Cost):
         weights: ``(D,)`` per-entry weights ``wp``.
         penalty: the penalty shape.
         ramp: time profile.
+        relative_to: ``D`` more state entries subtracted from ``x[indices]``
+            (e.g. a start position held in the state), or ``None``.
     """
 
     indices: Sequence[int]
@@ -295,19 +305,32 @@ class StateCost(Cost):
     weights: Sequence[float] | np.ndarray | float = 1.0
     penalty: Penalty = field(default_factory=Penalty)
     ramp: Ramp = field(default_factory=Ramp)
+    relative_to: Sequence[int] | None = None
+
+    def selection(self, dX: int) -> np.ndarray:
+        """The residual's Jacobian ``(D, dX)``: +1 at ``indices``, -1 at ``relative_to``."""
+        idx = np.asarray(self.indices, dtype=int)
+        J = np.zeros((len(idx), dX))
+        J[np.arange(len(idx)), idx] = 1.0
+        if self.relative_to is not None:
+            rel = np.asarray(self.relative_to, dtype=int)
+            if rel.shape != idx.shape:
+                raise ValueError(
+                    f"StateCost.relative_to must have {len(idx)} entries like indices; got {len(rel)}"
+                )
+            J[np.arange(len(idx)), rel] -= 1.0
+        return J
 
     def evaluate(self, X, U, extras=None):
         N, T, dX = X.shape
-        idx = np.asarray(self.indices, dtype=int)
-        D = len(idx)
+        J = self.selection(dX)
+        D = J.shape[0]
         wp = _as_weights(self.weights, D, "StateCost.weights")
         W = self.ramp.weights(T)[:, None] * wp
-        d = X[..., idx] - np.broadcast_to(np.asarray(self.target, dtype=float), (T, D))
+        d = X @ J.T - np.broadcast_to(np.asarray(self.target, dtype=float), (T, D))
         value, g, H = self.penalty.evaluate(d, W)
         out = CostExpansion.zeros(N, T, dX, U.shape[-1])
-        out.lx[..., idx] = g
-        out.lxx[..., idx[:, None], idx[None, :]] = H
-        return CostExpansion(value, out.lx, out.lu, out.lxx, out.luu, out.lux)
+        return CostExpansion(value, g @ J, out.lu, J.T @ H @ J, out.luu, out.lux)
 
 
 @dataclass(frozen=True)

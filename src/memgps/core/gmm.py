@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import lapack
 from scipy.special import logsumexp
 
 LOG_2PI = np.log(2.0 * np.pi)
@@ -90,16 +91,17 @@ class GaussianMixture:
 
 def _log_joint(Z: np.ndarray, weights: np.ndarray, means: np.ndarray, chol: np.ndarray) -> np.ndarray:
     K, D = means.shape
-    # Inverse Cholesky factors: the Mahalanobis term of every cluster in one GEMM.
-    Linv = np.linalg.inv(chol)  # (K, D, D), lower
-    stacked = np.swapaxes(Linv, 1, 2).transpose(1, 0, 2).reshape(D, K * D)  # [L_1^-T ... L_K^-T]
+    # Inverse Cholesky factors; the Mahalanobis terms of all clusters come from
+    # one GEMM, |L^-1 z - L^-1 mu|^2 = |P|^2 - 2 P.b + |b|^2 with P = Z L^-T.
+    Linv = np.stack([lapack.dtrtri(chol[k], lower=1)[0] for k in range(K)])
+    stacked = np.ascontiguousarray(np.swapaxes(Linv, 1, 2).transpose(1, 0, 2).reshape(D, K * D))
     proj = (Z @ stacked).reshape(Z.shape[0], K, D)
-    proj -= np.einsum("kij,kj->ki", Linv, means)[None]
-    maha = np.einsum("nkd,nkd->nk", proj, proj)
+    b = np.einsum("kij,kj->ki", Linv, means)
+    maha = np.einsum("nkd,nkd->nk", proj, proj) - 2.0 * np.einsum("nkd,kd->nk", proj, b) + np.sum(b * b, axis=1)
     logdet = 2.0 * np.sum(np.log(np.diagonal(chol, axis1=1, axis2=2)), axis=1)
     with np.errstate(divide="ignore"):
         logw = np.log(weights)
-    return logw[None] - 0.5 * (D * LOG_2PI + logdet[None] + maha)
+    return logw[None] - 0.5 * (D * LOG_2PI + logdet[None] + np.maximum(maha, 0.0))
 
 
 def _kmeans_pp_seeds(Z: np.ndarray, K: int, rng: np.random.Generator) -> np.ndarray:
@@ -123,14 +125,21 @@ def _kmeans_pp_seeds(Z: np.ndarray, K: int, rng: np.random.Generator) -> np.ndar
 def _m_step(
     Z: np.ndarray, R: np.ndarray, reg: float, data_covar: np.ndarray, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weights, means, covariances and Cholesky factors from responsibilities ``R (N, K)``.
+
+    ``Z`` must be centered (``fit_gmm`` centers it): the second moments of all
+    clusters then come from one GEMM without losing precision.
+    """
     N, D = Z.shape
     K = R.shape[1]
     Nk = R.sum(axis=0)
     weights = Nk / Nk.sum()
     dead = weights < 1e-4 / K
-    means = (R.T @ Z) / np.maximum(Nk, 1e-300)[:, None]
-    centered = Z[None] - means[:, None]  # (K, N, D)
-    covars = np.swapaxes(centered * R.T[:, :, None], 1, 2) @ centered / np.maximum(Nk, 1e-300)[:, None, None]
+    safe = np.maximum(Nk, 1e-300)
+    means = (R.T @ Z) / safe[:, None]
+    weighted = (R[:, :, None] * Z[:, None, :]).reshape(N, K * D)
+    second = (weighted.T @ Z).reshape(K, D, D) / safe[:, None, None]
+    covars = second - means[:, :, None] * means[:, None, :]
     if np.any(dead):
         # Re-seed collapsed clusters at random points with the data covariance.
         n_dead = int(dead.sum())
@@ -200,10 +209,15 @@ def fit_gmm(
     K = int(num_clusters)
     if K < 1:
         raise ValueError(f"num_clusters must be >= 1; got {K}")
-    data_covar = np.atleast_2d(np.cov(Z, rowvar=False, bias=True)) + reg * np.eye(D)
+    # EM runs on centered points (likelihoods are translation invariant).
+    center = Z.mean(axis=0)
+    Z = Z - center
+    data_covar = Z.T @ Z / N + reg * np.eye(D)
 
     if warm_start is not None and warm_start.num_clusters == K and warm_start.dim == D:
-        weights, means, covars, chol = warm_start.weights, warm_start.means, warm_start.covars, warm_start.chol
+        weights, means, covars, chol = (
+            warm_start.weights, warm_start.means - center, warm_start.covars, warm_start.chol
+        )
     else:
         K = min(K, N)
         seeds, Zs = _kmeans_pp_seeds(Z, K, rng)
@@ -223,7 +237,7 @@ def fit_gmm(
         ll_prev = ll
         R = np.exp(lj - lse)
         weights, means, covars, chol = _m_step(Z, R, reg, data_covar, rng)
-    return GaussianMixture(weights, means, covars, chol, num_points=N, iterations=iterations)
+    return GaussianMixture(weights, means + center, covars, chol, num_points=N, iterations=iterations)
 
 
 def num_clusters_for(num_points: int, min_samples_per_cluster: int, max_clusters: int) -> int:

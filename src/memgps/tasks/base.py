@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from memgps.core.costs import Cost
+from memgps.core.initialization import constant_controller
+from memgps.core.lingauss import LinearGaussianController
 
 ActFn = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 """``act(t, x (B, dX), o (B, dO)) -> u (B, dU)``: the controller in a rollout."""
@@ -140,9 +142,27 @@ class Task(ABC):
     def success_threshold(self) -> float:
         """A trajectory succeeds when its distance is below this value."""
 
+    def thresholds(self, conditions: np.ndarray) -> np.ndarray:
+        """Per-condition success thresholds ``(B,)``; :attr:`success_threshold`
+        for every condition unless a task overrides this."""
+        return np.full(len(np.atleast_1d(conditions)), float(self.success_threshold))
+
     def success(self, states: np.ndarray, conditions: np.ndarray) -> np.ndarray:
-        """``(B,)`` bool: distance below :attr:`success_threshold`."""
-        return self.distance(states, conditions) < self.success_threshold
+        """``(B,)`` bool: distance below the condition's threshold."""
+        return self.distance(states, conditions) < self.thresholds(conditions)
+
+    def initial_controller(self, condition: int) -> LinearGaussianController:
+        """The physical teacher of ``condition`` before training, ``(T, dU, dX)``.
+
+        By default zero-mean exploration noise of variance
+        ``initial_action_var`` (an attribute, 1.0 if absent), without feedback.
+        """
+        var = float(getattr(self, "initial_action_var", 1.0))
+        return constant_controller(self.state_dim, self.action_dim, self.horizon, variance=var)
+
+    def landmarks(self) -> dict[str, np.ndarray]:
+        """Named points ``(n, 2 or 3)`` to mark in trajectory plots (none by default)."""
+        return {}
 
     def trace_points(self, states: np.ndarray) -> np.ndarray:
         """Points to draw in trajectory plots, ``(B, T, 2 or 3)``.

@@ -89,7 +89,7 @@ class TaskEnv(gym.Env):
         if truncated:
             conds = np.array([self._condition])
             info["distance"] = float(self.task.distance(self._states, conds)[0])
-            info["success"] = bool(info["distance"] < self.task.success_threshold)
+            info["success"] = bool(info["distance"] < self.task.thresholds(conds)[0])
         obs = self._observation() if not truncated else self._system_observation_at_end()
         return obs, float(reward), False, truncated, info
 

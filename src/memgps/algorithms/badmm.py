@@ -1,0 +1,277 @@
+r"""BADMM guided policy search with memory states (the paper's Algorithm 1).
+
+Per iteration, on the memory-augmented system (teachers see ``[x; h]`` and act
+``[u; a]``; the policy sees ``[o; h]``):
+
+1. expand the cost and fit the physical dynamics (memory block inserted);
+2. linearize the policy around the samples; adapt each condition's KL step;
+3. ``L`` inner iterations of
+   a. train the policy on the teachers' action distributions along the
+      samples (targets shifted by the multipliers),
+   b. relinearize the policy,
+   c. dual step: ``lambda_t -= alpha nu_t P_t mean_n(mu_p - mu_pi)``, and on the
+      last inner iteration adapt ``nu_t`` from the policy KL,
+   d. teacher step: minimize ``E_p[l - u^T lambda_t + nu_t KL(p || pi)]``
+      subject to ``KL(p || p_sampled) <= epsilon``;
+
+skipping a. and c. on the very first inner iteration (the policy is
+untrained). The objective pair (teacher and policy side) is
+
+.. math::
+    \min_p E_p[\ell - u^\top\lambda_t] + \nu_t \mathrm{KL}(p\|\pi), \qquad
+    \min_\theta \nu_t \mathrm{KL}(\pi\|p) + \lambda_t^\top\mu_\pi,
+
+whose policy side is a weighted Gaussian regression onto
+``mu_p - Sigma_p lambda_t / nu_t`` (``target_mean_correction="exact"``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from memgps.algorithms.config import BADMMConfig, DynamicsConfig, TrajOptConfig
+from memgps.algorithms.local_models import (
+    DynamicsModels,
+    adapt_step_multipliers,
+    evaluate_costs,
+    kl_targets,
+    laplace_cost,
+)
+from memgps.algorithms.policy_linearization import PolicyLinearization
+from memgps.core.dynamics import LinearGaussianDynamics
+from memgps.core.lingauss import LinearGaussianController
+from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, solve_kl_constrained
+from memgps.sampling import SampleBatch
+from memgps.tasks.base import Task
+from memgps.timing import Stopwatch
+
+
+@dataclass(frozen=True)
+class _Previous:
+    cost: QuadraticTerm
+    dynamics: LinearGaussianDynamics
+    controllers: LinearGaussianController
+    policy: LinearGaussianController
+
+
+class BADMMAlgorithm:
+    """See the module docstring.
+
+    Args:
+        task: the task.
+        policy: the network to train (a :class:`~memgps.policies.GaussianMLPPolicy`
+            or anything with ``mean``, ``variance`` and ``fit``).
+        initial_controllers: ``(M, ...)`` teachers on the augmented system.
+        memory_action_cost: weight of ``0.5 |a|^2`` on memory writes.
+        config, trajopt, dynamics: settings.
+        iterations: length of the run (for the ``ent_reg`` schedule).
+        seed: seeds the GMM priors.
+    """
+
+    def __init__(
+        self,
+        task: Task,
+        policy,
+        initial_controllers: LinearGaussianController,
+        *,
+        memory_action_cost: float,
+        config: BADMMConfig,
+        trajopt: TrajOptConfig,
+        dynamics: DynamicsConfig,
+        iterations: int,
+        seed: int,
+    ):
+        M, T, dU, _ = initial_controllers.K.shape
+        self.task = task
+        self.policy = policy
+        self.config = config
+        self.trajopt = trajopt
+        self.iterations = iterations
+        self.memory_action_cost = memory_action_cost
+        self.controllers = initial_controllers
+        self.dynamics_models = DynamicsModels(M, dynamics, seed)
+        self.linearizations = [PolicyLinearization(config.policy_prior, seed + 1000 + m) for m in range(M)]
+        self.lam = np.zeros((M, T, dU))
+        self.nu = np.full((M, T), config.init_policy_weight)
+        self.eta = np.full(M, trajopt.initial_eta)
+        self.step_mult = np.full(M, trajopt.initial_step_mult)
+        self.iteration_count = 0
+        self.previous: _Previous | None = None
+        self.clock = Stopwatch()
+
+    # ---------------------------------------------------------- main loop
+    def iteration(self, samples: SampleBatch) -> dict:
+        clock = self.clock
+        ent_reg = self.ent_reg()
+        with clock("costs"):
+            cost, sample_costs = evaluate_costs(self.task, samples, self.memory_action_cost)
+        with clock("dynamics"):
+            dynamics = self.dynamics_models.fit(samples)
+        with clock("policy_linearization"):
+            for m, lin in enumerate(self.linearizations):
+                lin.add_samples(samples.states[m], samples.observations[m])
+            policy_lin = self.linearize_policy(samples)
+        with clock("trajopt"):
+            if self.previous is not None:
+                self.adapt_step_size(cost, dynamics, policy_lin)
+
+        sampled = self.controllers
+        teachers = sampled
+        train_reports, policy_kl = [], None
+        for inner in range(self.config.inner_iterations):
+            if not (self.iteration_count == 0 and inner == 0):
+                with clock("policy_training"):
+                    train_reports.append(self.train_policy(samples, teachers, ent_reg))
+                with clock("policy_linearization"):
+                    policy_lin = self.linearize_policy(samples)
+                    last = inner == self.config.inner_iterations - 1
+                    policy_kl = self.dual_step(samples, teachers, update_nu=last)
+            with clock("trajopt"):
+                teachers, reports = self.optimize_teachers(cost, dynamics, sampled, policy_lin)
+
+        self.previous = _Previous(cost, dynamics, sampled, policy_lin)
+        self.controllers = teachers
+        self.iteration_count += 1
+        return {
+            "sample_cost": sample_costs.mean(axis=1),
+            "trajopt": reports,
+            "step_mult": self.step_mult.copy(),
+            "policy_kl": None if policy_kl is None else policy_kl.sum(axis=1),
+            "nu_mean": self.nu.mean(axis=1),
+            "policy_loss": None if not train_reports else train_reports[-1].loss_end,
+            "ent_reg": ent_reg,
+        }
+
+    # ------------------------------------------------------------- steps
+    def ent_reg(self) -> float:
+        """The policy's variance penalty for this iteration (log-linear schedule)."""
+        sched = np.asarray(self.config.ent_reg_schedule, dtype=float)
+        if sched.size == 1:
+            return float(sched[0])
+        tau = min((self.iteration_count + 1) / max(self.iterations - 1, 1), 1.0)
+        grid = np.linspace(0.0, 1.0, sched.size)
+        if np.all(sched > 0):
+            return float(np.exp(np.interp(tau, grid, np.log(sched))))
+        return float(np.interp(tau, grid, sched))
+
+    def linearize_policy(self, samples: SampleBatch) -> LinearGaussianController:
+        """Fit each condition's linearized policy ``(M, ...)`` at the current samples."""
+        means = self.policy.mean(samples.observations)  # (M, N, T, dU)
+        return LinearGaussianController.stack(
+            [
+                lin.fit(samples.states[m], self.policy.mean, self.policy.variance, means[m])
+                for m, lin in enumerate(self.linearizations)
+            ]
+        )
+
+    def adapt_step_size(
+        self, cost: QuadraticTerm, dynamics: LinearGaussianDynamics, policy_lin: LinearGaussianController
+    ) -> None:
+        """Step rule on the Laplace estimates of cost plus ``sum_t nu_t KL(p || pi)``."""
+        prev = self.previous
+        previous = laplace_cost(prev.cost, prev.dynamics, prev.controllers, prev.policy, self.nu)
+        predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers, prev.policy, self.nu)
+        actual = laplace_cost(cost, dynamics, self.controllers, policy_lin, self.nu)
+        self.step_mult = adapt_step_multipliers(previous, predicted, actual, self.step_mult, self.trajopt)
+
+    def policy_targets(
+        self, samples: SampleBatch, teachers: LinearGaussianController
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Training rows for the policy: ``obs (R, dO)``, ``mean (R, dU)``,
+        ``precision (R, dU, dU)``, ``weight (R,)`` with ``R = M N T``."""
+        M, N, T, _ = samples.states.shape
+        mu_p = np.einsum("mtux,mntx->mntu", teachers.K, samples.states) + teachers.k[:, None]
+        if self.config.target_mean_correction == "exact":
+            shift = np.einsum("mtuv,mtv->mtu", teachers.covar, self.lam) / self.nu[..., None]
+        else:
+            shift = np.einsum("mtuv,mtv->mtu", teachers.covar, self.lam) * self.nu[..., None]
+        target = mu_p - shift[:, None]
+        dU = target.shape[-1]
+        precision = np.broadcast_to(teachers.precision[:, None], (M, N, T, dU, dU))
+        weight = np.broadcast_to(self.nu[:, None], (M, N, T))
+        obs = samples.observations
+        return (
+            obs.reshape(-1, obs.shape[-1]),
+            target.reshape(-1, dU),
+            precision.reshape(-1, dU, dU),
+            weight.reshape(-1),
+        )
+
+    def train_policy(self, samples: SampleBatch, teachers: LinearGaussianController, ent_reg: float):
+        return self.policy.fit(*self.policy_targets(samples, teachers), ent_reg=ent_reg)
+
+    def dual_step(self, samples: SampleBatch, teachers: LinearGaussianController, update_nu: bool) -> np.ndarray:
+        """Update ``lambda`` (and ``nu`` if asked); returns the policy KL ``(M, T)``."""
+        mu_p = np.einsum("mtux,mntx->mntu", teachers.K, samples.states) + teachers.k[:, None]
+        mu_pi = self.policy.mean(samples.observations)
+        diff = (mu_p - mu_pi).mean(axis=1)  # (M, T, dU)
+        self.lam -= self.config.policy_dual_rate * self.nu[..., None] * np.einsum(
+            "mtuv,mtv->mtu", teachers.precision, diff
+        )
+        kl = policy_kl(mu_p, teachers, mu_pi, self.policy.variance)
+        if update_nu:
+            self.nu = self._updated_nu(kl)
+        return kl
+
+    def _updated_nu(self, kl: np.ndarray) -> np.ndarray:
+        c = self.config
+        if c.policy_weight_update == "dual_gradient":
+            nu = np.maximum(self.nu + c.policy_weight_step * kl, 0.0)
+        else:
+            mean = kl.mean(axis=1, keepdims=True)
+            std = kl.std(axis=1, keepdims=True)
+            nu = self.nu.copy()
+            nu[kl < mean - c.exp_step_lower * std] *= c.exp_step_decrease
+            nu[kl >= mean + c.exp_step_upper * std] *= c.exp_step_increase
+        return np.clip(nu, 1e-12, c.max_policy_weight)
+
+    def optimize_teachers(
+        self,
+        cost: QuadraticTerm,
+        dynamics: LinearGaussianDynamics,
+        sampled: LinearGaussianController,
+        policy_lin: LinearGaussianController,
+    ) -> tuple[LinearGaussianController, list[TrajOptReport]]:
+        """The constrained teacher step from the sampled controllers."""
+        dXa = sampled.dX
+        c = cost.c.copy()
+        c[..., dXa:] -= self.lam  # the multiplier term -u^T lambda_t
+        new, reports = solve_kl_constrained(
+            QuadraticTerm(cost.C, c, cost.cc),
+            dynamics,
+            sampled,
+            kl_targets(self.trajopt, self.step_mult, self.task.horizon),
+            self.eta,
+            policy_term=PolicyTerm(policy_lin, self.nu),
+            eta_min=self.trajopt.eta_min,
+            eta_max=self.trajopt.eta_max,
+            tol=self.trajopt.eta_tol,
+            max_iterations=self.trajopt.max_eta_iterations,
+        )
+        self.eta = np.array([r.eta if np.isfinite(r.eta) else e for r, e in zip(reports, self.eta)])
+        return new, reports
+
+
+def policy_kl(
+    mu_p: np.ndarray, teachers: LinearGaussianController, mu_pi: np.ndarray, policy_var: np.ndarray
+) -> np.ndarray:
+    r"""Sample-averaged ``KL(N(mu_p, Sigma_t) || N(mu_pi, diag(var)))`` per step.
+
+    Args:
+        mu_p: ``(M, N, T, dU)`` teacher means at the samples.
+        teachers: ``(M, ...)`` (their covariances ``Sigma_t``).
+        mu_pi: ``(M, N, T, dU)`` policy means.
+        policy_var: ``(dU,)``.
+
+    Returns:
+        ``(M, T)``.
+    """
+    dU = mu_p.shape[-1]
+    inv_var = 1.0 / policy_var
+    d = mu_pi - mu_p
+    quad = 0.5 * np.sum(d * d * inv_var, axis=-1).mean(axis=1)
+    tr = 0.5 * np.einsum("mtii,i->mt", teachers.covar, inv_var)
+    logdet_p = 2.0 * np.sum(np.log(np.diagonal(teachers.chol, axis1=-2, axis2=-1)), axis=-1)
+    return tr - 0.5 * dU - 0.5 * logdet_p + 0.5 * np.sum(np.log(policy_var)) + quad

@@ -1,0 +1,220 @@
+"""Settings of the algorithms, each documented where it is declared.
+
+Defaults follow the reference GPS implementation unless a comment says why
+they differ. All are frozen dataclasses; :mod:`memgps.experiments.config`
+loads them from TOML and rejects unknown keys.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+def _positive(obj, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not value > 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be > 0; got {value!r}")
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """How teachers are sampled.
+
+    Attributes:
+        samples_per_condition: ``N`` rollouts of each condition's teacher per iteration.
+        smooth_noise_sigma: temporal smoothing of the exploration noise, in
+            time steps (0: white noise).
+        renormalize_noise: rescale smoothed noise to unit variance.
+    """
+
+    samples_per_condition: int = 5
+    smooth_noise_sigma: float = 2.0
+    renormalize_noise: bool = True
+
+    def __post_init__(self) -> None:
+        if self.samples_per_condition < 2:
+            raise ValueError(
+                f"SamplingConfig.samples_per_condition must be >= 2 (dynamics are fitted per condition); "
+                f"got {self.samples_per_condition}"
+            )
+        if self.smooth_noise_sigma < 0:
+            raise ValueError(f"SamplingConfig.smooth_noise_sigma must be >= 0; got {self.smooth_noise_sigma}")
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Fitting the physical dynamics of each condition.
+
+    Attributes:
+        use_prior: fit with the GMM prior (``False``: plain regression).
+        regularization: ridge on the ``[x; u]`` block before conditioning.
+        max_trajectories: trajectories the prior's buffer keeps.
+        min_samples_per_cluster: points per GMM cluster when choosing ``K``.
+        max_clusters: upper bound on ``K``.
+        prior_strength: weight of the prior in pseudo-samples.
+        max_em_iterations: EM iterations per refit at most.
+        em_tol: relative log-likelihood change that stops EM.
+        initial_state_var: floor on the initial-state variance.
+    """
+
+    use_prior: bool = True
+    regularization: float = 1e-6
+    max_trajectories: int = 20
+    min_samples_per_cluster: int = 40
+    max_clusters: int = 20
+    prior_strength: float = 1.0
+    max_em_iterations: int = 100
+    em_tol: float = 1e-5
+    initial_state_var: float = 1e-6
+
+    def __post_init__(self) -> None:
+        _positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "prior_strength",
+                  "max_em_iterations", "em_tol", "initial_state_var")
+        if self.regularization < 0:
+            raise ValueError(f"DynamicsConfig.regularization must be >= 0; got {self.regularization}")
+
+
+@dataclass(frozen=True)
+class TrajOptConfig:
+    """The KL-constrained LQR step and its step-size rule.
+
+    Attributes:
+        kl_step: KL budget per time step; ``epsilon = kl_step * step_mult * T``.
+        initial_step_mult: ``step_mult`` at the first iteration.
+        min_step_mult, max_step_mult: bounds of ``step_mult``.
+        initial_eta: warm start of the dual search at the first iteration.
+        eta_tol: the search stops when ``|KL - epsilon| <= eta_tol * epsilon``.
+        max_eta_iterations: eta values tried per condition at most.
+        eta_min, eta_max: bracket of the dual search.
+    """
+
+    kl_step: float = 0.2
+    initial_step_mult: float = 1.0
+    min_step_mult: float = 0.01
+    max_step_mult: float = 10.0
+    initial_eta: float = 1.0
+    eta_tol: float = 0.1
+    max_eta_iterations: int = 50
+    eta_min: float = 1e-8
+    eta_max: float = 1e16
+
+    def __post_init__(self) -> None:
+        _positive(self, "kl_step", "initial_step_mult", "min_step_mult", "max_step_mult", "initial_eta",
+                  "eta_tol", "max_eta_iterations", "eta_min", "eta_max")
+        if not self.min_step_mult <= self.initial_step_mult <= self.max_step_mult:
+            raise ValueError(
+                "TrajOptConfig needs min_step_mult <= initial_step_mult <= max_step_mult; got "
+                f"{self.min_step_mult}, {self.initial_step_mult}, {self.max_step_mult}"
+            )
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    """Memory states (Zhang et al. 2016).
+
+    Attributes:
+        dim: ``dH``, the number of memory states (0: no memory; the feedforward baseline).
+        action_cost: weight ``w`` of the cost ``0.5 w |a|^2`` on memory writes.
+        initial_action_var: variance of the initial teachers' memory writes
+            (the paper does not give it; memory has to be explored to be learned).
+    """
+
+    dim: int = 4
+    action_cost: float = 1e-3
+    initial_action_var: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.dim < 0:
+            raise ValueError(f"MemoryConfig.dim must be >= 0; got {self.dim}")
+        if self.action_cost < 0:
+            raise ValueError(f"MemoryConfig.action_cost must be >= 0; got {self.action_cost}")
+        _positive(self, "initial_action_var")
+
+
+@dataclass(frozen=True)
+class PolicyPriorConfig:
+    """The GMM prior of each condition's policy linearization.
+
+    Attributes:
+        mode: ``"replace"`` fits the GMM to the current samples only; ``"add"``
+            keeps the last ``max_trajectories`` (re-evaluating the policy on them).
+        max_trajectories: buffer length in ``"add"`` mode.
+        min_samples_per_cluster, max_clusters, strength: as in :class:`DynamicsConfig`.
+        regularization: ridge on the state block when conditioning.
+    """
+
+    mode: Literal["replace", "add"] = "replace"
+    max_trajectories: int = 20
+    min_samples_per_cluster: int = 40
+    max_clusters: int = 20
+    strength: float = 1.0
+    regularization: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("replace", "add"):
+            raise ValueError(f"PolicyPriorConfig.mode must be 'replace' or 'add'; got {self.mode!r}")
+        _positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "strength")
+
+
+@dataclass(frozen=True)
+class BADMMConfig:
+    """BADMM guided policy search (Levine et al. 2016; the paper's algorithm).
+
+    Attributes:
+        inner_iterations: ``L``, alternations of teacher and policy updates per iteration.
+        init_policy_weight: initial ``nu_t``, the weight of ``KL(p || pi)`` in
+            the teachers' objective.
+        policy_dual_rate: step size of the Lagrange multipliers ``lambda_t`` on
+            the mean actions.
+        policy_weight_update: how ``nu_t`` changes on the last inner iteration:
+            ``"exp_step"`` (the reference's mode 3: double ``nu_t`` where the
+            policy KL is high, halve it where low, relative to its mean over
+            time) or ``"dual_gradient"`` (``nu_t += policy_weight_step * KL_t``).
+        policy_weight_step: step of ``"dual_gradient"``.
+        exp_step_increase, exp_step_decrease: factors of ``"exp_step"``.
+        exp_step_upper: ``nu_t`` grows where ``KL_t >= mean + exp_step_upper * std``.
+        exp_step_lower: ``nu_t`` shrinks where ``KL_t < mean - exp_step_lower * std``.
+        max_policy_weight: ``nu_t`` is capped here (keeps the dual search well posed).
+        ent_reg_schedule: the policy's variance penalty, interpolated
+            log-linearly over the run (one value: constant).
+        target_mean_correction: how the multipliers shift the policy's
+            targets. ``"exact"``: ``mu_p - Sigma_p lambda / nu``, the minimizer of
+            ``nu KL(pi || p) + lambda^T mu_pi``; ``"reference"``: the reference
+            code's ``mu_p - nu Sigma_p lambda``, which is nearly no correction
+            for small ``nu``.
+        policy_prior: the linearization's GMM prior.
+    """
+
+    inner_iterations: int = 4
+    init_policy_weight: float = 0.01
+    policy_dual_rate: float = 0.1
+    policy_weight_update: Literal["exp_step", "dual_gradient"] = "exp_step"
+    policy_weight_step: float = 1.0
+    exp_step_increase: float = 2.0
+    exp_step_decrease: float = 0.5
+    exp_step_upper: float = 0.5
+    exp_step_lower: float = 1.0
+    max_policy_weight: float = 1e6
+    ent_reg_schedule: tuple[float, ...] = (1e-3, 1e-3, 1e-2, 1e-1)
+    target_mean_correction: Literal["exact", "reference"] = "exact"
+    policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
+
+    def __post_init__(self) -> None:
+        _positive(self, "inner_iterations", "init_policy_weight", "exp_step_increase", "exp_step_decrease",
+                  "max_policy_weight")
+        if self.policy_dual_rate < 0:
+            raise ValueError(f"BADMMConfig.policy_dual_rate must be >= 0; got {self.policy_dual_rate}")
+        if self.policy_weight_update not in ("exp_step", "dual_gradient"):
+            raise ValueError(
+                f"BADMMConfig.policy_weight_update must be 'exp_step' or 'dual_gradient'; "
+                f"got {self.policy_weight_update!r}"
+            )
+        if self.target_mean_correction not in ("exact", "reference"):
+            raise ValueError(
+                f"BADMMConfig.target_mean_correction must be 'exact' or 'reference'; "
+                f"got {self.target_mean_correction!r}"
+            )
+        if not self.ent_reg_schedule or any(v < 0 for v in self.ent_reg_schedule):
+            raise ValueError(f"BADMMConfig.ent_reg_schedule must be non-empty and >= 0; got {self.ent_reg_schedule}")

@@ -1,0 +1,122 @@
+"""Per-condition local models shared by the algorithms: the cost expansion, the
+fitted (memory-augmented) dynamics, and the step-size rule.
+
+Shapes: ``M`` conditions, ``N`` samples, ``T`` steps, augmented
+``D = dX + dH + dU + dH``. Everything returned is stacked over conditions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from memgps.algorithms.config import DynamicsConfig, TrajOptConfig
+from memgps.core.costs import quadratize
+from memgps.core.dynamics import DynamicsPriorGMM, GMMPrior, LinearGaussianDynamics, fit_dynamics
+from memgps.core.lingauss import LinearGaussianController
+from memgps.core.lqr import QuadraticTerm, adapt_step_multiplier, controller_kl, expected_cost, forward_pass
+from memgps.core.memory import MemoryLayout, augment_cost, augment_dynamics
+from memgps.sampling import SampleBatch
+from memgps.tasks.base import Task
+
+
+def evaluate_costs(task: Task, samples: SampleBatch, memory_action_cost: float) -> tuple[QuadraticTerm, np.ndarray]:
+    """Quadratic cost models of every condition on the augmented system.
+
+    Returns:
+        ``QuadraticTerm`` with ``C (M, T, D, D)``, ``c (M, T, D)``, ``cc (M, T)``,
+        and the samples' total physical costs ``(M, N)``.
+    """
+    Cs, cs, ccs, totals = [], [], [], []
+    for m in range(samples.num_conditions):
+        X, U, extras = samples.condition(m)
+        q = quadratize(task.cost(m).evaluate(X, U, extras), X, U)
+        q = augment_cost(q, samples.layout, memory_action_cost)
+        Cs.append(q.C)
+        cs.append(q.cv)
+        ccs.append(q.cc)
+        totals.append(q.sample_costs.sum(axis=1))
+    return QuadraticTerm(np.stack(Cs), np.stack(cs), np.stack(ccs)), np.stack(totals)
+
+
+class DynamicsModels:
+    """One GMM-prior dynamics model per condition, fitted on the physical
+    system; the known memory dynamics are then inserted.
+
+    Args:
+        num_conditions: ``M``.
+        config: fitting settings.
+        seed: seeds the GMM initializations (condition ``m`` uses ``seed + m``).
+    """
+
+    def __init__(self, num_conditions: int, config: DynamicsConfig, seed: int):
+        self.config = config
+        self.priors = [
+            DynamicsPriorGMM(
+                max_trajectories=config.max_trajectories,
+                gmm=GMMPrior(
+                    min_samples_per_cluster=config.min_samples_per_cluster,
+                    max_clusters=config.max_clusters,
+                    strength=config.prior_strength,
+                    seed=seed + m,
+                    max_em_iterations=config.max_em_iterations,
+                    em_tol=config.em_tol,
+                ),
+            )
+            for m in range(num_conditions)
+        ]
+
+    def fit(self, samples: SampleBatch) -> LinearGaussianDynamics:
+        """Update the priors with ``samples`` and fit every condition's dynamics."""
+        cfg = self.config
+        models = []
+        for m, prior in enumerate(self.priors):
+            X, U, _ = samples.condition(m)
+            if cfg.use_prior:
+                prior.update(X, U)
+                niw = prior.prior(X, U)
+            else:
+                niw = None
+            models.append(
+                fit_dynamics(X, U, niw, regularization=cfg.regularization, initial_state_var=cfg.initial_state_var)
+            )
+        return augment_dynamics(LinearGaussianDynamics.stack(models), samples.layout)
+
+
+def kl_targets(config: TrajOptConfig, step_mult: np.ndarray, horizon: int) -> np.ndarray:
+    """``epsilon_m = kl_step * step_mult_m * T``."""
+    return config.kl_step * step_mult * horizon
+
+
+def laplace_cost(
+    cost: QuadraticTerm,
+    dynamics: LinearGaussianDynamics,
+    controllers: LinearGaussianController,
+    policy: LinearGaussianController | None = None,
+    nu: np.ndarray | None = None,
+) -> np.ndarray:
+    """Expected total cost ``(M,)`` of ``controllers`` under a local model, plus
+    ``sum_t nu_t KL(p || policy)`` when a policy linearization is given."""
+    marginals = forward_pass(controllers, dynamics)
+    total = expected_cost(cost, marginals).sum(axis=-1)
+    if policy is not None:
+        total = total + np.sum(nu * controller_kl(controllers, policy, marginals), axis=-1)
+    return total
+
+
+def adapt_step_multipliers(
+    previous: np.ndarray, predicted: np.ndarray, actual: np.ndarray, step_mult: np.ndarray, config: TrajOptConfig
+) -> np.ndarray:
+    """:func:`~memgps.core.lqr.adapt_step_multiplier` for each condition."""
+    return np.array(
+        [
+            adapt_step_multiplier(
+                float(p), float(q), float(a), float(s),
+                min_multiplier=config.min_step_mult, max_multiplier=config.max_step_mult,
+            )
+            for p, q, a, s in zip(previous, predicted, actual, step_mult)
+        ]
+    )
+
+
+def layout_for(task: Task, memory_dim: int) -> MemoryLayout:
+    return MemoryLayout(task.state_dim, task.obs_dim, task.action_dim, memory_dim)

@@ -1,0 +1,121 @@
+"""Trajectory optimization alone: linear-Gaussian controllers, no policy.
+
+One iteration, for every condition at once:
+
+1. expand the cost around the new samples;
+2. fit the dynamics (GMM prior) and insert the memory block;
+3. adapt the KL step from the previous iteration's predicted and actual gains;
+4. take the KL-constrained LQR step from the controller that was sampled.
+
+This is the teacher of guided policy search without the policy, and the
+baseline that says how hard a task is with full state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from memgps.algorithms.config import DynamicsConfig, TrajOptConfig
+from memgps.algorithms.local_models import (
+    DynamicsModels,
+    adapt_step_multipliers,
+    evaluate_costs,
+    kl_targets,
+    laplace_cost,
+)
+from memgps.core.dynamics import LinearGaussianDynamics
+from memgps.core.lingauss import LinearGaussianController
+from memgps.core.lqr import QuadraticTerm, TrajOptReport, solve_kl_constrained
+from memgps.sampling import SampleBatch
+from memgps.tasks.base import Task
+from memgps.timing import Stopwatch
+
+
+@dataclass(frozen=True)
+class LocalModel:
+    """The model an iteration optimized under: cost, dynamics, sampled controllers."""
+
+    cost: QuadraticTerm
+    dynamics: LinearGaussianDynamics
+    controllers: LinearGaussianController
+
+
+class TrajOptAlgorithm:
+    """See the module docstring.
+
+    Args:
+        task: the task.
+        initial_controllers: ``(M, ...)`` teachers on the augmented system.
+        memory_action_cost: weight of ``0.5 |a|^2`` on memory writes.
+        trajopt: step settings.
+        dynamics: fitting settings.
+        seed: seeds the dynamics priors.
+    """
+
+    def __init__(
+        self,
+        task: Task,
+        initial_controllers: LinearGaussianController,
+        *,
+        memory_action_cost: float,
+        trajopt: TrajOptConfig,
+        dynamics: DynamicsConfig,
+        seed: int,
+    ):
+        M = initial_controllers.batch_shape[0]
+        self.task = task
+        self.config = trajopt
+        self.memory_action_cost = memory_action_cost
+        self.controllers = initial_controllers
+        self.dynamics_models = DynamicsModels(M, dynamics, seed)
+        self.eta = np.full(M, trajopt.initial_eta)
+        self.step_mult = np.full(M, trajopt.initial_step_mult)
+        self.previous: LocalModel | None = None
+        self.clock = Stopwatch()
+
+    def iteration(self, samples: SampleBatch) -> dict:
+        with self.clock("costs"):
+            cost, sample_costs = evaluate_costs(self.task, samples, self.memory_action_cost)
+        with self.clock("dynamics"):
+            dynamics = self.dynamics_models.fit(samples)
+        with self.clock("trajopt"):
+            if self.previous is not None:
+                self._adapt_step_size(cost, dynamics)
+            new, reports = self._solve(cost, dynamics)
+        self.previous = LocalModel(cost, dynamics, self.controllers)
+        self.controllers = new
+        self.eta = np.array([r.eta if np.isfinite(r.eta) else e for r, e in zip(reports, self.eta)])
+        return {"sample_cost": sample_costs.mean(axis=1), "trajopt": reports, "step_mult": self.step_mult.copy()}
+
+    def _solve(self, cost: QuadraticTerm, dynamics: LinearGaussianDynamics):
+        return solve_kl_constrained(
+            cost,
+            dynamics,
+            self.controllers,
+            kl_targets(self.config, self.step_mult, self.task.horizon),
+            self.eta,
+            eta_min=self.config.eta_min,
+            eta_max=self.config.eta_max,
+            tol=self.config.eta_tol,
+            max_iterations=self.config.max_eta_iterations,
+        )
+
+    def _adapt_step_size(self, cost: QuadraticTerm, dynamics: LinearGaussianDynamics) -> None:
+        prev = self.previous
+        previous = laplace_cost(prev.cost, prev.dynamics, prev.controllers)
+        predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers)
+        actual = laplace_cost(cost, dynamics, self.controllers)
+        self.step_mult = adapt_step_multipliers(previous, predicted, actual, self.step_mult, self.config)
+
+
+def summarize_reports(reports: list[TrajOptReport]) -> dict:
+    """Plain-data digest of the eta searches, for logs."""
+    return {
+        "status": [r.status.value for r in reports],
+        "eta": [r.eta for r in reports],
+        "kl": [r.kl for r in reports],
+        "kl_target": [r.kl_target for r in reports],
+        "backward_passes": [r.backward_passes for r in reports],
+    }

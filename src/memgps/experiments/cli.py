@@ -1,0 +1,161 @@
+"""The ``memgps`` command line.
+
+::
+
+    memgps train --task nav2d --method memory --seed 0          # one run
+    memgps sweep --task nav2d --methods memory feedforward --seeds 0-4
+    memgps plot runs/nav2d-memory-seed0                          # redraw plots
+    memgps tasks                                                 # what can be trained
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from memgps.experiments.config import METHODS, ConfigError, resolve
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if getattr(args, "task", None) is not None:
+        out["task"] = args.task
+    if getattr(args, "method", None) is not None:
+        out["method"] = args.method
+    if getattr(args, "seed", None) is not None:
+        out["seed"] = args.seed
+    if getattr(args, "iterations", None) is not None:
+        out["iterations"] = args.iterations
+    if getattr(args, "samples", None) is not None:
+        out["sampling"] = {"samples_per_condition": args.samples}
+    return out
+
+
+def _default_out(task: str, method: str, seed: int) -> Path:
+    base = Path("runs") / f"{task}-{method}-seed{seed}"
+    path, k = base, 1
+    while (path / "results.json").exists():
+        path = base.with_name(f"{base.name}-{k}")
+        k += 1
+    return path
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from memgps.experiments.runner import RESULTS_FILE, train
+
+    config = resolve(_overrides(args), args.config)
+    out = Path(args.out) if args.out else _default_out(config.task, config.method, config.seed)
+    if (out / RESULTS_FILE).exists() and not args.overwrite:
+        print(f"error: {out} already holds a run (results.json); pass --overwrite or another --out", file=sys.stderr)
+        return 2
+    print(f"memgps: training {config.task}/{config.method} seed {config.seed} for {config.iterations} iterations -> {out}")
+    try:
+        results = train(config, out, progress=not args.no_progress, plots=not args.no_plots)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: results of the finished iterations are in {out / RESULTS_FILE}", file=sys.stderr)
+        return 130
+    final = results["final"]
+    print(
+        "final distance per condition: "
+        + " ".join(f"{d:.4f}" for d in final["distance"])
+        + f"  (success {sum(final['success'])}/{len(final['success'])}, {results['wall_s']:.1f} s)"
+    )
+    print(f"results: {out / RESULTS_FILE}; plots: {out / 'distance_vs_samples.png'}, {out / 'trajectories.png'}")
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from memgps.experiments.plots import plot_run
+
+    for path in plot_run(args.run_dir):
+        print(path)
+    return 0
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    from memgps.tasks.registry import TASKS
+
+    for spec in TASKS.values():
+        print(f"{spec.name:10s} {spec.description}")
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from memgps.experiments.sweep import parse_seeds, run_sweep
+
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as exc:
+        print(f"error: --seeds: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"runs/sweep-{args.task}")
+    overrides = _overrides(args)
+    summary = run_sweep(
+        task=args.task,
+        methods=args.methods,
+        seeds=seeds,
+        out_dir=out,
+        overrides=overrides,
+        config_file=args.config,
+        workers=args.workers,
+        backend=args.backend,
+    )
+    from memgps.experiments.sweep import format_summary
+
+    print(format_summary(summary))
+    print(f"summary: {out / 'summary.json'}, {out / 'summary.md'}, {out / 'comparison.png'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="memgps", description="Guided policy search with memory states.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--iterations", type=int, help="outer iterations (default: the task's)")
+        p.add_argument("--samples", type=int, help="samples per condition per iteration (default 5)")
+        p.add_argument("--config", help="TOML file of settings (see docs/configuration.md)")
+
+    train = sub.add_parser("train", help="train one method on one task")
+    train.add_argument("--task", default="nav2d", help="task name (memgps tasks lists them; default nav2d)")
+    train.add_argument("--method", choices=METHODS, default=None, help="default: memory")
+    train.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    train.add_argument("--out", help="run folder (default runs/TASK-METHOD-seedN)")
+    train.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.add_argument("--no-plots", action="store_true", help="do not draw the plots")
+    common(train)
+    train.set_defaults(func=cmd_train)
+
+    sweep = sub.add_parser("sweep", help="train several methods and seeds, in parallel, and compare")
+    sweep.add_argument("--task", default="nav2d")
+    sweep.add_argument("--methods", nargs="+", choices=METHODS, default=["memory", "feedforward"])
+    sweep.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
+    sweep.add_argument("--workers", type=int, default=2, help="parallel runs (local backend)")
+    sweep.add_argument("--backend", choices=["local", "ray"], default="local", help="process pool or Ray")
+    sweep.add_argument("--out", help="sweep folder (default runs/sweep-TASK)")
+    common(sweep)
+    sweep.set_defaults(func=cmd_sweep)
+
+    plot = sub.add_parser("plot", help="redraw the plots of a run folder")
+    plot.add_argument("run_dir")
+    plot.set_defaults(func=cmd_plot)
+
+    tasks = sub.add_parser("tasks", help="list the registered tasks")
+    tasks.set_defaults(func=cmd_tasks)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

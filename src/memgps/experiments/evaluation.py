@@ -1,0 +1,138 @@
+"""Using a trained policy: load it, roll it out on any environment, get the metric.
+
+::
+
+    import gymnasium as gym, memgps
+    policy = memgps.load_policy("runs/nav2d-memory-seed0")
+    env = gym.make("memgps/Nav2D-v0", starts=[(0.5, 0.9), (-1.0, 0.2)])
+    result = memgps.rollout_policy_in_env(policy, env, condition=1)
+    print(result.distance, result.success)
+
+The policy carries its memory from step to step (``h_0 = 0``, ``h_{t+1} = h_t + a_t``);
+rollouts are noise-free unless a generator is passed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from memgps.core.memory import MemoryLayout
+
+
+class TrainedPolicy:
+    """A trained network together with its memory.
+
+    Args:
+        network: a :class:`~memgps.policies.GaussianMLPPolicy` (input ``[o; h]``,
+            output ``[u; a]``).
+        layout: the memory layout of the task it was trained on.
+        task_name: registry name of that task.
+    """
+
+    def __init__(self, network, layout: MemoryLayout, task_name: str):
+        self.network = network
+        self.layout = layout
+        self.task_name = task_name
+        self.memory = np.zeros(layout.memory_dim)
+
+    @property
+    def memory_dim(self) -> int:
+        return self.layout.memory_dim
+
+    def reset(self) -> None:
+        """Clear the memory (``h = 0``); call at the start of every episode."""
+        self.memory = np.zeros(self.layout.memory_dim)
+
+    def act(self, observation: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The physical action for ``observation`` (``(dO,)``); updates the memory.
+
+        With ``rng`` the action is sampled from the policy's Gaussian, else its mean.
+        """
+        obs = np.asarray(observation, dtype=np.float64)
+        if obs.shape != (self.layout.obs_dim,):
+            raise ValueError(
+                f"observation has shape {obs.shape}; this policy was trained on observations of "
+                f"shape ({self.layout.obs_dim},) (task {self.task_name!r})"
+            )
+        noise = None if rng is None else rng.standard_normal(self.layout.aug_action_dim)
+        ua = self.network.act(self.layout.augment(obs, self.memory), noise)
+        u, a = self.layout.split_actions(ua)
+        self.memory = self.memory + a
+        return u
+
+    def mean_batch(self, aug_obs: np.ndarray) -> np.ndarray:
+        """Network mean on augmented observations ``(..., dO+dH)`` (no memory update)."""
+        return self.network.mean(aug_obs)
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode of a policy in an environment.
+
+    Attributes:
+        distance: the task metric (``info["distance"]`` at the last step).
+        success: ``info["success"]``.
+        states: ``(T, dX)`` full states ``info["state"]`` before each action.
+        observations: ``(T, dO)``.
+        actions: ``(T, dU)``.
+        memory: ``(T, dH)`` the memory before each action.
+        total_reward: sum of rewards.
+    """
+
+    distance: float
+    success: bool
+    states: np.ndarray
+    observations: np.ndarray
+    actions: np.ndarray
+    memory: np.ndarray
+    total_reward: float
+
+
+def rollout_policy_in_env(
+    policy: TrainedPolicy,
+    env,
+    condition: int | None = None,
+    seed: int | None = None,
+    rng: np.random.Generator | None = None,
+) -> EpisodeResult:
+    """Run one episode of ``policy`` in a memgps Gymnasium ``env``.
+
+    Args:
+        policy: from :func:`memgps.load_policy`.
+        env: any memgps environment of the policy's task, made with any
+            constructor arguments (e.g. other start positions).
+        condition: which of the env's conditions to start (``None``: drawn from
+            the env's generator).
+        seed: passed to ``env.reset``.
+        rng: sample actions with this generator (``None``: the policy's mean).
+
+    Returns:
+        The :class:`EpisodeResult`, whose ``distance`` and ``success`` are the
+        task metric.
+    """
+    options = None if condition is None else {"condition": int(condition)}
+    obs, info = env.reset(seed=seed, options=options)
+    policy.reset()
+    states, observations, actions, memory = [], [], [], []
+    total = 0.0
+    while True:
+        states.append(info["state"])
+        observations.append(obs)
+        memory.append(policy.memory.copy())
+        u = policy.act(obs, rng)
+        actions.append(u)
+        obs, reward, terminated, truncated, info = env.step(u)
+        total += float(reward)
+        if terminated or truncated:
+            break
+    return EpisodeResult(
+        distance=float(info["distance"]),
+        success=bool(info["success"]),
+        states=np.asarray(states),
+        observations=np.asarray(observations),
+        actions=np.asarray(actions),
+        memory=np.asarray(memory),
+        total_reward=total,
+    )

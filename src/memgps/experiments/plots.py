@@ -1,0 +1,158 @@
+"""The paper's figures, drawn from a run folder's files only.
+
+* ``distance_vs_samples.png``: the task metric of the policy (noise-free, one
+  line per condition) against the training samples used, with the success
+  threshold dashed, as in the paper's Fig. 4.
+* ``cost_vs_samples.png``: the teachers' mean sample cost per condition.
+* ``trajectories.png``: the latest evaluation traces per condition (for 3D
+  traces a top and a side view), with the task's landmarks (targets, starts,
+  holes).
+
+``memgps plot RUN_DIR`` redraws both; :func:`plot_comparison` draws a sweep.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+
+
+def plot_run(run_dir: str | Path) -> list[Path]:
+    """Draw both figures of ``run_dir``; returns their paths."""
+    from memgps.experiments.config import load_config
+    from memgps.experiments.runner import CONFIG_FILE, RESULTS_FILE, ROLLOUTS_FILE
+
+    run_dir = Path(run_dir)
+    results = json.loads((run_dir / RESULTS_FILE).read_text())
+    paths = [
+        plot_distance_vs_samples(results, run_dir / "distance_vs_samples.png"),
+        plot_cost_vs_samples(results, run_dir / "cost_vs_samples.png"),
+    ]
+    rollouts = run_dir / ROLLOUTS_FILE
+    if rollouts.is_file():
+        config = load_config(run_dir / CONFIG_FILE)
+        from memgps.tasks.registry import build_task
+
+        task = build_task(config.task, config.task_options)
+        with np.load(rollouts) as data:
+            traces = data["trace_points"]
+            iteration = int(data["iteration"])
+        landmarks = task.landmarks() if hasattr(task, "landmarks") else {}
+        title = f"{results['task']} / {results['method']} / seed {results['seed']}: iteration {iteration}"
+        paths.append(plot_trajectories(traces, landmarks, results, title, run_dir / "trajectories.png"))
+    return paths
+
+
+def plot_distance_vs_samples(results: dict, path: Path) -> Path:
+    rows = results["iterations"]
+    samples = [r["samples"] for r in rows]
+    dist = np.array([r["distance"] for r in rows])
+    thresholds = np.asarray(results.get("thresholds", []), dtype=float)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in range(dist.shape[1]):
+        ax.plot(samples, dist[:, m], marker="o", ms=3, color=COLORS[m % len(COLORS)], label=f"condition {m}")
+    if thresholds.size:
+        for value in np.unique(np.round(thresholds, 12)):
+            ax.axhline(value, color="k", ls="--", lw=1)
+        ax.plot([], [], color="k", ls="--", lw=1, label="success threshold")
+    ax.set_yscale("log")
+    ax.set_xlabel("training samples")
+    ax.set_ylabel("distance to target")
+    final = results.get("final") or {}
+    ok = sum(final.get("success", []))
+    ax.set_title(
+        f"{results['task']} / {results['method']} / seed {results['seed']}: "
+        f"{ok}/{dist.shape[1]} succeed ({results.get('status', '')})"
+    )
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_cost_vs_samples(results: dict, path: Path) -> Path:
+    """Mean total cost of the teachers' samples per condition against samples used."""
+    rows = results["iterations"]
+    samples = [r["samples"] for r in rows]
+    cost = np.array([r["sample_cost"] for r in rows])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in range(cost.shape[1]):
+        ax.plot(samples, cost[:, m], marker="o", ms=3, color=COLORS[m % len(COLORS)], label=f"condition {m}")
+    if np.all(cost > 0):
+        ax.set_yscale("log")
+    ax.set_xlabel("training samples")
+    ax.set_ylabel("mean sample cost (teachers)")
+    ax.set_title(f"{results['task']} / {results['method']} / seed {results['seed']}")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_trajectories(traces: np.ndarray, landmarks: dict, results: dict, title: str, path: Path) -> Path:
+    """``traces (M, T, 2 or 3)``; ``landmarks`` maps a label to points ``(n, 2 or 3)``."""
+    dims = traces.shape[-1]
+    views = [(0, 1, "x", "y")] if dims == 2 else [(0, 1, "x (top view)", "y"), (0, 2, "x (side view)", "z")]
+    fig, axes = plt.subplots(1, len(views), figsize=(5 * len(views), 4.5), squeeze=False)
+    final = results.get("final") or {}
+    success = final.get("success", [None] * len(traces))
+    for ax, (i, j, xl, yl) in zip(axes[0], views):
+        for m, tr in enumerate(traces):
+            color = COLORS[m % len(COLORS)]
+            mark = "" if success[m] is None else (" ok" if success[m] else " FAIL")
+            ax.plot(tr[:, i], tr[:, j], color=color, lw=1.5, label=f"condition {m}{mark}")
+            ax.plot(tr[0, i], tr[0, j], "o", color=color, ms=5)
+            ax.plot(tr[-1, i], tr[-1, j], "x", color=color, ms=7)
+        for k, (label, pts) in enumerate(landmarks.items()):
+            pts = np.atleast_2d(np.asarray(pts, dtype=float))
+            ax.scatter(pts[:, i], pts[:, j], marker="*^sD"[k % 4], s=90, edgecolor="k", facecolor="none", label=label, zorder=5)
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(title + "  (o start, x end)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_comparison(summary: Sequence[dict], path: Path) -> Path:
+    """Final distance per condition for every (method, seed) of a sweep.
+
+    ``summary`` rows: ``{"method", "seed", "distance": [...], "thresholds": [...]}``.
+    """
+    methods = sorted({r["method"] for r in summary})
+    M = max(len(r["distance"]) for r in summary)
+    fig, axes = plt.subplots(1, M, figsize=(3.2 * M, 3.6), squeeze=False, sharey=True)
+    for m in range(M):
+        ax = axes[0][m]
+        for k, method in enumerate(methods):
+            vals = [r["distance"][m] for r in summary if r["method"] == method and m < len(r["distance"])]
+            ax.scatter(np.full(len(vals), k) + np.linspace(-0.15, 0.15, len(vals)), vals, color=COLORS[k % len(COLORS)])
+        thr = [r["thresholds"][m] for r in summary if m < len(r.get("thresholds", []))]
+        if thr:
+            ax.axhline(thr[0], color="k", ls="--", lw=1)
+        ax.set_xticks(range(len(methods)), methods, rotation=20)
+        ax.set_yscale("log")
+        ax.set_title(f"condition {m}")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("final distance (dashed: success threshold)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

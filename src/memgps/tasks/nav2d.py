@@ -1,0 +1,196 @@
+"""2D navigation and return: reach a target, then come back to the start.
+
+The paper's simplest memory task. A point agent in the plane sets its velocity.
+In the first half of the episode it must reach a shared target; in the second
+half it must return to where it started. The start differs between conditions
+and is *not* observed, so a reactive policy arriving at the target cannot know
+where to go back to: only memory makes the task solvable.
+
+* Full state (4), what the linear-Gaussian teachers and the cost see:
+  position ``p`` (2), start position ``s`` (2, constant within an episode).
+* Observation (3), what the policy sees: position ``p`` (2) and the phase flag
+  (0 in the first half, 1 in the second).
+* Action (2): velocity, ``p' = p + dt u``.
+* Cost: ``l2`` on ``p - target`` during the first half and on ``p - s`` during
+  the second (both through :class:`~memgps.core.costs.StateCost`, the second
+  with ``relative_to``), plus ``l2`` on the velocity.
+* Metric (the paper's): the larger of the minimum distance to the target
+  during the first half and the minimum distance to the start during the
+  second. Success: below 10% of that condition's start-to-target distance.
+
+Defaults (``T = 40``, ``dt = 0.1``, starts on the unit circle around the target
+at 45, 135, 225, 315 degrees): with the full state the task is physically
+easy, a 1 m trip in 2 s at well under the speed the cost allows, so the
+trajectory-only algorithm solves it within a few iterations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
+from memgps.tasks.base import BatchedSystem, Task
+from memgps.tasks.env import TaskEnv
+
+_R = np.sqrt(0.5)
+DEFAULT_STARTS = ((_R, _R), (-_R, _R), (-_R, -_R), (_R, -_R))
+
+
+class Nav2DSystem(BatchedSystem):
+    """``B`` agents; state ``[p (2), s (2)]``."""
+
+    def __init__(self, task: Nav2DTask, batch_size: int):
+        super().__init__(batch_size)
+        self.task = task
+        self._x = np.zeros((batch_size, 4))
+
+    def reset(self, conditions):
+        starts = self.task.starts[np.asarray(conditions)]
+        self._x = np.concatenate([starts, starts], axis=1)
+
+    def state(self):
+        return self._x.copy()
+
+    def observation(self, t):
+        phase = np.full((self.batch_size, 1), float(t >= self.task.half))
+        return np.concatenate([self._x[:, :2], phase], axis=1)
+
+    def step(self, t, actions):
+        self._x = self._x.copy()
+        self._x[:, :2] += self.task.dt * actions
+
+    def render(self, index: int) -> np.ndarray:
+        return _draw(self.task, self._x[index])
+
+
+@dataclass(frozen=True)
+class Nav2DTask(Task):
+    """See the module docstring.
+
+    Attributes:
+        starts: one start position per condition (``(M, 2)``).
+        target: the shared target position.
+        horizon: ``T`` (even; the second half starts at ``T/2``).
+        dt: seconds per step.
+        position_weight: weight of the squared distance to the current goal.
+        action_weight: weight of the squared velocity.
+        max_speed: bound of the Gymnasium action space (the dynamics do not clip).
+        initial_action_var: variance of the initial teachers' velocity noise.
+    """
+
+    starts: np.ndarray | Sequence[Sequence[float]] = DEFAULT_STARTS
+    target: np.ndarray | Sequence[float] = (0.0, 0.0)
+    horizon: int = 40
+    dt: float = 0.1
+    position_weight: float = 1.0
+    action_weight: float = 1e-2
+    max_speed: float = 10.0
+    initial_action_var: float = 0.1
+
+    name = "nav2d"
+    state_dim = 4
+    action_dim = 2
+    obs_dim = 3
+
+    def __post_init__(self):
+        starts = np.asarray(self.starts, dtype=float)
+        if starts.ndim != 2 or starts.shape[1] != 2 or len(starts) < 1:
+            raise ValueError(f"starts must be a list of (x, y) positions; got shape {starts.shape}")
+        target = np.asarray(self.target, dtype=float)
+        if target.shape != (2,):
+            raise ValueError(f"target must be an (x, y) position; got shape {target.shape}")
+        if self.horizon < 2 or self.horizon % 2:
+            raise ValueError(f"horizon must be an even number >= 2; got {self.horizon}")
+        if np.any(np.linalg.norm(starts - target, axis=1) == 0):
+            raise ValueError("every start must differ from the target")
+        object.__setattr__(self, "starts", starts)
+        object.__setattr__(self, "target", target)
+
+    @property
+    def half(self) -> int:
+        return self.horizon // 2
+
+    @property
+    def num_conditions(self) -> int:
+        return len(self.starts)
+
+    @property
+    def action_low(self):
+        return np.full(2, -self.max_speed)
+
+    @property
+    def action_high(self):
+        return np.full(2, self.max_speed)
+
+    @property
+    def success_threshold(self) -> float:
+        """The smallest per-condition threshold (see :meth:`thresholds`)."""
+        return float(self.thresholds(np.arange(self.num_conditions)).min())
+
+    def thresholds(self, conditions):
+        conditions = np.atleast_1d(np.asarray(conditions, dtype=int))
+        return 0.1 * np.linalg.norm(self.starts[conditions] - self.target, axis=1)
+
+    def make_system(self, batch_size):
+        return Nav2DSystem(self, batch_size)
+
+    def initial_state(self, condition):
+        return np.concatenate([self.starts[condition], self.starts[condition]])
+
+    def cost(self, condition) -> Cost:
+        l2 = Penalty("l2")
+        return (
+            StateCost(
+                indices=[0, 1], target=self.target, weights=self.position_weight, penalty=l2,
+                ramp=Ramp("constant", stop=self.half),
+            )
+            + StateCost(
+                indices=[0, 1], relative_to=[2, 3], target=np.zeros(2), weights=self.position_weight,
+                penalty=l2, ramp=Ramp("constant", start=self.half),
+            )
+            + ActionCost(weights=self.action_weight)
+        )
+
+    def landmarks(self) -> dict[str, np.ndarray]:
+        """Points to mark in trajectory plots."""
+        return {"target": self.target[None], "starts": self.starts}
+
+    def distance(self, states, conditions):
+        p, s = states[..., :2], states[..., 2:4]
+        to_target = np.linalg.norm(p[:, : self.half] - self.target, axis=-1).min(axis=1)
+        to_start = np.linalg.norm(p[:, self.half :] - s[:, self.half :], axis=-1).min(axis=1)
+        return np.maximum(to_target, to_start)
+
+
+def _draw(task: Nav2DTask, x: np.ndarray, size: int = 128) -> np.ndarray:
+    """A small top-down picture: target (red), start (green), agent (blue)."""
+    img = np.full((size, size, 3), 255, dtype=np.uint8)
+    pts = np.concatenate([task.starts, task.target[None]])
+    lo, hi = pts.min(0) - 0.5, pts.max(0) + 0.5
+    scale = (size - 1) / np.max(hi - lo)
+
+    def dot(p, color, r=3):
+        c = np.clip(((p - lo) * scale).astype(int), 0, size - 1)
+        img[max(0, size - 1 - c[1] - r) : size - c[1] + r, max(0, c[0] - r) : c[0] + r + 1] = color
+
+    dot(task.target, (220, 40, 40))
+    dot(x[2:4], (40, 160, 40))
+    dot(x[:2], (40, 40, 220), r=2)
+    return img
+
+
+class Nav2DEnv(TaskEnv):
+    """Gymnasium environment of :class:`Nav2DTask` (``memgps/Nav2D-v0``).
+
+    Args:
+        starts: start positions, one per condition (default: four on the unit circle).
+        target: the target position.
+        render_mode: ``None`` or ``"rgb_array"``.
+        **task_kwargs: other :class:`Nav2DTask` fields (``horizon``, ``dt``, ...).
+    """
+
+    def __init__(self, starts=DEFAULT_STARTS, target=(0.0, 0.0), render_mode=None, **task_kwargs):
+        super().__init__(Nav2DTask(starts=starts, target=target, **task_kwargs), render_mode=render_mode)

@@ -1,0 +1,113 @@
+"""Registered tasks: how to build each one, and its default settings per method.
+
+The defaults are the settings the task is known to work with (the paper's,
+where it gives them); a TOML file or command-line flags override them.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from memgps.errors import ConfigError
+from memgps.tasks.base import Task
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A registered task.
+
+    Attributes:
+        name: the registry name.
+        factory: ``"module:Class"`` of the :class:`~memgps.tasks.base.Task`.
+        description: one line for ``memgps tasks``.
+        defaults: overrides of :class:`~memgps.experiments.config.RunConfig`
+            for every method.
+        method_defaults: further overrides per method.
+    """
+
+    name: str
+    factory: str
+    description: str
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+    method_defaults: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def build(self, options: Mapping[str, Any] | None = None) -> Task:
+        module, cls = self.factory.split(":")
+        task_cls = getattr(importlib.import_module(module), cls)
+        try:
+            return task_cls(**dict(options or {}))
+        except TypeError as exc:
+            raise ConfigError(f"bad task_options for task {self.name!r}: {exc}") from exc
+        except ValueError as exc:
+            raise ConfigError(f"bad task_options for task {self.name!r}: {exc}") from exc
+
+
+TASKS: dict[str, TaskSpec] = {}
+
+
+def register_task(spec: TaskSpec) -> None:
+    TASKS[spec.name] = spec
+
+
+def get_task_spec(name: str) -> TaskSpec:
+    if name not in TASKS:
+        raise ConfigError(f"unknown task {name!r}; registered tasks: {', '.join(sorted(TASKS))}")
+    return TASKS[name]
+
+
+def build_task(name: str, options: Mapping[str, Any] | None = None) -> Task:
+    return get_task_spec(name).build(options)
+
+
+def task_defaults(name: str, method: str) -> dict[str, Any]:
+    from memgps.experiments.config import merge
+
+    spec = get_task_spec(name)
+    return merge(dict(spec.defaults), dict(spec.method_defaults.get(method, {})))
+
+
+register_task(
+    TaskSpec(
+        name="pointmass",
+        factory="memgps.tasks.pointmass:PointMassTask",
+        description="2D double-integrator point mass reaching a goal from 4 starts (trajectory-only demo)",
+        defaults={
+            "iterations": 10,
+            "trajopt": {"kl_step": 1.0},
+            "sampling": {"smooth_noise_sigma": 0.0},
+            "memory": {"dim": 0},
+            "policy": {"hidden_sizes": [40, 40]},
+        },
+    )
+)
+
+register_task(
+    TaskSpec(
+        name="nav2d",
+        factory="memgps.tasks.nav2d:Nav2DTask",
+        description="2D navigation to a target and back to the unobserved start (needs memory)",
+        defaults={
+            "iterations": 20,
+            "trajopt": {"kl_step": 0.5},
+            "sampling": {"smooth_noise_sigma": 0.0},
+            "memory": {"dim": 4, "action_cost": 1e-3, "initial_action_var": 0.1},
+            "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0},
+        },
+    )
+)
+
+register_task(
+    TaskSpec(
+        name="peg_sort",
+        factory="memgps.tasks.peg_sort:PegSortTask",
+        description="7-DOF arm sorting a peg into the hole cued at the first step only (MuJoCo)",
+        defaults={
+            "iterations": 20,
+            "memory": {"dim": 7},
+            "policy": {"hidden_sizes": [40, 40]},
+        },
+    )
+)
