@@ -5,6 +5,7 @@
     memgps train --task nav2d --method memory --seed 0          # one run
     memgps sweep --task nav2d --methods memory feedforward --seeds 0-4
     memgps plot runs/nav2d-memory-seed0                          # redraw plots
+    memgps config --task peg_sort --method memory                # the settings a run would use
     memgps tasks                                                 # what can be trained
 """
 
@@ -109,6 +110,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_config(args: argparse.Namespace) -> int:
+    from memgps.experiments.config import config_toml, describe_settings
+
+    if args.describe:
+        print(describe_settings())
+        return 0
+    print(config_toml(resolve(_overrides(args), args.config)), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="memgps", description="Guided policy search with memory states.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -142,6 +153,14 @@ def build_parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="redraw the plots of a run folder")
     plot.add_argument("run_dir")
     plot.set_defaults(func=cmd_plot)
+
+    config = sub.add_parser("config", help="print the resolved configuration of a run as TOML")
+    config.add_argument("--task", default="nav2d")
+    config.add_argument("--method", choices=METHODS, default=None)
+    config.add_argument("--seed", type=int, default=None)
+    config.add_argument("--describe", action="store_true", help="print the reference of every setting (markdown)")
+    common(config)
+    config.set_defaults(func=cmd_config)
 
     tasks = sub.add_parser("tasks", help="list the registered tasks")
     tasks.set_defaults(func=cmd_tasks)

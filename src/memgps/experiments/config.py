@@ -242,3 +242,58 @@ def save_config(config: RunConfig, path: str | Path) -> None:
 def load_config(path: str | Path) -> RunConfig:
     """Read a resolved ``config.toml`` (as written by a run) back."""
     return from_dict(RunConfig, tomllib.loads(Path(path).read_text()))
+
+
+# --------------------------------------------------------------------------- #
+# Documentation of every setting, from the dataclasses themselves
+# --------------------------------------------------------------------------- #
+def _attribute_docs(cls) -> dict[str, str]:
+    """``name -> description`` from the ``Attributes:`` section of a docstring."""
+    import inspect
+    import re
+
+    doc = inspect.getdoc(cls) or ""
+    if "Attributes:" not in doc:
+        return {}
+    lines = doc.split("Attributes:", 1)[1].splitlines()
+    docs: dict[str, str] = {}
+    current: list[str] = []
+    for line in lines:
+        m = re.match(r"^    ([a-z_][a-z0-9_, ]*):\s*(.*)$", line)
+        if m:
+            current = [n.strip() for n in m.group(1).split(",")]
+            for n in current:
+                docs[n] = m.group(2).strip()
+        elif line.startswith("        ") and current:
+            for n in current:
+                docs[n] += " " + line.strip()
+        elif line.strip() and not line.startswith(" "):
+            break
+    return docs
+
+
+def describe_settings() -> str:
+    """Markdown reference of every setting: table, key, default, meaning."""
+    out = ["| key | default | meaning |", "|---|---|---|"]
+
+    def walk(cls, prefix: str) -> None:
+        docs = _attribute_docs(cls)
+        defaults = to_dict(cls())
+        for f in dataclasses.fields(cls):
+            hint = _hints(cls)[f.name]
+            key = f"{prefix}{f.name}"
+            if dataclasses.is_dataclass(hint):
+                walk(hint, key + ".")
+                continue
+            default = defaults[f.name]
+            shown = "{}" if default == {} else repr(default)
+            text = docs.get(f.name, "").replace("|", "\\|")
+            out.append(f"| `{key}` | `{shown}` | {text} |")
+
+    walk(RunConfig, "")
+    return "\n".join(out)
+
+
+def config_toml(config: RunConfig) -> str:
+    """The configuration as TOML (what ``config.toml`` holds)."""
+    return tomli_w.dumps(to_dict(config))

@@ -11,9 +11,11 @@ where to go back to: only memory makes the task solvable.
 * Observation (3), what the policy sees: position ``p`` (2) and the phase flag
   (0 in the first half, 1 in the second).
 * Action (2): velocity, ``p' = p + dt u``.
-* Cost: ``l2`` on ``p - target`` during the first half and on ``p - s`` during
-  the second (both through :class:`~memgps.core.costs.StateCost`, the second
-  with ``relative_to``), plus ``l2`` on the velocity.
+* Cost: ``l2`` on ``p - target`` during the first half (with a larger weight
+  at its last step, so that the teachers stay at the target until the phase
+  flips) and on ``p - s`` during the second (both through
+  :class:`~memgps.core.costs.StateCost`, the second with ``relative_to``), plus
+  ``l2`` on the velocity.
 * Metric (the paper's): the larger of the minimum distance to the target
   during the first half and the minimum distance to the start during the
   second. Success: below 10% of that condition's start-to-target distance.
@@ -76,6 +78,11 @@ class Nav2DTask(Task):
         horizon: ``T`` (even; the second half starts at ``T/2``).
         dt: seconds per step.
         position_weight: weight of the squared distance to the current goal.
+        switch_weight: extra weight on the distance to the target at the last
+            step of the first half. Without it the teachers, which see the
+            whole horizon, leave the target early to shorten the trip back;
+            a policy that only observes the phase flag would then need its
+            memory as a clock. With it the teachers stay until the phase flips.
         action_weight: weight of the squared velocity.
         max_speed: bound of the Gymnasium action space (the dynamics do not clip).
         initial_action_var: variance of the initial teachers' velocity noise.
@@ -86,6 +93,7 @@ class Nav2DTask(Task):
     horizon: int = 40
     dt: float = 0.1
     position_weight: float = 1.0
+    switch_weight: float = 20.0
     action_weight: float = 1e-2
     max_speed: float = 10.0
     initial_action_var: float = 0.1
@@ -146,6 +154,10 @@ class Nav2DTask(Task):
             StateCost(
                 indices=[0, 1], target=self.target, weights=self.position_weight, penalty=l2,
                 ramp=Ramp("constant", stop=self.half),
+            )
+            + StateCost(
+                indices=[0, 1], target=self.target, weights=self.switch_weight, penalty=l2,
+                ramp=Ramp("constant", start=self.half - 1, stop=self.half),
             )
             + StateCost(
                 indices=[0, 1], relative_to=[2, 3], target=np.zeros(2), weights=self.position_weight,
