@@ -36,6 +36,7 @@ import platform
 import statistics
 import time
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 from threadpoolctl import threadpool_info, threadpool_limits
@@ -68,7 +69,7 @@ class RandomTanhPolicy:
         return np.tanh(obs @ self.W1) @ self.W2
 
     def fit(self, *args, **kwargs):
-        return None
+        return SimpleNamespace(loss_end=0.0)  # no training: this benchmark is the non-neural part
 
 
 @dataclass

@@ -157,3 +157,12 @@ def test_nav2d_observation_hides_the_start_and_the_metric():
         if t == 19:
             assert obs[2] == 1.0  # the phase flag turns on for the second half
     assert trunc and info["distance"] == pytest.approx(0.0, abs=1e-12) and info["success"]
+
+
+def test_configuration_doc_lists_every_setting():
+    from pathlib import Path
+
+    from memgps.experiments.config import describe_settings
+
+    doc = (Path(__file__).parent.parent / "docs" / "configuration.md").read_text()
+    assert describe_settings() in doc, "regenerate the table: memgps config --describe"

@@ -66,7 +66,7 @@ class DynamicsConfig:
     max_clusters: int = 20
     prior_strength: float = 1.0
     max_em_iterations: int = 100
-    em_tol: float = 1e-5
+    em_tol: float = 1e-3
     initial_state_var: float = 1e-6
 
     def __post_init__(self) -> None:

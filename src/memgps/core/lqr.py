@@ -157,6 +157,17 @@ def forward_pass(controller: LinearGaussianController, dynamics: LinearGaussianD
     return Marginals(mean, covar)
 
 
+def _homogeneous_dynamics(dynamics: LinearGaussianDynamics) -> np.ndarray:
+    """``[[1, 0], [fv_t, Fm_t]]``: ``[1; x; u] -> [1; x']``, ``(..., T, dX+1, dX+dU+1)``."""
+    Fm, fv = dynamics.Fm, dynamics.fv
+    lead, (T, dX, Dy) = Fm.shape[:-3], Fm.shape[-3:]
+    F = np.zeros(lead + (T, dX + 1, Dy + 1))
+    F[..., 0, 0] = 1.0
+    F[..., 1:, 0] = fv
+    F[..., 1:, 1:] = Fm
+    return F
+
+
 def gaussian_log_det(chol: np.ndarray) -> np.ndarray:
     """``log|Sigma|`` from a Cholesky factor ``(..., n, n) -> (...)``."""
     return 2.0 * np.sum(np.log(np.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
@@ -185,11 +196,10 @@ def controller_kl(
     S = marginals.covar[..., :dX, :dX]
     Pr = reference.precision
     dK = new.K - reference.K
-    dk = np.einsum("...ux,...x->...u", dK, mu_x) + new.k - reference.k
-    tr_cov = np.einsum("...ij,...ji->...", Pr, new.covar)
-    quad = np.einsum("...i,...ij,...j->...", dk, Pr, dk)
-    PdK = Pr @ dK
-    tr_fb = np.einsum("...ux,...uy,...yx->...", dK, PdK, S)
+    dk = (dK @ mu_x[..., None])[..., 0] + new.k - reference.k
+    tr_cov = np.sum(Pr * new.covar, axis=(-1, -2))  # both symmetric
+    quad = np.sum(dk * (Pr @ dk[..., None])[..., 0], axis=-1)
+    tr_fb = np.sum((Pr @ dK) * (dK @ S), axis=(-1, -2))
     logdets = gaussian_log_det(reference.chol) - gaussian_log_det(new.chol)
     kl = 0.5 * (tr_cov - new.dU + logdets + quad + tr_fb)
     return np.maximum(kl, 0.0)
@@ -216,9 +226,9 @@ def expected_cost(term: QuadraticTerm, marginals: Marginals) -> np.ndarray:
     """Laplace estimate ``E[0.5 y^T C y + c^T y + cc]`` per step, ``(..., T)``."""
     mu, Sig = marginals.mean, marginals.covar
     value = (
-        0.5 * np.einsum("...i,...ij,...j->...", mu, term.C, mu)
+        0.5 * np.sum(mu * (term.C @ mu[..., None])[..., 0], axis=-1)
         + np.sum(term.c * mu, axis=-1)
-        + 0.5 * np.einsum("...ij,...ji->...", term.C, Sig)
+        + 0.5 * np.sum(term.C * Sig, axis=(-1, -2))  # both symmetric
     )
     if term.cc is not None:
         value = value + term.cc
@@ -237,6 +247,10 @@ def backward_pass(
     ``K = -Q_uu^{-1} Q_ux``, ``k = -Q_uu^{-1} q_u``, covariance ``Q_uu^{-1}``,
     ``V = Q_xx + Q_xu K``, ``v = q_x + Q_xu k``.
 
+    The sweep works on homogeneous coordinates ``[1; x; u]``: ``(q, Q)`` is one
+    matrix ``[[0, q^T], [q, Q]]`` and ``(v, V)`` one matrix ``[[., v^T], [v, V]]``,
+    so that each step is one congruence, one inverse and two products.
+
     Args:
         dynamics: batched ``(B, ...)``.
         C: ``(B, T, D, D)``; c: ``(B, T, D)``.
@@ -247,67 +261,77 @@ def backward_pass(
         sweep failed (``Q_uu`` not positive definite at some step, or a
         non-finite result); failed conditions hold placeholder values.
     """
-    B, T, D, _ = C.shape
-    dX = dynamics.dX
-    dU = D - dX
-    Fm, fv = dynamics.Fm, dynamics.fv
-    FmT = np.swapaxes(Fm, -1, -2)
-    K = np.zeros((B, T, dU, dX))
-    k = np.zeros((B, T, dU))
-    covar = np.zeros((B, T, dU, dU))
-    precision = np.zeros((B, T, dU, dU))
+    F = _homogeneous_dynamics(dynamics)
+    return _backward_homogeneous(F, np.swapaxes(F, -1, -2), homogeneous_cost(C, c), value_scale)
+
+
+def homogeneous_cost(C: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``0.5 y^T C y + c^T y`` as ``0.5 [1; y]^T [[0, c^T], [c, C]] [1; y]``: ``(..., D+1, D+1)``."""
+    D = C.shape[-1]
+    Ch = np.zeros(C.shape[:-2] + (D + 1, D + 1))
+    Ch[..., 0, 1:] = c
+    Ch[..., 1:, 0] = c
+    Ch[..., 1:, 1:] = C
+    return Ch
+
+
+def _backward_homogeneous(
+    F: np.ndarray, Ft: np.ndarray, Ch: np.ndarray, value_scale: np.ndarray | None
+) -> tuple[LinearGaussianController, np.ndarray]:
+    """:func:`backward_pass` on homogeneous dynamics ``F (B, T, dX+1, D+1)`` and
+    cost ``Ch (B, T, D+1, D+1)``."""
+    B, T, n, D1 = F.shape
+    dX, dU = n - 1, D1 - n
+    gains = np.empty((B, T, dU, n))  # Q_uu^{-1} [q_u, Q_ux]
+    covar = np.empty((B, T, dU, dU))
+    precision = np.empty((B, T, dU, dU))
     failed = np.zeros(B, dtype=bool)
     eye = np.eye(dU)
-    V = np.zeros((B, dX, dX))
-    v = np.zeros((B, dX))
+    V = np.zeros((B, n, n))
     for t in range(T - 1, -1, -1):
-        Q = C[:, t]
-        q = c[:, t]
+        Q = Ch[:, t]
         if t + 1 < T:
-            FTV = FmT[:, t] @ V
-            s = 1.0 if value_scale is None else value_scale[:, t, None, None]
-            Q = Q + s * (FTV @ Fm[:, t])
-            w = v + np.einsum("bij,bj->bi", V, fv[:, t])
-            q = q + (s if value_scale is None else s[:, :, 0]) * np.einsum("bij,bj->bi", FmT[:, t], w)
-        Q = _sym(Q)
-        Quu = Q[:, dX:, dX:]
+            FVF = Ft[:, t] @ V @ F[:, t]
+            Q = Q + (FVF if value_scale is None else value_scale[:, t, None, None] * FVF)
+        Quu = Q[:, n:, n:]
         try:
-            np.linalg.cholesky(Quu)
-        except np.linalg.LinAlgError:
-            Quu = Quu.copy()
+            Quu_inv = np.linalg.inv(Quu)
+        except np.linalg.LinAlgError:  # singular for some condition
+            Quu_inv = np.empty_like(Quu)
             for b in range(B):
                 try:
-                    np.linalg.cholesky(Quu[b])
+                    Quu_inv[b] = np.linalg.inv(Quu[b])
                 except np.linalg.LinAlgError:
                     failed[b] = True
-            Quu[failed] = eye  # placeholder so the other conditions carry on
-        Quu_inv = _sym(np.linalg.inv(Quu))
-        Kt = -Quu_inv @ Q[:, dX:, :dX]
-        kt = -np.einsum("bij,bj->bi", Quu_inv, q[:, dX:])
-        Qxu = Q[:, :dX, dX:]
-        V = _sym(Q[:, :dX, :dX] + Qxu @ Kt)
-        v = q[:, :dX] + np.einsum("bij,bj->bi", Qxu, kt)
-        K[:, t], k[:, t], covar[:, t], precision[:, t] = Kt, kt, Quu_inv, Quu
-    finite = (
-        np.isfinite(K).all(axis=(1, 2, 3)) & np.isfinite(k).all(axis=(1, 2)) & np.isfinite(covar).all(axis=(1, 2, 3))
-    )
+                    Quu_inv[b] = eye
+        G = Quu_inv @ Q[:, n:, :n]
+        V = Q[:, :n, :n] - Q[:, :n, n:] @ G
+        V = 0.5 * (V + np.swapaxes(V, 1, 2))
+        gains[:, t], covar[:, t], precision[:, t] = G, Quu_inv, Quu
+    covar = _sym(covar)
+    precision = _sym(precision)
+    K = -gains[..., 1:]
+    k = -gains[..., 0]
+    finite = np.isfinite(gains).all(axis=(1, 2, 3)) & np.isfinite(covar).all(axis=(1, 2, 3))
     failed |= ~finite
+    # Positive definiteness of every Q_uu (hence of its inverse), checked once
+    # for the whole sweep; a failed condition's later steps are meaningless.
     covar[failed] = eye
-    precision[failed] = eye
-    K[failed] = 0.0
-    k[failed] = 0.0
     try:
         chol = np.linalg.cholesky(covar)
     except np.linalg.LinAlgError:
-        # Q_uu passed its test but its inverse lost definiteness to round-off.
         chol = np.empty_like(covar)
         for b in range(B):
             try:
                 chol[b] = np.linalg.cholesky(covar[b])
             except np.linalg.LinAlgError:
                 failed[b] = True
-                covar[b] = precision[b] = eye
                 chol[b] = eye
+    covar[failed] = eye
+    precision[failed] = eye
+    chol[failed] = eye
+    K[failed] = 0.0
+    k[failed] = 0.0
     return LinearGaussianController(K, k, covar, chol, precision), failed
 
 
@@ -344,25 +368,32 @@ class _Search:
     prev: tuple[float, float] | None = None
 
 
-def _augment(
-    cost: QuadraticTerm,
-    kl_term: QuadraticTerm,
-    eta: np.ndarray,
-    policy_terms: tuple[QuadraticTerm, np.ndarray] | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """``(C + eta Ckl + nu Cpol) / (eta + nu)`` and the value scale."""
-    e = eta[:, None]
-    if policy_terms is None:
-        C = cost.C / e[..., None, None] + kl_term.C
-        c = cost.c / e[..., None] + kl_term.c
-        return C, c, None
-    pol, nu = policy_terms
-    denom = e + nu  # (B, T)
-    C = (cost.C + e[..., None, None] * kl_term.C + nu[..., None, None] * pol.C) / denom[..., None, None]
-    c = (cost.c + e[..., None] * kl_term.c + nu[..., None] * pol.c) / denom[..., None]
-    scale = np.ones_like(denom)
-    scale[:, :-1] = denom[:, 1:] / denom[:, :-1]
-    return C, c, scale
+class _AugmentedCost:
+    """``(C + eta Ckl + nu Cpol) / (eta + nu)`` in homogeneous form, with the
+    parts that do not depend on ``eta`` computed once per solve."""
+
+    def __init__(self, cost: QuadraticTerm, kl_term: QuadraticTerm, policy_terms):
+        self.kl = homogeneous_cost(kl_term.C, kl_term.c)
+        if policy_terms is None:
+            self.base = homogeneous_cost(cost.C, cost.c)
+            self.nu = None
+        else:
+            pol, nu = policy_terms
+            self.nu = nu  # (B, T)
+            self.base = homogeneous_cost(
+                cost.C + nu[..., None, None] * pol.C, cost.c + nu[..., None] * pol.c
+            )
+
+    def __call__(self, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The cost ``(B, T, D+1, D+1)`` and the value scale ``(B, T)`` (or ``None``)."""
+        e = eta[:, None, None, None]
+        if self.nu is None:
+            return self.base / e + self.kl, None
+        denom = eta[:, None] + self.nu  # (B, T)
+        Ch = (self.base + e * self.kl) / denom[..., None, None]
+        scale = np.ones_like(denom)
+        scale[:, :-1] = denom[:, 1:] / denom[:, :-1]
+        return Ch, scale
 
 
 def solve_kl_constrained(
@@ -424,6 +455,9 @@ def solve_kl_constrained(
     pol_terms = None
     if policy_term is not None:
         pol_terms = (kl_penalty_term(policy_term.policy), np.asarray(policy_term.nu, float))
+    augmented = _AugmentedCost(cost, kl_term, pol_terms)
+    F = _homogeneous_dynamics(dynamics)
+    Ft = np.swapaxes(F, -1, -2)
 
     searches = [_Search(target=float(target[b])) for b in range(B)]
     # The returned controller per condition: the best feasible one found
@@ -442,8 +476,8 @@ def solve_kl_constrained(
         ctrl = None
         hopeless = np.zeros(B, dtype=bool)
         while True:
-            C, c, scale = _augment(cost, kl_term, eta_eff, pol_terms)
-            new, failed = backward_pass(dynamics, C, c, scale)
+            Ch, scale = augmented(eta_eff)
+            new, failed = _backward_homogeneous(F, Ft, Ch, scale)
             passes[pending] += 1
             ctrl = new if ctrl is None else _merge(ctrl, new, pending)
             failed &= pending
