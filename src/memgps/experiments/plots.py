@@ -105,7 +105,7 @@ def plot_cost_vs_samples(results: dict, path: Path) -> Path:
 def plot_trajectories(traces: np.ndarray, landmarks: dict, results: dict, title: str, path: Path) -> Path:
     """``traces (M, T, 2 or 3)``; ``landmarks`` maps a label to points ``(n, 2 or 3)``."""
     dims = traces.shape[-1]
-    views = [(0, 1, "x", "y")] if dims == 2 else [(0, 1, "x (top view)", "y"), (0, 2, "x (side view)", "z")]
+    views = [(0, 1, "x", "y")] if dims == 2 else [(0, 1, "x (top view)", "y"), (1, 2, "y (side view)", "z")]
     fig, axes = plt.subplots(1, len(views), figsize=(5 * len(views), 4.5), squeeze=False)
     final = results.get("final") or {}
     success = final.get("success", [None] * len(traces))

@@ -1,0 +1,64 @@
+"""What the issues require of training, as tests.
+
+Fast (default suite): the trajectory-only demo on the point mass, and a short
+peg-sorting training run. Slow (``pytest -m slow``): the seed sweeps of nav2d
+and peg sorting, with the issues' thresholds.
+"""
+
+import json
+
+import pytest
+
+from memgps.experiments import runner
+from memgps.experiments.config import resolve
+from memgps.experiments.sweep import run_sweep
+
+
+def test_trajectory_optimization_solves_the_point_mass_within_10_iterations(tmp_path):
+    # Issue 2, section 4: 4 conditions, 5 samples each, final distance < 0.05.
+    cfg = resolve({"task": "pointmass", "method": "trajopt", "iterations": 10})
+    assert cfg.sampling.samples_per_condition == 5
+    results = runner.train(cfg, tmp_path, progress=False, plots=False)
+    assert len(results["final"]["distance"]) == 4
+    assert max(results["final"]["distance"]) < 0.05, results["final"]
+    costs = [it["sample_cost"] for it in results["iterations"]]
+    assert all(last < first for first, last in zip(costs[0], costs[-1]))
+
+
+def test_short_peg_sort_memory_run(tmp_path):
+    cfg = resolve({"task": "peg_sort", "method": "memory", "iterations": 2, "policy": {"train_iterations": 20}})
+    assert cfg.memory_dim == 7 and cfg.policy.hidden_sizes == (40, 40)
+    results = runner.train(cfg, tmp_path, progress=False)
+    rows = results["iterations"]
+    assert [r["samples"] for r in rows] == [10, 20]  # 2 holes x 5 samples
+    assert (tmp_path / "trajectories.png").is_file()
+    assert results["thresholds"] == pytest.approx([0.12, 0.12])  # the hole depth
+
+
+def _sweep(tmp_path, task, methods, seeds):
+    rows = run_sweep(task=task, methods=methods, seeds=seeds, out_dir=tmp_path, workers=2)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert len(summary) == len(methods) * len(seeds)
+    return rows
+
+
+@pytest.mark.slow
+def test_nav2d_memory_succeeds_and_feedforward_fails_on_every_seed(tmp_path):
+    rows = _sweep(tmp_path, "nav2d", ["memory", "feedforward"], range(5))
+    for r in rows:
+        assert r["status"] == "complete" and r["iterations"] == 20 and r["samples"] <= 400
+    memory = [r for r in rows if r["method"] == "memory"]
+    feedforward = [r for r in rows if r["method"] == "feedforward"]
+    assert all(r["all_success"] for r in memory), [(r["seed"], r["distance"]) for r in memory]
+    assert all(not r["all_success"] for r in feedforward), [(r["seed"], r["distance"]) for r in feedforward]
+
+
+@pytest.mark.slow
+def test_peg_sort_memory_succeeds_and_feedforward_fails_on_every_seed(tmp_path):
+    rows = _sweep(tmp_path, "peg_sort", ["memory", "feedforward"], range(3))
+    for r in rows:
+        assert r["status"] == "complete" and r["iterations"] <= 20 and r["samples"] <= 200
+    memory = [r for r in rows if r["method"] == "memory"]
+    feedforward = [r for r in rows if r["method"] == "feedforward"]
+    assert all(r["all_success"] for r in memory), [(r["seed"], r["distance"]) for r in memory]
+    assert all(not r["all_success"] for r in feedforward), [(r["seed"], r["distance"]) for r in feedforward]
