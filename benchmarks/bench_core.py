@@ -46,7 +46,7 @@ from memgps.algorithms.config import BADMMConfig, DynamicsConfig, PolicyPriorCon
 from memgps.algorithms.local_models import evaluate_costs, kl_targets, layout_for
 from memgps.algorithms.trajopt import TrajOptAlgorithm
 from memgps.core.lingauss import LinearGaussianController
-from memgps.core.lqr import solve_kl_constrained
+from memgps.core.lqr import kl_penalty_term, solve_kl_constrained
 from memgps.core.memory import pad_controller
 from memgps.sampling import SampleBatch, sample_teachers
 from memgps.tasks.peg_sort import PegSortTask
@@ -177,9 +177,10 @@ def bench(M: int, repeats: int, seed: int) -> dict:
         policy_lin = badmm.linearize_policy(batch)
         badmm.adapt_step_size(cost, dynamics, policy_lin)
         sampled = badmm.controllers
+        sampled_term = kl_penalty_term(sampled)
         passes = 0
         for _ in range(4):
-            _, reports = badmm.optimize_teachers(cost, dynamics, sampled, policy_lin)
+            _, reports = badmm.optimize_teachers(cost, dynamics, sampled, policy_lin, sampled_term)
             passes += sum(r.backward_passes for r in reports)
         return passes
 
@@ -188,6 +189,20 @@ def bench(M: int, repeats: int, seed: int) -> dict:
     out["badmm_full_nonneural_iteration_s"], _ = _median(badmm.iteration, it, repeats)
     out["dynamics_gmm_em_iterations_last"] = gmm_iters
     return out
+
+
+def calibration_ms() -> float:
+    """Median time of a fixed NumPy workload (ms): these VMs' speed drifts by up
+    to 1.5x, so compare runs only together with this figure."""
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(48, 48))
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(2000):
+            a = np.tanh(a @ a.T * 1e-2)
+        times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
 
 
 def main() -> None:
@@ -204,7 +219,9 @@ def main() -> None:
             {k: p.get(k) for k in ("internal_api", "version", "num_threads")}
             for p in threadpool_info() if p.get("user_api") == "blas"
         ]
+        before = calibration_ms()
         results = {f"M{M}": bench(M, args.repeats, args.seed) for M in (2, 4)}
+        after = calibration_ms()
     summary = {
         "trajopt_iteration_s": {k: round(v["trajopt_iteration_s"], 4) for k, v in results.items()},
         "badmm_nonneural_iteration_s": {k: round(v["badmm_nonneural_iteration_s"], 4) for k, v in results.items()},
@@ -212,6 +229,7 @@ def main() -> None:
         "blas": blas,
         "blas_threads": args.blas_threads,
         "repeats": args.repeats,
+        "calibration_ms": {"before": round(before, 1), "after": round(after, 1)},
         "machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version(), "numpy": np.__version__},
     }
     text = json.dumps(summary, indent=1)

@@ -42,7 +42,7 @@ from memgps.algorithms.local_models import (
 from memgps.algorithms.policy_linearization import PolicyLinearization
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
-from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, solve_kl_constrained
+from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, kl_penalty_term, solve_kl_constrained
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
 from memgps.timing import Stopwatch
@@ -118,6 +118,7 @@ class BADMMAlgorithm:
                 self.adapt_step_size(cost, dynamics, policy_lin)
 
         sampled = self.controllers
+        sampled_term = kl_penalty_term(sampled)  # the KL constraint's reference, for all inner steps
         teachers = sampled
         train_reports, policy_kl = [], None
         for inner in range(self.config.inner_iterations):
@@ -129,7 +130,7 @@ class BADMMAlgorithm:
                     last = inner == self.config.inner_iterations - 1
                     policy_kl = self.dual_step(samples, teachers, update_nu=last)
             with clock("trajopt"):
-                teachers, reports = self.optimize_teachers(cost, dynamics, sampled, policy_lin)
+                teachers, reports = self.optimize_teachers(cost, dynamics, sampled, policy_lin, sampled_term)
 
         self.previous = _Previous(cost, dynamics, sampled, policy_lin)
         self.controllers = teachers
@@ -233,8 +234,10 @@ class BADMMAlgorithm:
         dynamics: LinearGaussianDynamics,
         sampled: LinearGaussianController,
         policy_lin: LinearGaussianController,
+        sampled_term: QuadraticTerm | None = None,
     ) -> tuple[LinearGaussianController, list[TrajOptReport]]:
-        """The constrained teacher step from the sampled controllers."""
+        """The constrained teacher step from the sampled controllers
+        (``sampled_term``: their ``kl_penalty_term``, if already computed)."""
         dXa = sampled.dX
         c = cost.c.copy()
         c[..., dXa:] -= self.lam  # the multiplier term -u^T lambda_t
@@ -245,6 +248,7 @@ class BADMMAlgorithm:
             kl_targets(self.trajopt, self.step_mult, self.task.horizon),
             self.eta,
             policy_term=PolicyTerm(policy_lin, self.nu),
+            reference_term=sampled_term,
             eta_min=self.trajopt.eta_min,
             eta_max=self.trajopt.eta_max,
             tol=self.trajopt.eta_tol,

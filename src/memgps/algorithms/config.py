@@ -55,7 +55,10 @@ class DynamicsConfig:
         max_clusters: upper bound on ``K``.
         prior_strength: weight of the prior in pseudo-samples.
         max_em_iterations: EM iterations per refit at most.
-        em_tol: relative log-likelihood change that stops EM.
+        em_tol: relative log-likelihood change that stops EM. On the peg
+            task the fitted dynamics predict held-out transitions equally well
+            at 1e-2 (2-3 EM iterations per refit) as at 1e-5 (20-50): one-step
+            error 6.0-6.6e-4 either way, against 8.5e-2 without the prior.
         initial_state_var: floor on the initial-state variance.
     """
 
@@ -66,7 +69,7 @@ class DynamicsConfig:
     max_clusters: int = 20
     prior_strength: float = 1.0
     max_em_iterations: int = 100
-    em_tol: float = 1e-3
+    em_tol: float = 1e-2
     initial_state_var: float = 1e-6
 
     def __post_init__(self) -> None:
@@ -141,7 +144,8 @@ class PolicyPriorConfig:
         mode: ``"replace"`` fits the GMM to the current samples only; ``"add"``
             keeps the last ``max_trajectories`` (re-evaluating the policy on them).
         max_trajectories: buffer length in ``"add"`` mode.
-        min_samples_per_cluster, max_clusters, strength: as in :class:`DynamicsConfig`.
+        min_samples_per_cluster, max_clusters, strength, max_em_iterations, em_tol:
+            as in :class:`DynamicsConfig`.
         regularization: ridge on the state block when conditioning.
     """
 
@@ -150,6 +154,8 @@ class PolicyPriorConfig:
     min_samples_per_cluster: int = 40
     max_clusters: int = 20
     strength: float = 1.0
+    max_em_iterations: int = 100
+    em_tol: float = 1e-2
     regularization: float = 1e-6
 
     def __post_init__(self) -> None:

@@ -40,6 +40,8 @@ class PolicyLinearization:
             max_clusters=config.max_clusters,
             strength=config.strength,
             seed=seed,
+            max_em_iterations=config.max_em_iterations,
+            em_tol=config.em_tol,
         )
         self._states: np.ndarray | None = None  # (n_traj, T, dX) buffer ("add" mode)
         self._obs: np.ndarray | None = None

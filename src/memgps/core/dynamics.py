@@ -234,7 +234,7 @@ class GMMPrior:
     strength: float = 1.0
     seed: int = 0
     max_em_iterations: int = 100
-    em_tol: float = 1e-3
+    em_tol: float = 1e-2
     gmm: GaussianMixture | None = field(default=None, init=False)
     _rng: np.random.Generator = field(init=False, repr=False)
 

@@ -265,6 +265,23 @@ def backward_pass(
     return _backward_homogeneous(F, np.swapaxes(F, -1, -2), homogeneous_cost(C, c), value_scale)
 
 
+def _per_condition(fn, a: np.ndarray, failed: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """``fn`` (an inverse or a Cholesky factor) of the stacked ``a (B, ...)``;
+    if it fails for the stack, condition by condition, marking the failures in
+    ``failed`` and putting ``fallback`` in their place so the others carry on."""
+    try:
+        return fn(a)
+    except np.linalg.LinAlgError:
+        out = np.empty_like(a)
+        for b in range(a.shape[0]):
+            try:
+                out[b] = fn(a[b])
+            except np.linalg.LinAlgError:
+                failed[b] = True
+                out[b] = fallback
+        return out
+
+
 def homogeneous_cost(C: np.ndarray, c: np.ndarray) -> np.ndarray:
     """``0.5 y^T C y + c^T y`` as ``0.5 [1; y]^T [[0, c^T], [c, C]] [1; y]``: ``(..., D+1, D+1)``."""
     D = C.shape[-1]
@@ -294,16 +311,7 @@ def _backward_homogeneous(
             FVF = Ft[:, t] @ V @ F[:, t]
             Q = Q + (FVF if value_scale is None else value_scale[:, t, None, None] * FVF)
         Quu = Q[:, n:, n:]
-        try:
-            Quu_inv = np.linalg.inv(Quu)
-        except np.linalg.LinAlgError:  # singular for some condition
-            Quu_inv = np.empty_like(Quu)
-            for b in range(B):
-                try:
-                    Quu_inv[b] = np.linalg.inv(Quu[b])
-                except np.linalg.LinAlgError:
-                    failed[b] = True
-                    Quu_inv[b] = eye
+        Quu_inv = _per_condition(np.linalg.inv, Quu, failed, eye)
         G = Quu_inv @ Q[:, n:, :n]
         V = Q[:, :n, :n] - Q[:, :n, n:] @ G
         V = 0.5 * (V + np.swapaxes(V, 1, 2))
@@ -317,16 +325,7 @@ def _backward_homogeneous(
     # Positive definiteness of every Q_uu (hence of its inverse), checked once
     # for the whole sweep; a failed condition's later steps are meaningless.
     covar[failed] = eye
-    try:
-        chol = np.linalg.cholesky(covar)
-    except np.linalg.LinAlgError:
-        chol = np.empty_like(covar)
-        for b in range(B):
-            try:
-                chol[b] = np.linalg.cholesky(covar[b])
-            except np.linalg.LinAlgError:
-                failed[b] = True
-                chol[b] = eye
+    chol = _per_condition(np.linalg.cholesky, covar, failed, eye)
     covar[failed] = eye
     precision[failed] = eye
     chol[failed] = eye
@@ -349,6 +348,11 @@ class PolicyTerm:
 
     policy: LinearGaussianController
     nu: np.ndarray
+
+
+FIRST_SLOPE = -1.5
+"""Assumed ``d log KL / d log eta`` for the first step of a search, before a
+second point gives a secant (KL falls off like ``eta^-1 .. eta^-2``)."""
 
 
 @dataclass
@@ -404,6 +408,7 @@ def solve_kl_constrained(
     eta0: np.ndarray | float = 1.0,
     *,
     policy_term: PolicyTerm | None = None,
+    reference_term: QuadraticTerm | None = None,
     eta_min: float = 1e-8,
     eta_max: float = 1e16,
     tol: float = 0.1,
@@ -420,6 +425,8 @@ def solve_kl_constrained(
         kl_target: ``epsilon`` per condition, ``(B,)`` or scalar, ``> 0``.
         eta0: warm start per condition.
         policy_term: the BADMM ``nu_t KL(p || pi)`` term, or ``None``.
+        reference_term: ``kl_penalty_term(reference)`` if already computed
+            (BADMM solves against the same reference several times).
         eta_min, eta_max: the search bracket.
         tol: relative tolerance on the KL.
         max_iterations: eta values tried per condition at most.
@@ -429,9 +436,10 @@ def solve_kl_constrained(
 
     Returns:
         The new controllers ``(B, ...)`` and one :class:`TrajOptReport` per
-        condition. A condition that could not be solved gets the reference
-        controller back with status ``NOT_POSITIVE_DEFINITE``; a returned
-        controller is always finite.
+        condition. A condition whose search found no controller with
+        ``KL <= (1 + tol) epsilon`` gets the reference controller back (status
+        ``NOT_POSITIVE_DEFINITE`` or ``MAX_ITERATIONS``); a returned controller
+        is always finite.
 
     Raises:
         ValueError: non-finite or mis-shaped inputs (naming the field).
@@ -443,6 +451,8 @@ def solve_kl_constrained(
         reference = controller_batch(reference)
         if policy_term is not None:
             policy_term = PolicyTerm(controller_batch(policy_term.policy), np.asarray(policy_term.nu)[None])
+        if reference_term is not None:
+            reference_term = QuadraticTerm(reference_term.C[None], reference_term.c[None])
     B, T, dU, dX = reference.K.shape
     D = dX + dU
     _check_inputs(cost, dynamics, reference, policy_term, B, T, D)
@@ -451,7 +461,7 @@ def solve_kl_constrained(
         raise ValueError(f"kl_target must be > 0 for every condition; got {target}")
     eta = np.clip(np.broadcast_to(np.asarray(eta0, float), (B,)).copy(), eta_min, eta_max)
 
-    kl_term = kl_penalty_term(reference)
+    kl_term = kl_penalty_term(reference) if reference_term is None else reference_term
     pol_terms = None
     if policy_term is not None:
         pol_terms = (kl_penalty_term(policy_term.policy), np.asarray(policy_term.nu, float))
@@ -582,13 +592,15 @@ def _next_log_eta(s: _Search, lmin: float, lmax: float) -> float | None:
         if not (s.lo + margin < x < s.hi - margin):
             x = 0.5 * (s.lo + s.hi)
         return x
-    # No bracket yet: secant extrapolation from the last two points, at most a
-    # factor 1e3 (and at least 2) in eta per step; a factor 10 from one point.
-    step = math.log(10.0)
+    # No bracket yet: a secant step from the last two points, or from one point
+    # with the typical slope of log KL against log eta; at most a factor 1e3
+    # in eta per step.
+    slope = FIRST_SLOPE
     if s.prev is not None and s.prev[0] != le and s.prev[1] != h:
-        slope = (h - s.prev[1]) / (le - s.prev[0])
-        if slope < 0:
-            step = min(max(abs(h / slope), math.log(2.0)), math.log(1e3))
+        secant = (h - s.prev[1]) / (le - s.prev[0])
+        if secant < 0:
+            slope = secant
+    step = min(max(abs(h / slope), math.log(1.05)), math.log(1e3))
     if h > 0:  # KL too large: increase eta
         x = le + step
         if math.isfinite(s.hi):

@@ -52,54 +52,58 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     return paths
 
 
-def plot_distance_vs_samples(results: dict, path: Path) -> Path:
+def _per_condition_lines(results: dict, key: str, ylabel: str, title: str, path: Path, extra=None) -> Path:
+    """One line per condition of ``results["iterations"][*][key]`` against samples."""
     rows = results["iterations"]
     samples = [r["samples"] for r in rows]
-    dist = np.array([r["distance"] for r in rows])
-    thresholds = np.asarray(results.get("thresholds", []), dtype=float)
+    values = np.array([r[key] for r in rows])
+    names = _condition_names(results, values.shape[1])
     fig, ax = plt.subplots(figsize=(6, 4))
-    for m in range(dist.shape[1]):
-        ax.plot(samples, dist[:, m], marker="o", ms=3, color=COLORS[m % len(COLORS)], label=f"condition {m}")
-    if thresholds.size:
-        for value in np.unique(np.round(thresholds, 12)):
-            ax.axhline(value, color="k", ls="--", lw=1)
-        ax.plot([], [], color="k", ls="--", lw=1, label="success threshold")
-    ax.set_yscale("log")
+    for m in range(values.shape[1]):
+        ax.plot(samples, values[:, m], marker="o", ms=3, color=COLORS[m % len(COLORS)], label=names[m])
+    if extra is not None:
+        extra(ax)
+    if np.all(values > 0):
+        ax.set_yscale("log")
     ax.set_xlabel("training samples")
-    ax.set_ylabel("distance to target")
-    final = results.get("final") or {}
-    ok = sum(final.get("success", []))
-    ax.set_title(
-        f"{results['task']} / {results['method']} / seed {results['seed']}: "
-        f"{ok}/{dist.shape[1]} succeed ({results.get('status', '')})"
-    )
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _condition_names(results: dict, count: int) -> list[str]:
+    names = results.get("conditions") or []
+    return list(names) if len(names) == count else [f"condition {m}" for m in range(count)]
+
+
+def _run_title(results: dict) -> str:
+    return f"{results['task']} / {results['method']} / seed {results['seed']}"
+
+
+def plot_distance_vs_samples(results: dict, path: Path) -> Path:
+    """The policy's distance per condition against samples, the threshold dashed."""
+    thresholds = np.asarray(results.get("thresholds", []), dtype=float)
+
+    def draw_thresholds(ax):
+        if thresholds.size:
+            for value in np.unique(np.round(thresholds, 12)):
+                ax.axhline(value, color="k", ls="--", lw=1)
+            ax.plot([], [], color="k", ls="--", lw=1, label="success threshold")
+
+    final = results.get("final") or {}
+    n_ok, n = sum(final.get("success", [])), len(final.get("success", []))
+    title = f"{_run_title(results)}: {n_ok}/{n} succeed ({results.get('status', '')})"
+    return _per_condition_lines(results, "distance", "distance to target", title, path, draw_thresholds)
 
 
 def plot_cost_vs_samples(results: dict, path: Path) -> Path:
     """Mean total cost of the teachers' samples per condition against samples used."""
-    rows = results["iterations"]
-    samples = [r["samples"] for r in rows]
-    cost = np.array([r["sample_cost"] for r in rows])
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for m in range(cost.shape[1]):
-        ax.plot(samples, cost[:, m], marker="o", ms=3, color=COLORS[m % len(COLORS)], label=f"condition {m}")
-    if np.all(cost > 0):
-        ax.set_yscale("log")
-    ax.set_xlabel("training samples")
-    ax.set_ylabel("mean sample cost (teachers)")
-    ax.set_title(f"{results['task']} / {results['method']} / seed {results['seed']}")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _per_condition_lines(results, "sample_cost", "mean sample cost (teachers)", _run_title(results), path)
 
 
 def plot_trajectories(traces: np.ndarray, landmarks: dict, results: dict, title: str, path: Path) -> Path:
@@ -109,11 +113,12 @@ def plot_trajectories(traces: np.ndarray, landmarks: dict, results: dict, title:
     fig, axes = plt.subplots(1, len(views), figsize=(5 * len(views), 4.5), squeeze=False)
     final = results.get("final") or {}
     success = final.get("success", [None] * len(traces))
+    names = _condition_names(results, len(traces))
     for ax, (i, j, xl, yl) in zip(axes[0], views):
         for m, tr in enumerate(traces):
             color = COLORS[m % len(COLORS)]
             mark = "" if success[m] is None else (" ok" if success[m] else " FAIL")
-            ax.plot(tr[:, i], tr[:, j], color=color, lw=1.5, label=f"condition {m}{mark}")
+            ax.plot(tr[:, i], tr[:, j], color=color, lw=1.5, label=f"{names[m]}{mark}")
             ax.plot(tr[0, i], tr[0, j], "o", color=color, ms=5)
             ax.plot(tr[-1, i], tr[-1, j], "x", color=color, ms=7)
         for k, (label, pts) in enumerate(landmarks.items()):

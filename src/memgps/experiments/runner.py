@@ -145,6 +145,7 @@ def _train(config: RunConfig, out_dir: str | Path, progress: bool, plots: bool) 
         "method": config.method,
         "seed": config.seed,
         "status": "running",
+        "conditions": task.condition_names(),
         "thresholds": thresholds.tolist(),
         "iterations": [],
         "final": None,

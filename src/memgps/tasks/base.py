@@ -70,6 +70,19 @@ class Rollout:
         )
 
 
+def as_points(value, name: str, count: int | None = None) -> np.ndarray:
+    """``value`` as planar points ``(n, 2)`` (``count=None``) or one point ``(2,)``
+    (``count=1``), with an error that names the argument."""
+    arr = np.asarray(value, dtype=float)
+    if count == 1:
+        if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be a finite (x, y) position; got {value!r}")
+        return arr
+    if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 1 or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be a non-empty list of finite (x, y) positions; got shape {arr.shape}")
+    return arr
+
+
 class BatchedSystem(ABC):
     """``B`` independent copies of a task's system, stepped together.
 
@@ -163,6 +176,10 @@ class Task(ABC):
     def landmarks(self) -> dict[str, np.ndarray]:
         """Named points ``(n, 2 or 3)`` to mark in trajectory plots (none by default)."""
         return {}
+
+    def condition_names(self) -> list[str]:
+        """A label per condition for logs and plots."""
+        return [f"condition {m}" for m in range(self.num_conditions)]
 
     def trace_points(self, states: np.ndarray) -> np.ndarray:
         """Points to draw in trajectory plots, ``(B, T, 2 or 3)``.

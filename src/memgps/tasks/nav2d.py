@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
-from memgps.tasks.base import BatchedSystem, Task
+from memgps.tasks.base import BatchedSystem, Task, as_points
 from memgps.tasks.env import TaskEnv
 
 _R = np.sqrt(0.5)
@@ -104,12 +104,8 @@ class Nav2DTask(Task):
     obs_dim = 3
 
     def __post_init__(self):
-        starts = np.asarray(self.starts, dtype=float)
-        if starts.ndim != 2 or starts.shape[1] != 2 or len(starts) < 1:
-            raise ValueError(f"starts must be a list of (x, y) positions; got shape {starts.shape}")
-        target = np.asarray(self.target, dtype=float)
-        if target.shape != (2,):
-            raise ValueError(f"target must be an (x, y) position; got shape {target.shape}")
+        starts = as_points(self.starts, "starts")
+        target = as_points(self.target, "target", count=1)
         if self.horizon < 2 or self.horizon % 2:
             raise ValueError(f"horizon must be an even number >= 2; got {self.horizon}")
         if np.any(np.linalg.norm(starts - target, axis=1) == 0):
@@ -165,6 +161,9 @@ class Nav2DTask(Task):
             )
             + ActionCost(weights=self.action_weight)
         )
+
+    def condition_names(self) -> list[str]:
+        return [f"start ({x:+.2f}, {y:+.2f})" for x, y in self.starts]
 
     def landmarks(self) -> dict[str, np.ndarray]:
         """Points to mark in trajectory plots."""

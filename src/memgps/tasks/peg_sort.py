@@ -554,6 +554,9 @@ class PegSortTask(Task):
         """``(B, T, 3)``: the peg-bottom trajectories."""
         return np.asarray(states)[..., BOTTOM]
 
+    def condition_names(self) -> list[str]:
+        return ["left hole", "right hole"]
+
     def landmarks(self) -> dict[str, np.ndarray]:
         """The hole bottoms (``(1, 3)`` each) and the peg bottom's start."""
         return {

@@ -22,7 +22,7 @@ import numpy as np
 
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
 from memgps.core.initialization import init_lqr
-from memgps.tasks.base import BatchedSystem, Task
+from memgps.tasks.base import BatchedSystem, Task, as_points
 from memgps.tasks.env import TaskEnv
 
 DEFAULT_STARTS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
@@ -83,12 +83,8 @@ class PointMassTask(Task):
     success_threshold = 0.05
 
     def __post_init__(self):
-        starts = np.asarray(self.starts, dtype=float)
-        if starts.ndim != 2 or starts.shape[1] != 2 or len(starts) < 1:
-            raise ValueError(f"starts must be a list of (x, y) positions; got shape {starts.shape}")
-        goal = np.asarray(self.goal, dtype=float)
-        if goal.shape != (2,):
-            raise ValueError(f"goal must be an (x, y) position; got shape {goal.shape}")
+        starts = as_points(self.starts, "starts")
+        goal = as_points(self.goal, "goal", count=1)
         object.__setattr__(self, "starts", starts)
         object.__setattr__(self, "goal", goal)
 

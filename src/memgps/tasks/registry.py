@@ -93,7 +93,7 @@ register_task(
             "iterations": 20,
             "trajopt": {"kl_step": 0.5},
             "sampling": {"smooth_noise_sigma": 0.0},
-            "memory": {"dim": 4, "action_cost": 0.1, "initial_action_var": 0.01},
+            "memory": {"dim": 4, "action_cost": 0.03, "initial_action_var": 0.01},
             "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0},
         },
     )
