@@ -26,7 +26,6 @@ def random_tv_system(rng, dX, dU, T):
 
 
 def fit_error(dyn, A, Bm, f):
-    dX = A.shape[1]
     F_true = np.concatenate([A, Bm], axis=2)[:-1]
     return np.linalg.norm(dyn.Fm[:-1] - F_true) / np.linalg.norm(F_true) + np.linalg.norm(
         dyn.fv[:-1] - f[:-1]

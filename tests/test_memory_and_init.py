@@ -4,7 +4,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from memgps.core.costs import ActionCost, StateCost, quadratize
 from memgps.core.dynamics import LinearGaussianDynamics

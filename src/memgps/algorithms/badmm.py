@@ -32,17 +32,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from memgps.algorithms.config import BADMMConfig, DynamicsConfig, TrajOptConfig
-from memgps.algorithms.local_models import (
-    DynamicsModels,
-    adapt_step_multipliers,
-    evaluate_costs,
-    kl_targets,
-    laplace_cost,
-)
+from memgps.algorithms.local_models import DynamicsModels, evaluate_costs, kl_step, laplace_cost
 from memgps.algorithms.policy_linearization import PolicyLinearization
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
-from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, kl_penalty_term, solve_kl_constrained
+from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, adapt_step_multiplier, kl_penalty_term
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
 from memgps.timing import Stopwatch
@@ -175,7 +169,10 @@ class BADMMAlgorithm:
         previous = laplace_cost(prev.cost, prev.dynamics, prev.controllers, prev.policy, self.nu)
         predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers, prev.policy, self.nu)
         actual = laplace_cost(cost, dynamics, self.controllers, policy_lin, self.nu)
-        self.step_mult = adapt_step_multipliers(previous, predicted, actual, self.step_mult, self.trajopt)
+        c = self.trajopt
+        self.step_mult = adapt_step_multiplier(
+            previous, predicted, actual, self.step_mult, min_multiplier=c.min_step_mult, max_multiplier=c.max_step_mult
+        )
 
     def policy_targets(
         self, samples: SampleBatch, teachers: LinearGaussianController
@@ -183,7 +180,7 @@ class BADMMAlgorithm:
         """Training rows for the policy: ``obs (R, dO)``, ``mean (R, dU)``,
         ``precision (R, dU, dU)``, ``weight (R,)`` with ``R = M N T``."""
         M, N, T, _ = samples.states.shape
-        mu_p = np.einsum("mtux,mntx->mntu", teachers.K, samples.states) + teachers.k[:, None]
+        mu_p = teachers.mean_actions(samples.states)
         if self.config.target_mean_correction == "exact":
             shift = np.einsum("mtuv,mtv->mtu", teachers.covar, self.lam) / self.nu[..., None]
         else:
@@ -205,7 +202,7 @@ class BADMMAlgorithm:
 
     def dual_step(self, samples: SampleBatch, teachers: LinearGaussianController, update_nu: bool) -> np.ndarray:
         """Update ``lambda`` (and ``nu`` if asked); returns the policy KL ``(M, T)``."""
-        mu_p = np.einsum("mtux,mntx->mntu", teachers.K, samples.states) + teachers.k[:, None]
+        mu_p = teachers.mean_actions(samples.states)
         mu_pi = self.policy.mean(samples.observations)
         diff = (mu_p - mu_pi).mean(axis=1)  # (M, T, dU)
         self.lam -= self.config.policy_dual_rate * self.nu[..., None] * np.einsum(
@@ -241,20 +238,16 @@ class BADMMAlgorithm:
         dXa = sampled.dX
         c = cost.c.copy()
         c[..., dXa:] -= self.lam  # the multiplier term -u^T lambda_t
-        new, reports = solve_kl_constrained(
+        new, reports, self.eta = kl_step(
+            self.trajopt,
             QuadraticTerm(cost.C, c, cost.cc),
             dynamics,
             sampled,
-            kl_targets(self.trajopt, self.step_mult, self.task.horizon),
+            self.step_mult,
             self.eta,
             policy_term=PolicyTerm(policy_lin, self.nu),
             reference_term=sampled_term,
-            eta_min=self.trajopt.eta_min,
-            eta_max=self.trajopt.eta_max,
-            tol=self.trajopt.eta_tol,
-            max_iterations=self.trajopt.max_eta_iterations,
         )
-        self.eta = np.array([r.eta if np.isfinite(r.eta) else e for r, e in zip(reports, self.eta)])
         return new, reports
 
 

@@ -13,7 +13,14 @@ from memgps.algorithms.config import DynamicsConfig, TrajOptConfig
 from memgps.core.costs import quadratize
 from memgps.core.dynamics import DynamicsPriorGMM, GMMPrior, LinearGaussianDynamics, fit_dynamics
 from memgps.core.lingauss import LinearGaussianController
-from memgps.core.lqr import QuadraticTerm, adapt_step_multiplier, controller_kl, expected_cost, forward_pass
+from memgps.core.lqr import (
+    QuadraticTerm,
+    TrajOptReport,
+    controller_kl,
+    expected_cost,
+    forward_pass,
+    solve_kl_constrained,
+)
 from memgps.core.memory import MemoryLayout, augment_cost, augment_dynamics
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
@@ -103,19 +110,35 @@ def laplace_cost(
     return total
 
 
-def adapt_step_multipliers(
-    previous: np.ndarray, predicted: np.ndarray, actual: np.ndarray, step_mult: np.ndarray, config: TrajOptConfig
-) -> np.ndarray:
-    """:func:`~memgps.core.lqr.adapt_step_multiplier` for each condition."""
-    return np.array(
-        [
-            adapt_step_multiplier(
-                float(p), float(q), float(a), float(s),
-                min_multiplier=config.min_step_mult, max_multiplier=config.max_step_mult,
-            )
-            for p, q, a, s in zip(previous, predicted, actual, step_mult)
-        ]
+def kl_step(
+    config: TrajOptConfig,
+    cost: QuadraticTerm,
+    dynamics: LinearGaussianDynamics,
+    reference: LinearGaussianController,
+    step_mult: np.ndarray,
+    eta: np.ndarray,
+    **terms,
+) -> tuple[LinearGaussianController, list[TrajOptReport], np.ndarray]:
+    """The KL-constrained LQR step of every condition from ``reference``, with
+    ``epsilon = kl_step * step_mult * T`` and the search warm-started at ``eta``.
+
+    ``terms`` are the optional ``policy_term`` / ``reference_term`` of
+    :func:`~memgps.core.lqr.solve_kl_constrained`. Returns the new controllers,
+    the reports, and the multipliers to warm-start the next step from.
+    """
+    new, reports = solve_kl_constrained(
+        cost,
+        dynamics,
+        reference,
+        kl_targets(config, step_mult, reference.T),
+        eta,
+        eta_min=config.eta_min,
+        eta_max=config.eta_max,
+        tol=config.eta_tol,
+        max_iterations=config.max_eta_iterations,
+        **terms,
     )
+    return new, reports, np.array([r.eta for r in reports])
 
 
 def layout_for(task: Task, memory_dim: int) -> MemoryLayout:

@@ -18,16 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from memgps.algorithms.config import DynamicsConfig, TrajOptConfig
-from memgps.algorithms.local_models import (
-    DynamicsModels,
-    adapt_step_multipliers,
-    evaluate_costs,
-    kl_targets,
-    laplace_cost,
-)
+from memgps.algorithms.local_models import DynamicsModels, evaluate_costs, kl_step, laplace_cost
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
-from memgps.core.lqr import QuadraticTerm, TrajOptReport, solve_kl_constrained
+from memgps.core.lqr import QuadraticTerm, TrajOptReport, adapt_step_multiplier
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
 from memgps.timing import Stopwatch
@@ -83,31 +77,20 @@ class TrajOptAlgorithm:
         with self.clock("trajopt"):
             if self.previous is not None:
                 self._adapt_step_size(cost, dynamics)
-            new, reports = self._solve(cost, dynamics)
+            new, reports, self.eta = kl_step(self.config, cost, dynamics, self.controllers, self.step_mult, self.eta)
         self.previous = LocalModel(cost, dynamics, self.controllers)
         self.controllers = new
-        self.eta = np.array([r.eta if np.isfinite(r.eta) else e for r, e in zip(reports, self.eta)])
         return {"sample_cost": sample_costs.mean(axis=1), "trajopt": reports, "step_mult": self.step_mult.copy()}
-
-    def _solve(self, cost: QuadraticTerm, dynamics: LinearGaussianDynamics):
-        return solve_kl_constrained(
-            cost,
-            dynamics,
-            self.controllers,
-            kl_targets(self.config, self.step_mult, self.task.horizon),
-            self.eta,
-            eta_min=self.config.eta_min,
-            eta_max=self.config.eta_max,
-            tol=self.config.eta_tol,
-            max_iterations=self.config.max_eta_iterations,
-        )
 
     def _adapt_step_size(self, cost: QuadraticTerm, dynamics: LinearGaussianDynamics) -> None:
         prev = self.previous
         previous = laplace_cost(prev.cost, prev.dynamics, prev.controllers)
         predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers)
         actual = laplace_cost(cost, dynamics, self.controllers)
-        self.step_mult = adapt_step_multipliers(previous, predicted, actual, self.step_mult, self.config)
+        c = self.config
+        self.step_mult = adapt_step_multiplier(
+            previous, predicted, actual, self.step_mult, min_multiplier=c.min_step_mult, max_multiplier=c.max_step_mult
+        )
 
 
 def summarize_reports(reports: list[TrajOptReport]) -> dict:

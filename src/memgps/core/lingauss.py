@@ -94,16 +94,21 @@ class LinearGaussianController:
 
     # ------------------------------------------------------------- acting
     def act(self, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
-        """Action at step ``t`` for states ``x`` (``(B, dX)``) and unit noise
-        ``(B, dU)`` (``None``: the mean). Unbatched controllers only."""
-        u = x @ self.K[t].T + self.k[t]
+        """Action at step ``t``: ``K_t x + k_t (+ L_t noise)``.
+
+        ``x`` is ``(B, dX)`` for an unbatched controller (``B`` states), or
+        ``(..., dX)`` matching a batched one's leading dimensions (one state per
+        controller); ``noise`` has the shape of the result, ``None`` gives the mean.
+        """
+        u = (self.K[..., t, :, :] @ x[..., None])[..., 0] + self.k[..., t, :]
         if noise is not None:
-            u = u + noise @ self.chol[t].T
+            u = u + (self.chol[..., t, :, :] @ noise[..., None])[..., 0]
         return u
 
     def mean_actions(self, X: np.ndarray) -> np.ndarray:
-        """``K_t x_t + k_t`` for every sample and step: ``(N, T, dX) -> (N, T, dU)``."""
-        return np.einsum("tux,ntx->ntu", self.K, X) + self.k
+        """``K_t x_t + k_t`` for every sample and step: ``(..., N, T, dX) -> (..., N, T, dU)``
+        (leading dimensions as the controller's)."""
+        return np.einsum("...tux,...ntx->...ntu", self.K, X) + self.k[..., None, :, :]
 
 
 def sample_noise(

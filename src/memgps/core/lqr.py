@@ -298,7 +298,7 @@ def _backward_homogeneous(
     """:func:`backward_pass` on homogeneous dynamics ``F (B, T, dX+1, D+1)`` and
     cost ``Ch (B, T, D+1, D+1)``."""
     B, T, n, D1 = F.shape
-    dX, dU = n - 1, D1 - n
+    dU = D1 - n
     gains = np.empty((B, T, dU, n))  # Q_uu^{-1} [q_u, Q_ux]
     covar = np.empty((B, T, dU, dU))
     precision = np.empty((B, T, dU, dU))
@@ -661,14 +661,14 @@ def dynamics_batch(d: LinearGaussianDynamics) -> LinearGaussianDynamics:
 # Step-size adaptation
 # --------------------------------------------------------------------------- #
 def adapt_step_multiplier(
-    previous: float,
-    predicted: float,
-    actual: float,
-    multiplier: float,
+    previous: np.ndarray | float,
+    predicted: np.ndarray | float,
+    actual: np.ndarray | float,
+    multiplier: np.ndarray | float,
     *,
     min_multiplier: float = 0.01,
     max_multiplier: float = 10.0,
-) -> float:
+) -> np.ndarray | float:
     """The KL step multiplier after one iteration.
 
     Models the cost improvement as ``I(eps) = a eps + b eps^2`` from the
@@ -683,9 +683,11 @@ def adapt_step_multiplier(
         predicted: Laplace cost of the sampled controller under the previous model.
         actual: Laplace cost of the sampled controller under the new model.
         multiplier: current step multiplier.
+
+    All four may be arrays (one entry per condition).
     """
-    predicted_gain = previous - predicted
-    actual_gain = previous - actual
-    factor = predicted_gain / (2.0 * max(1e-4, predicted_gain - actual_gain))
-    factor = min(max(factor, 0.1), 5.0)
-    return float(min(max(factor * multiplier, min_multiplier), max_multiplier))
+    predicted_gain = np.asarray(previous, float) - predicted
+    actual_gain = np.asarray(previous, float) - actual
+    factor = np.clip(predicted_gain / (2.0 * np.maximum(1e-4, predicted_gain - actual_gain)), 0.1, 5.0)
+    out = np.clip(factor * multiplier, min_multiplier, max_multiplier)
+    return float(out) if out.ndim == 0 else out

@@ -107,11 +107,7 @@ def evaluate(config: RunConfig, task: Task, layout: MemoryLayout, algorithm, net
         X, _, _, _ = run_policy(task, network.mean, layout)
         return X
     c = algorithm.controllers
-
-    def teacher_mean(t, x, o):
-        return np.einsum("bux,bx->bu", c.K[:, t], x) + c.k[:, t]
-
-    X, _, _, _ = run_augmented(task, np.arange(task.num_conditions), teacher_mean, layout)
+    X, _, _, _ = run_augmented(task, np.arange(task.num_conditions), lambda t, x, o: c.act(t, x), layout)
     return X
 
 

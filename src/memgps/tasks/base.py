@@ -59,16 +59,6 @@ class Rollout:
     conditions: np.ndarray
     extras: Mapping[str, np.ndarray] = field(default_factory=dict)
 
-    def select(self, mask: np.ndarray) -> Rollout:
-        """The copies where ``mask`` (``(B,)`` bool or index array) holds."""
-        return Rollout(
-            states=self.states[mask],
-            actions=self.actions[mask],
-            observations=self.observations[mask],
-            conditions=self.conditions[mask],
-            extras={k: v[mask] for k, v in self.extras.items()},
-        )
-
 
 def as_points(value, name: str, count: int | None = None) -> np.ndarray:
     """``value`` as planar points ``(n, 2)`` (``count=None``) or one point ``(2,)``

@@ -7,7 +7,7 @@ where it gives them); a TOML file or command-line flags override them.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
