@@ -135,7 +135,11 @@ class BADMMAlgorithm:
             "step_mult": self.step_mult.copy(),
             "policy_kl": None if policy_kl is None else policy_kl.sum(axis=1),
             "nu_mean": self.nu.mean(axis=1),
+            "nu_max": self.nu.max(axis=1),
+            "lambda_norm": np.sqrt(np.mean(np.sum(self.lam**2, axis=-1), axis=-1)),
+            "eta": self.eta.copy(),
             "policy_loss": None if not train_reports else train_reports[-1].loss_end,
+            "policy_loss_start": None if not train_reports else train_reports[-1].loss_start,
             "ent_reg": ent_reg,
         }
 

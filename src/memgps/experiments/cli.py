@@ -102,6 +102,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         config_file=args.config,
         workers=args.workers,
         backend=args.backend,
+        random_conditions=args.random_conditions,
+        condition_seed=args.condition_seed,
     )
     from memgps.experiments.sweep import format_summary
 
@@ -147,6 +149,15 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--workers", type=int, default=2, help="parallel runs (local backend)")
     sweep.add_argument("--backend", choices=["local", "ray"], default="local", help="process pool or Ray")
     sweep.add_argument("--out", help="sweep folder (default runs/sweep-TASK)")
+    sweep.add_argument(
+        "--random-conditions", type=int, default=0, metavar="K",
+        help="run on K random condition sets instead of the task's (nav2d: 4 starts 0.5-1.5 from a random target; "
+        "peg_sort: both holes moved by up to 5 cm), every method and seed on each",
+    )
+    sweep.add_argument(
+        "--condition-seed", type=int, default=100,
+        help="condition set k is drawn from seed CONDITION_SEED + k (default 100)",
+    )
     common(sweep)
     sweep.set_defaults(func=cmd_sweep)
 

@@ -37,6 +37,7 @@ from memgps.algorithms.config import (
 )
 from memgps.errors import ConfigError
 from memgps.policies.config import PolicyConfig
+from memgps.tasks.registry import merge
 
 __all__ = ["RunConfig", "ConfigError", "resolve", "load_config", "save_config", "from_dict", "to_dict"]
 
@@ -191,17 +192,6 @@ def _plain(value):
     if hasattr(value, "tolist"):
         return value.tolist()
     return value
-
-
-def merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
-    """Recursive dict merge (tables merge, other values replace)."""
-    out = dict(base)
-    for key, value in override.items():
-        if key in out and isinstance(out[key], Mapping) and isinstance(value, Mapping) and key != "task_options":
-            out[key] = merge(out[key], value)
-        else:
-            out[key] = value
-    return out
 
 
 def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None = None) -> RunConfig:

@@ -37,6 +37,7 @@ from memgps.algorithms.trajopt import TrajOptAlgorithm, summarize_reports
 from memgps.core.lingauss import LinearGaussianController
 from memgps.core.memory import MemoryLayout, pad_controller
 from memgps.experiments.config import RunConfig, load_config, save_config
+from memgps.experiments.diagnostics import iteration_diagnostics
 from memgps.experiments.evaluation import TrainedPolicy
 from memgps.sampling import run_augmented, run_policy, sample_teachers
 from memgps.tasks.base import Task
@@ -100,15 +101,16 @@ def build_algorithm(config: RunConfig, task: Task, layout: MemoryLayout):
     return algorithm, network
 
 
-def evaluate(config: RunConfig, task: Task, layout: MemoryLayout, algorithm, network) -> np.ndarray:
+def evaluate(config: RunConfig, task: Task, layout: MemoryLayout, algorithm, network) -> tuple[np.ndarray, np.ndarray]:
     """Noise-free rollout from each condition: of the network, or (trajopt) of
-    the teachers' means. Returns the augmented states ``(M, T, dX+dH)``."""
+    the teachers' means. Returns the augmented states ``(M, T, dX+dH)`` and
+    observations ``(M, T, dO+dH)``."""
     if network is not None:
-        X, _, _, _ = run_policy(task, network.mean, layout)
-        return X
+        X, _, O, _ = run_policy(task, network.mean, layout)
+        return X, O
     c = algorithm.controllers
-    X, _, _, _ = run_augmented(task, np.arange(task.num_conditions), lambda t, x, o: c.act(t, x), layout)
-    return X
+    X, _, O, _ = run_augmented(task, np.arange(task.num_conditions), lambda t, x, o: c.act(t, x), layout)
+    return X, O
 
 
 def train(config: RunConfig, out_dir: str | Path, *, progress: bool = True, plots: bool = True) -> dict[str, Any]:
@@ -165,10 +167,17 @@ def _train(config: RunConfig, out_dir: str | Path, progress: bool, plots: bool) 
             t1 = time.perf_counter()
             info = algorithm.iteration(samples)
             t2 = time.perf_counter()
-            states = evaluate(config, task, layout, algorithm, network)
+            states, observations = evaluate(config, task, layout, algorithm, network)
             physical = states[..., : task.state_dim]
             distance = task.distance(physical, conditions)
             success = distance < thresholds
+            diagnostics = (
+                {}
+                if network is None
+                else iteration_diagnostics(
+                    task, layout, algorithm.controllers, samples, network.mean, states, observations
+                )
+            )
             t3 = time.perf_counter()
             sampling_s += t1 - t0
             evaluation_s += t3 - t2
@@ -182,6 +191,7 @@ def _train(config: RunConfig, out_dir: str | Path, progress: bool, plots: bool) 
                     "step_mult": np.asarray(info["step_mult"]).tolist(),
                     "trajopt": summarize_reports(info["trajopt"]),
                     **_badmm_fields(info),
+                    **({"diagnostics": diagnostics} if diagnostics else {}),
                     "iteration_s": round(t3 - t0, 4),
                 }
             )
@@ -205,7 +215,7 @@ def _train(config: RunConfig, out_dir: str | Path, progress: bool, plots: bool) 
 
 def _badmm_fields(info: dict) -> dict[str, Any]:
     out = {}
-    for key in ("policy_kl", "nu_mean", "policy_loss", "ent_reg"):
+    for key in ("policy_kl", "nu_mean", "nu_max", "lambda_norm", "eta", "policy_loss", "policy_loss_start", "ent_reg"):
         value = info.get(key)
         if value is not None:
             out[key] = np.asarray(value).tolist()

@@ -49,15 +49,23 @@ def _run_one(config_dict: dict, out_dir: str) -> dict:
 
     config = from_dict(RunConfig, config_dict)
     results = train(config, out_dir, progress=False, plots=True)
-    return _summary_row(results, out_dir)
+    return summary_row(results, out_dir)
 
 
-def _summary_row(results: dict, out_dir: str) -> dict:
+STABLE_LAST = 3
+"""A run is *stable* when every condition succeeds at each of its last 3 iterations."""
+
+
+def summary_row(results: dict, out_dir: str) -> dict:
+    """One run's line in a sweep summary (from its ``results.json`` content)."""
     final = results.get("final") or {}
     rows = results.get("iterations", [])
+    per_iteration = [int(sum(r["success"])) for r in rows]
+    M = len(rows[-1]["success"]) if rows else 0
     return {
         "method": results["method"],
         "seed": results["seed"],
+        "task": results.get("task"),
         "run_dir": str(out_dir),
         "status": results.get("status"),
         "iterations": len(rows),
@@ -65,9 +73,55 @@ def _summary_row(results: dict, out_dir: str) -> dict:
         "distance": final.get("distance", []),
         "success": final.get("success", []),
         "all_success": final.get("all_success", False),
+        "success_per_iteration": per_iteration,
+        "stable": len(rows) >= STABLE_LAST and all(c == M for c in per_iteration[-STABLE_LAST:]),
         "thresholds": results.get("thresholds", []),
         "wall_s": results.get("wall_s"),
     }
+
+
+def _reusable(run_dir: Path, config_dict: dict) -> dict | None:
+    """The results of a complete run in ``run_dir`` made with exactly
+    ``config_dict``, else None (a changed setting means the run is redone)."""
+    import tomllib
+
+    from memgps.experiments.runner import CONFIG_FILE, RESULTS_FILE
+
+    done, saved = run_dir / RESULTS_FILE, run_dir / CONFIG_FILE
+    if not (done.is_file() and saved.is_file()):
+        return None
+    try:
+        previous = json.loads(done.read_text())
+        same = tomllib.loads(saved.read_text()) == json.loads(json.dumps(config_dict))
+    except (ValueError, OSError):
+        return None
+    return previous if same and previous.get("status") == "complete" else None
+
+
+def run_jobs(
+    jobs: Sequence[tuple[str | Path, Any]], *, workers: int = 2, backend: str = "local", progress: bool = True
+) -> list[dict]:
+    """Train every ``(run_dir, RunConfig)``; complete runs with the same
+    resolved config are reused. Returns the summary rows, in job order."""
+    from memgps.experiments.config import to_dict
+
+    rows: dict[str, dict] = {}
+    todo = []
+    for run_dir, config in jobs:
+        cfg = to_dict(config)
+        previous = _reusable(Path(run_dir), cfg)
+        if previous is not None:
+            rows[str(run_dir)] = summary_row(previous, str(run_dir))
+        else:
+            todo.append((cfg, str(run_dir)))
+    if backend == "local":
+        done = _run_local(todo, workers, progress)
+    elif backend == "ray":
+        done = _run_ray(todo)
+    else:
+        raise ConfigError(f"backend must be 'local' or 'ray'; got {backend!r}")
+    rows.update({r["run_dir"]: r for r in done})
+    return [rows[str(run_dir)] for run_dir, _ in jobs]
 
 
 def run_sweep(
@@ -80,32 +134,33 @@ def run_sweep(
     config_file: str | Path | None = None,
     workers: int = 2,
     backend: str = "local",
+    random_conditions: int = 0,
+    condition_seed: int = 100,
 ) -> list[dict]:
-    """Train every ``(method, seed)``; returns the summary rows."""
-    from memgps.experiments.config import resolve, to_dict
+    """Train every ``(method, seed)``, on the task's conditions or, with
+    ``random_conditions = K``, on ``K`` condition sets drawn from seeds
+    ``condition_seed .. condition_seed + K - 1``. Returns the summary rows."""
+    from memgps.experiments.config import resolve
     from memgps.experiments.plots import plot_comparison
+    from memgps.tasks.registry import random_task_options
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs, rows = [], []
+    condition_sets = (
+        [(f"-cond{condition_seed + k}", random_task_options(task, condition_seed + k)) for k in range(random_conditions)]
+        if random_conditions
+        else [("", None)]
+    )
+    jobs = []
     for method in methods:
-        for seed in seeds:
-            cfg = resolve({**dict(overrides or {}), "task": task, "method": method, "seed": seed}, config_file)
-            run_dir = out / f"{method}-seed{seed}"
-            done = run_dir / "results.json"
-            if done.is_file():
-                previous = json.loads(done.read_text())
-                if previous.get("status") == "complete":
-                    rows.append(_summary_row(previous, str(run_dir)))
-                    continue
-            jobs.append((to_dict(cfg), str(run_dir)))
-    if backend == "local":
-        rows += _run_local(jobs, workers)
-    elif backend == "ray":
-        rows += _run_ray(jobs)
-    else:
-        raise ConfigError(f"backend must be 'local' or 'ray'; got {backend!r}")
-    rows.sort(key=lambda r: (r["method"], r["seed"]))
+        for suffix, options in condition_sets:
+            for seed in seeds:
+                layer = {**dict(overrides or {}), "task": task, "method": method, "seed": seed}
+                if options is not None:
+                    layer["task_options"] = {**dict(layer.get("task_options", {})), **options}
+                jobs.append((out / f"{method}{suffix}-seed{seed}", resolve(layer, config_file)))
+    rows = run_jobs(jobs, workers=workers, backend=backend)
+    rows.sort(key=lambda r: (r["method"], r["run_dir"]))
     (out / "summary.json").write_text(json.dumps(rows, indent=1))
     (out / "summary.md").write_text(format_summary(rows) + "\n")
     if rows:
@@ -113,7 +168,7 @@ def run_sweep(
     return rows
 
 
-def _run_local(jobs: list[tuple[dict, str]], workers: int) -> list[dict]:
+def _run_local(jobs: list[tuple[dict, str]], workers: int, progress: bool = True) -> list[dict]:
     if not jobs:
         return []
     from tqdm.auto import tqdm
@@ -122,7 +177,7 @@ def _run_local(jobs: list[tuple[dict, str]], workers: int) -> list[dict]:
     # "spawn": fresh interpreters, so no thread pools or RNG state leak across runs.
     with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=get_context("spawn")) as pool:
         futures = {pool.submit(_run_one, cfg, run_dir): run_dir for cfg, run_dir in jobs}
-        with tqdm(total=len(futures), desc="sweep", unit="run") as bar:
+        with tqdm(total=len(futures), desc="sweep", unit="run", disable=not progress) as bar:
             for fut in as_completed(futures):
                 row = fut.result()
                 rows.append(row)
@@ -132,6 +187,8 @@ def _run_local(jobs: list[tuple[dict, str]], workers: int) -> list[dict]:
 
 
 def _run_ray(jobs: list[tuple[dict, str]]) -> list[dict]:  # pragma: no cover - needs ray
+    if not jobs:
+        return []
     try:
         import ray
     except ImportError as exc:
@@ -150,16 +207,19 @@ def format_summary(rows: Sequence[dict]) -> str:
     if not rows:
         return "(no runs)"
     M = max(len(r["distance"]) for r in rows)
-    head = "| method | seed | " + " | ".join(f"d{m}" for m in range(M)) + " | success | samples | wall s |"
+    head = "| run | " + " | ".join(f"d{m}" for m in range(M)) + " | success | stable | samples | wall s |"
     sep = "|" + "---|" * (M + 5)
     lines = [head, sep]
     for r in rows:
         d = " | ".join(f"{x:.3f}{'' if s else ' (fail)'}" for x, s in zip(r["distance"], r["success"]))
         lines.append(
-            f"| {r['method']} | {r['seed']} | {d} | {sum(r['success'])}/{len(r['success'])} | {r['samples']} | "
-            f"{(r['wall_s'] or 0):.1f} |"
+            f"| {Path(r['run_dir']).name} | {d} | {sum(r['success'])}/{len(r['success'])} | "
+            f"{'yes' if r.get('stable') else 'no'} | {r['samples']} | {(r['wall_s'] or 0):.1f} |"
         )
     for method in sorted({r["method"] for r in rows}):
         sel = [r for r in rows if r["method"] == method]
-        lines.append(f"\n{method}: all conditions succeed on {sum(r['all_success'] for r in sel)}/{len(sel)} seeds")
+        lines.append(
+            f"\n{method}: all conditions succeed at the last iteration on {sum(r['all_success'] for r in sel)}/"
+            f"{len(sel)} runs, at each of the last {STABLE_LAST} on {sum(bool(r.get('stable')) for r in sel)}/{len(sel)}"
+        )
     return "\n".join(lines)

@@ -57,6 +57,8 @@ class Nav2DSystem(BatchedSystem):
         return self._x.copy()
 
     def observation(self, t):
+        if not self.task.observe_phase:
+            return self._x[:, :2].copy()
         phase = np.full((self.batch_size, 1), float(t >= self.task.half))
         return np.concatenate([self._x[:, :2], phase], axis=1)
 
@@ -86,6 +88,10 @@ class Nav2DTask(Task):
         action_weight: weight of the squared velocity.
         max_speed: bound of the Gymnasium action space (the dynamics do not clip).
         initial_action_var: variance of the initial teachers' velocity noise.
+        observe_phase: the policy also sees the phase flag (0 in the first
+            half, 1 in the second). ``False`` is the paper's observation (the
+            position only): memory must then carry both the start and when to
+            turn back.
     """
 
     starts: np.ndarray | Sequence[Sequence[float]] = DEFAULT_STARTS
@@ -97,17 +103,23 @@ class Nav2DTask(Task):
     action_weight: float = 1e-2
     max_speed: float = 10.0
     initial_action_var: float = 0.1
+    observe_phase: bool = True
 
     name = "nav2d"
     state_dim = 4
     action_dim = 2
-    obs_dim = 3
+
+    @property
+    def obs_dim(self) -> int:
+        return 3 if self.observe_phase else 2
 
     def __post_init__(self):
         starts = as_points(self.starts, "starts")
         target = as_points(self.target, "target", count=1)
         if self.horizon < 2 or self.horizon % 2:
             raise ValueError(f"horizon must be an even number >= 2; got {self.horizon}")
+        if not isinstance(self.observe_phase, (bool, np.bool_)):
+            raise ValueError(f"observe_phase must be true or false; got {self.observe_phase!r}")
         if np.any(np.linalg.norm(starts - target, axis=1) == 0):
             raise ValueError("every start must differ from the target")
         object.__setattr__(self, "starts", starts)
@@ -191,6 +203,21 @@ def _draw(task: Nav2DTask, x: np.ndarray, size: int = 128) -> np.ndarray:
     dot(x[2:4], (40, 160, 40))
     dot(x[:2], (40, 40, 220), r=2)
     return img
+
+
+def random_conditions(
+    rng: np.random.Generator, num_starts: int = 4, min_radius: float = 0.5, max_radius: float = 1.5,
+    target_box: float = 1.0,
+) -> dict:
+    """A random nav2d condition set: the target uniform in the square
+    ``[-target_box, target_box]^2``, and ``num_starts`` starts at uniform random
+    angles and distances in ``[min_radius, max_radius]`` from it;
+    ``task_options`` for :class:`Nav2DTask`."""
+    target = rng.uniform(-target_box, target_box, size=2)
+    angle = rng.uniform(0.0, 2.0 * np.pi, size=num_starts)
+    radius = rng.uniform(min_radius, max_radius, size=num_starts)
+    starts = target + radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    return {"starts": np.round(starts, 4).tolist(), "target": np.round(target, 4).tolist()}
 
 
 class Nav2DEnv(TaskEnv):

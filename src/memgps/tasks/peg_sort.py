@@ -647,6 +647,22 @@ class PegSortEnv(TaskEnv):
         self._system.render_size = (int(height), int(width))
 
 
+DEFAULT_HOLE_POSITIONS = ((0.75, 0.25, -0.52), (0.75, -0.25, -0.52))
+"""The hole bottoms of ``assets/peg_sort.xml`` (left, right)."""
+
+
+def random_conditions(rng: np.random.Generator, max_shift: float = 0.05) -> dict:
+    """A random peg condition set: each hole moved horizontally by up to
+    ``max_shift`` m (a uniform point of the disc of that radius) from its
+    default position; ``task_options`` for :class:`PegSortTask`."""
+    holes = np.array(DEFAULT_HOLE_POSITIONS)
+    angle = rng.uniform(0.0, 2.0 * np.pi, size=len(holes))
+    radius = max_shift * np.sqrt(rng.uniform(0.0, 1.0, size=len(holes)))
+    holes[:, 0] += radius * np.cos(angle)
+    holes[:, 1] += radius * np.sin(angle)
+    return {"hole_positions": np.round(holes, 4).tolist()}
+
+
 def register_envs() -> None:
     """Register ``memgps/PegSort-v0`` with Gymnasium (a no-op if already done)."""
     if ENV_ID not in gym.registry:

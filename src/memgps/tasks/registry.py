@@ -11,6 +11,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from memgps.errors import ConfigError
 from memgps.tasks.base import Task
 
@@ -26,6 +28,8 @@ class TaskSpec:
         defaults: overrides of :class:`~memgps.experiments.config.RunConfig`
             for every method.
         method_defaults: further overrides per method.
+        random_conditions: ``"module:function"``, ``function(rng) -> task_options``
+            drawing a random condition set (``memgps sweep --random-conditions``).
     """
 
     name: str
@@ -33,6 +37,7 @@ class TaskSpec:
     description: str
     defaults: Mapping[str, Any] = field(default_factory=dict)
     method_defaults: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    random_conditions: str | None = None
 
     def build(self, options: Mapping[str, Any] | None = None) -> Task:
         module, cls = self.factory.split(":")
@@ -62,11 +67,32 @@ def build_task(name: str, options: Mapping[str, Any] | None = None) -> Task:
     return get_task_spec(name).build(options)
 
 
-def task_defaults(name: str, method: str) -> dict[str, Any]:
-    from memgps.experiments.config import merge
+def merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """Recursive dict merge: tables merge, other values (and ``task_options``,
+    which a task checks as a whole) replace."""
+    out = dict(base)
+    for key, value in override.items():
+        if key in out and isinstance(out[key], Mapping) and isinstance(value, Mapping) and key != "task_options":
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
 
+
+def task_defaults(name: str, method: str) -> dict[str, Any]:
     spec = get_task_spec(name)
     return merge(dict(spec.defaults), dict(spec.method_defaults.get(method, {})))
+
+
+def random_task_options(name: str, seed: int) -> dict[str, Any]:
+    """``task_options`` of a condition set drawn at random from ``seed``
+    (the task's own ``random_conditions(rng)``; see each task's docs)."""
+    spec = get_task_spec(name)
+    if spec.random_conditions is None:
+        raise ConfigError(f"task {name!r} cannot draw random condition sets")
+    module, fn = spec.random_conditions.split(":")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x6D656D]))
+    return getattr(importlib.import_module(module), fn)(rng)
 
 
 register_task(
@@ -89,6 +115,7 @@ register_task(
         name="nav2d",
         factory="memgps.tasks.nav2d:Nav2DTask",
         description="2D navigation to a target and back to the unobserved start (needs memory)",
+        random_conditions="memgps.tasks.nav2d:random_conditions",
         defaults={
             "iterations": 20,
             "trajopt": {"kl_step": 0.5},
@@ -104,6 +131,7 @@ register_task(
         name="peg_sort",
         factory="memgps.tasks.peg_sort:PegSortTask",
         description="7-DOF arm sorting a peg into the hole cued at the first step only (MuJoCo)",
+        random_conditions="memgps.tasks.peg_sort:random_conditions",
         defaults={
             "iterations": 20,
             "memory": {"dim": 7},
