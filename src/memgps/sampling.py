@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from memgps.core.lingauss import LinearGaussianController, sample_noise
-from memgps.core.memory import MEMORY_NOISE, MemoryLayout
+from memgps.core.memory import MemoryLayout
 from memgps.tasks.base import Task, rollout
 
 AugmentedAct = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -84,7 +84,8 @@ def run_augmented(
         act: the augmented controller.
         layout: memory layout (``memory_dim`` may be 0).
         memory_noise_rng: if given, the memory transition adds noise of
-            variance ``1e-6`` (the model's); ``None`` keeps memory noise-free.
+            variance ``layout.memory_noise`` (the model's); ``None`` keeps
+            memory noise-free.
 
     Returns:
         ``states (B, T, dX+dH)``, ``actions (B, T, dU+dH)``,
@@ -103,7 +104,7 @@ def run_augmented(
         A[:, t] = a
         h = h + a
         if memory_noise_rng is not None and dH:
-            h = h + np.sqrt(MEMORY_NOISE) * memory_noise_rng.standard_normal((B, dH))
+            h = h + np.sqrt(layout.memory_noise) * memory_noise_rng.standard_normal((B, dH))
         return u
 
     r = rollout(task, conditions, physical_act)
@@ -143,6 +144,8 @@ def sample_teachers(
     N, T = num_samples, task.horizon
     conditions = np.repeat(np.arange(M), N)
     noise = sample_noise(rng, (M * N, T, layout.aug_action_dim), smooth_noise_sigma, renormalize_noise)
+    import os
+    noise = noise * float(os.environ.get("MEMGPS_NOISE_SCALE", "1"))
     K, k, L = controllers.K[conditions], controllers.k[conditions], controllers.chol[conditions]
 
     def act(t: int, x: np.ndarray, o: np.ndarray) -> np.ndarray:

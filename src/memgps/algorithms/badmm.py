@@ -93,6 +93,7 @@ class BADMMAlgorithm:
         self.step_mult = np.full(M, trajopt.initial_step_mult)
         self.iteration_count = 0
         self.previous: _Previous | None = None
+        self._buffer: list = []
         self.clock = Stopwatch()
 
     # ---------------------------------------------------------- main loop
@@ -127,6 +128,9 @@ class BADMMAlgorithm:
                 teachers, reports = self.optimize_teachers(cost, dynamics, sampled, policy_lin, sampled_term)
 
         self.previous = _Previous(cost, dynamics, sampled, policy_lin)
+        if self.config.policy_sample_buffer > 1:
+            self._buffer.append((samples, getattr(self, "_last_rows", None)))
+            self._buffer = self._buffer[-(self.config.policy_sample_buffer - 1):]
         self.controllers = teachers
         self.iteration_count += 1
         return {
@@ -178,13 +182,34 @@ class BADMMAlgorithm:
             previous, predicted, actual, self.step_mult, min_multiplier=c.min_step_mult, max_multiplier=c.max_step_mult
         )
 
+    def policy_memory_replay(self, samples: SampleBatch) -> tuple[np.ndarray, np.ndarray]:
+        """The samples' physical trajectories with the memory the *policy* would
+        have written along them: ``h_{t+1} = h_t + a_pi([o_t; h_t])``, ``h_0 = 0``.
+
+        Memory is virtual, so this needs no new rollout. Returns augmented
+        states and observations ``(M, N, T, ...)``."""
+        layout = samples.layout
+        dX, dO, dU = layout.state_dim, layout.obs_dim, layout.action_dim
+        X = samples.states.copy()
+        O = samples.observations.copy()
+        T = X.shape[2]
+        h = np.zeros(X.shape[:2] + (layout.memory_dim,))
+        for t in range(T):
+            X[:, :, t, dX:] = h
+            O[:, :, t, dO:] = h
+            h = h + self.policy.mean(O[:, :, t])[..., dU:]
+        return X, O
+
     def policy_targets(
         self, samples: SampleBatch, teachers: LinearGaussianController
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Training rows for the policy: ``obs (R, dO)``, ``mean (R, dU)``,
         ``precision (R, dU, dU)``, ``weight (R,)`` with ``R = M N T``."""
-        M, N, T, _ = samples.states.shape
-        mu_p = teachers.mean_actions(samples.states)
+        return self._targets_at(samples.states, samples.observations, teachers)
+
+    def _targets_at(self, states, observations, teachers):
+        M, N, T, _ = states.shape
+        mu_p = teachers.mean_actions(states)
         if self.config.target_mean_correction == "exact":
             shift = np.einsum("mtuv,mtv->mtu", teachers.covar, self.lam) / self.nu[..., None]
         else:
@@ -193,7 +218,7 @@ class BADMMAlgorithm:
         dU = target.shape[-1]
         precision = np.broadcast_to(teachers.precision[:, None], (M, N, T, dU, dU))
         weight = np.broadcast_to(self.nu[:, None], (M, N, T))
-        obs = samples.observations
+        obs = observations
         return (
             obs.reshape(-1, obs.shape[-1]),
             target.reshape(-1, dU),
@@ -202,7 +227,17 @@ class BADMMAlgorithm:
         )
 
     def train_policy(self, samples: SampleBatch, teachers: LinearGaussianController, ent_reg: float):
-        return self.policy.fit(*self.policy_targets(samples, teachers), ent_reg=ent_reg)
+        rows = self.policy_targets(samples, teachers)
+        if self.config.memory_replay and samples.layout.memory_dim:
+            Xr, Or = self.policy_memory_replay(samples)
+            replay = self._targets_at(Xr, Or, teachers)
+            rows = tuple(np.concatenate([a, b]) for a, b in zip(rows, replay))
+        if self.config.policy_sample_buffer > 1:
+            old = [self.policy_targets(s, teachers) if self.config.buffer_targets == "current" else r
+                   for s, r in self._buffer]
+            self._last_rows = rows
+            rows = tuple(np.concatenate([r[i] for r in [*old, rows]]) for i in range(4))
+        return self.policy.fit(*rows, ent_reg=ent_reg)
 
     def dual_step(self, samples: SampleBatch, teachers: LinearGaussianController, update_nu: bool) -> np.ndarray:
         """Update ``lambda`` (and ``nu`` if asked); returns the policy KL ``(M, T)``."""

@@ -122,18 +122,21 @@ class MemoryConfig:
         action_cost: weight ``w`` of the cost ``0.5 w |a|^2`` on memory writes.
         initial_action_var: variance of the initial teachers' memory writes
             (the paper does not give it; memory has to be explored to be learned).
+        noise_var: ``sigma^2`` of the memory dynamics ``h' = h + a + N(0, sigma^2 I)``
+            (the paper: 1e-6), in the samples and in the teachers' model.
     """
 
     dim: int = 4
     action_cost: float = 1e-3
     initial_action_var: float = 0.1
+    noise_var: float = 1e-6
 
     def __post_init__(self) -> None:
         if self.dim < 0:
             raise ValueError(f"MemoryConfig.dim must be >= 0; got {self.dim}")
         if self.action_cost < 0:
             raise ValueError(f"MemoryConfig.action_cost must be >= 0; got {self.action_cost}")
-        _positive(self, "initial_action_var")
+        _positive(self, "initial_action_var", "noise_var")
 
 
 @dataclass(frozen=True)
@@ -205,6 +208,9 @@ class BADMMConfig:
     max_policy_weight: float = 1e6
     ent_reg_schedule: tuple[float, ...] = (1e-3, 1e-3, 1e-2, 1e-1)
     target_mean_correction: Literal["exact", "reference"] = "exact"
+    memory_replay: bool = False
+    policy_sample_buffer: int = 1
+    buffer_targets: Literal["current", "original"] = "current"
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
     def __post_init__(self) -> None:

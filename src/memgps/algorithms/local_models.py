@@ -21,7 +21,7 @@ from memgps.core.lqr import (
     forward_pass,
     solve_kl_constrained,
 )
-from memgps.core.memory import MemoryLayout, augment_cost, augment_dynamics
+from memgps.core.memory import MEMORY_NOISE, MemoryLayout, augment_cost, augment_dynamics
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
 
@@ -141,5 +141,5 @@ def kl_step(
     return new, reports, np.array([r.eta for r in reports])
 
 
-def layout_for(task: Task, memory_dim: int) -> MemoryLayout:
-    return MemoryLayout(task.state_dim, task.obs_dim, task.action_dim, memory_dim)
+def layout_for(task: Task, memory_dim: int, memory_noise: float = MEMORY_NOISE) -> MemoryLayout:
+    return MemoryLayout(task.state_dim, task.obs_dim, task.action_dim, memory_dim, memory_noise)

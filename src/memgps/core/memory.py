@@ -42,17 +42,22 @@ class MemoryLayout:
         obs_dim: physical ``dO``.
         action_dim: physical ``dU``.
         memory_dim: ``dH`` (0 for no memory).
+        memory_noise: ``sigma^2``, the variance of the memory transition
+            ``h' = h + a + N(0, sigma^2 I)`` (and of ``h_0``).
     """
 
     state_dim: int
     obs_dim: int
     action_dim: int
     memory_dim: int
+    memory_noise: float = MEMORY_NOISE
 
     def __post_init__(self) -> None:
         for name in ("state_dim", "obs_dim", "action_dim", "memory_dim"):
             if getattr(self, name) < 0:
                 raise ValueError(f"MemoryLayout.{name} must be >= 0; got {getattr(self, name)}")
+        if not (self.memory_noise > 0 and np.isfinite(self.memory_noise)):
+            raise ValueError(f"MemoryLayout.memory_noise must be finite and > 0; got {self.memory_noise}")
 
     # Augmented sizes.
     @property
@@ -108,7 +113,7 @@ def memory_rollout(H0: np.ndarray, A: np.ndarray) -> np.ndarray:
 
 
 def augment_dynamics(
-    dynamics: LinearGaussianDynamics, layout: MemoryLayout, memory_noise: float = MEMORY_NOISE
+    dynamics: LinearGaussianDynamics, layout: MemoryLayout, memory_noise: float | None = None
 ) -> LinearGaussianDynamics:
     """Insert the known memory dynamics into fitted physical dynamics.
 
@@ -116,7 +121,7 @@ def augment_dynamics(
         dynamics: physical model, ``Fm (..., T, dX, dX+dU)``.
         layout: the augmentation.
         memory_noise: ``sigma^2``, the memory transition variance and the
-            initial memory variance.
+            initial memory variance (``None``: the layout's).
 
     Returns:
         The augmented model, ``Fm (..., T, dX+dH, dX+dH+dU+dH)``, column order
@@ -129,6 +134,8 @@ def augment_dynamics(
         )
     if dH == 0:
         return dynamics
+    if memory_noise is None:
+        memory_noise = layout.memory_noise
     lead, T = dynamics.Fm.shape[:-3], dynamics.T
     dXa, dUa = dX + dH, dU + dH
     Fm = np.zeros(lead + (T, dXa, dXa + dUa))

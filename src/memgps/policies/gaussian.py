@@ -30,8 +30,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
-from torch import nn
 
 from memgps.policies.config import PolicyConfig
 
@@ -53,6 +51,96 @@ class TrainReport:
     iterations: int
 
 
+class MLP:
+    """A ReLU network in NumPy with a hand-written backward pass.
+
+    The networks are tiny (1 x 10 or 2 x 40 units) and see a few hundred rows at
+    a time, so a framework's per-operation overhead would dominate: NumPy is
+    several times faster here, and the arithmetic is the same.
+
+    Args:
+        sizes: ``(in, hidden..., out)``.
+        rng: draws the initial weights, ``N(0, init_std^2)``; biases start at 0.
+        init_std: standard deviation of the initial weights.
+
+    ``params`` alternates weights ``(in, out)`` and biases ``(out,)``.
+    """
+
+    def __init__(self, sizes: tuple[int, ...], rng: np.random.Generator, init_std: float):
+        self.params: list[np.ndarray] = []
+        for n_in, n_out in zip(sizes[:-1], sizes[1:]):
+            self.params += [rng.normal(0.0, init_std, size=(n_in, n_out)), np.zeros(n_out)]
+
+    @property
+    def num_layers(self) -> int:
+        return len(self.params) // 2
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """The output ``(K, out)`` for inputs ``(K, in)``."""
+        last = self.num_layers - 1
+        for i in range(self.num_layers):
+            x = x @ self.params[2 * i] + self.params[2 * i + 1]
+            if i < last:
+                x = np.maximum(x, 0.0)
+        return x
+
+    def forward_backward(self, x: np.ndarray, output_grad) -> tuple[float, list[np.ndarray]]:
+        """Forward pass, then the gradient of a loss of the output.
+
+        Args:
+            x: ``(K, in)``.
+            output_grad: ``f(out) -> (loss, dloss/dout)``.
+
+        Returns:
+            The loss and the gradients, aligned with :attr:`params`.
+        """
+        activations = [x]
+        last = self.num_layers - 1
+        for i in range(self.num_layers):
+            x = x @ self.params[2 * i] + self.params[2 * i + 1]
+            if i < last:
+                x = np.maximum(x, 0.0)
+            activations.append(x)
+        loss, g = output_grad(x)
+        grads: list[np.ndarray] = [None] * len(self.params)  # type: ignore[list-item]
+        for i in range(last, -1, -1):
+            if i < last:
+                g = g * (activations[i + 1] > 0.0)
+            grads[2 * i] = activations[i].T @ g
+            grads[2 * i + 1] = g.sum(axis=0)
+            if i > 0:
+                g = g @ self.params[2 * i].T
+        return loss, grads
+
+
+class Adam:
+    """Adam (Kingma and Ba) with L2 weight decay added to the gradient, as
+    ``torch.optim.Adam(weight_decay=...)`` does; its state persists across
+    training calls (the network is warm-started, and so is the optimizer)."""
+
+    def __init__(self, params: list[np.ndarray], lr: float, weight_decay: float,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        self.lr, self.weight_decay, self.betas, self.eps = lr, weight_decay, betas, eps
+        self.m = [np.zeros_like(p) for p in params]
+        self.v = [np.zeros_like(p) for p in params]
+        self.steps = 0
+
+    def step(self, params: list[np.ndarray], grads: list[np.ndarray]) -> None:
+        """Update ``params`` in place."""
+        b1, b2 = self.betas
+        self.steps += 1
+        step_size = self.lr / (1.0 - b1**self.steps)
+        root_bc2 = np.sqrt(1.0 - b2**self.steps)
+        for p, g, m, v in zip(params, grads, self.m, self.v):
+            if self.weight_decay:
+                g = g + self.weight_decay * p
+            m *= b1
+            m += (1.0 - b1) * g
+            v *= b2
+            v += (1.0 - b2) * (g * g)
+            p -= step_size * m / (np.sqrt(v) / root_bc2 + self.eps)
+
+
 class GaussianMLPPolicy:
     """See the module docstring.
 
@@ -70,26 +158,15 @@ class GaussianMLPPolicy:
         self.obs_dim, self.action_dim, self.memory_dim = obs_dim, action_dim, memory_dim
         self.config = config
         self.seed = seed
-        self._generator = torch.Generator().manual_seed(seed)
-        layers: list[nn.Module] = []
-        width = obs_dim
-        for h in config.hidden_sizes:
-            layers += [nn.Linear(width, int(h)), nn.ReLU()]
-            width = int(h)
-        layers.append(nn.Linear(width, action_dim))
-        self.net = nn.Sequential(*layers).double()
-        with torch.no_grad():
-            for p in self.net.parameters():
-                if p.ndim == 2:
-                    p.normal_(0.0, config.init_weight_std, generator=self._generator)
-                else:
-                    p.zero_()
+        self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0x706F6C]))
+        sizes = (obs_dim, *(int(h) for h in config.hidden_sizes), action_dim)
+        self.net = MLP(sizes, self._rng, config.init_weight_std)
         self.variance = np.full(action_dim, config.init_var)
         self.obs_shift = np.zeros(obs_dim)
         self.obs_scale = np.ones(obs_dim)
         self.obs_scale[obs_dim - memory_dim :] = config.memory_input_scale
         self.normalization_frozen = False
-        self.optimizer = _adam(self.net.parameters(), config.learning_rate, config.weight_decay)
+        self.optimizer = Adam(self.net.params, config.learning_rate, config.weight_decay)
         self.updates = 0
 
     # ------------------------------------------------------------ acting
@@ -98,9 +175,7 @@ class GaussianMLPPolicy:
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape[-1] != self.obs_dim:
             raise ValueError(f"observation has {obs.shape[-1]} entries; the policy expects {self.obs_dim}")
-        flat = obs.reshape(-1, self.obs_dim)
-        with torch.no_grad():
-            out = self.net(torch.from_numpy(self._normalize(flat))).numpy()
+        out = self.net(self._normalize(obs.reshape(-1, self.obs_dim)))
         return out.reshape(obs.shape[:-1] + (self.action_dim,))
 
     def act(self, obs: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
@@ -147,36 +222,27 @@ class GaussianMLPPolicy:
         if not self.normalization_frozen:
             self._freeze_normalization(obs)
 
-        x = torch.from_numpy(self._normalize(obs))
-        # loss_i = 0.5 (mu - m)^T (w_i P_i) (mu - m) = 0.5 |R_i mu - R_i m|^2 with
-        # R_i^T R_i = w_i P_i: whitening once makes each step two small ops.
-        chol = np.linalg.cholesky(np.asarray(target_precision, dtype=np.float64) * w[:, None, None])
-        R = torch.from_numpy(np.ascontiguousarray(np.swapaxes(chol, 1, 2)))
-        Rm = torch.from_numpy(np.einsum("kij,kj->ki", np.swapaxes(chol, 1, 2), np.asarray(target_mean, np.float64)))
-
-        def loss_of(idx: torch.Tensor | slice) -> torch.Tensor:
-            y = (R[idx] @ self.net(x[idx]).unsqueeze(-1)).squeeze(-1) - Rm[idx]
-            return 0.5 * (y * y).sum(-1).mean()
-
-        with torch.no_grad():
-            loss_start = float(loss_of(slice(None)))
+        x = self._normalize(obs)
+        target = np.asarray(target_mean, dtype=np.float64)
+        # loss_i = 0.5 (mu - m)^T W_i (mu - m) with W_i = w_i P_i.
+        W = np.asarray(target_precision, dtype=np.float64) * w[:, None, None]
+        loss_start = weighted_loss(self.net(x), target, W)
         B = K if self.config.batch_size in (0, None) or self.config.batch_size >= K else self.config.batch_size
-        perm = torch.randperm(K, generator=self._generator)
+        perm = self._rng.permutation(K)
         pos = 0
         for _ in range(self.config.train_iterations):
             if B == K:
-                idx: torch.Tensor | slice = slice(None)
+                xb, tb, Wb = x, target, W
             else:
                 if pos + B > K:
-                    perm = torch.randperm(K, generator=self._generator)
+                    perm = self._rng.permutation(K)
                     pos = 0
                 idx = perm[pos : pos + B]
                 pos += B
-            self.optimizer.zero_grad(set_to_none=True)
-            loss_of(idx).backward()
-            self.optimizer.step()
-        with torch.no_grad():
-            loss_end = float(loss_of(slice(None)))
+                xb, tb, Wb = x[idx], target[idx], W[idx]
+            _, grads = self.net.forward_backward(xb, lambda out: _loss_and_grad(out, tb, Wb))
+            self.optimizer.step(self.net.params, grads)
+        loss_end = weighted_loss(self.net(x), target, W)
 
         diag = np.einsum("kii->ki", np.asarray(target_precision, dtype=np.float64))
         self.variance = w.mean() / ((w[:, None] * diag).mean(axis=0) + 2.0 * ent_reg)
@@ -193,14 +259,14 @@ class GaussianMLPPolicy:
 
     # -------------------------------------------------------- persistence
     def state(self) -> dict:
-        """Everything needed to rebuild the policy (tensors and plain data)."""
+        """Everything needed to rebuild the policy (arrays and plain data)."""
         return {
             "obs_dim": self.obs_dim,
             "action_dim": self.action_dim,
             "memory_dim": self.memory_dim,
             "config": asdict(self.config),
             "seed": self.seed,
-            "net": self.net.state_dict(),
+            "params": [p.copy() for p in self.net.params],
             "variance": self.variance.copy(),
             "obs_shift": self.obs_shift.copy(),
             "obs_scale": self.obs_scale.copy(),
@@ -213,7 +279,11 @@ class GaussianMLPPolicy:
         cfg = dict(state["config"])
         cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
         policy = cls(state["obs_dim"], state["action_dim"], state["memory_dim"], PolicyConfig(**cfg), state["seed"])
-        policy.net.load_state_dict(state["net"])
+        params = [np.asarray(p, dtype=np.float64) for p in state["params"]]
+        if [p.shape for p in params] != [p.shape for p in policy.net.params]:
+            raise ValueError("the saved parameters do not match the network's layer sizes")
+        policy.net.params[:] = params
+        policy.optimizer = Adam(policy.net.params, policy.config.learning_rate, policy.config.weight_decay)
         policy.variance = np.asarray(state["variance"], dtype=np.float64)
         policy.obs_shift = np.asarray(state["obs_shift"], dtype=np.float64)
         policy.obs_scale = np.asarray(state["obs_scale"], dtype=np.float64)
@@ -223,24 +293,39 @@ class GaussianMLPPolicy:
 
     def save(self, path: str | Path) -> None:
         """Write the policy to ``path`` (atomically: a temporary file, then a rename)."""
+        import torch
+
         path = Path(path)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save(self.state(), tmp)
+        state = self.state()
+        state["params"] = [torch.from_numpy(p) for p in state["params"]]
+        for key in ("variance", "obs_shift", "obs_scale"):
+            state[key] = torch.from_numpy(state[key])
+        torch.save(state, tmp)
         tmp.replace(path)
 
     @classmethod
     def load(cls, path: str | Path) -> GaussianMLPPolicy:
-        return cls.from_state(torch.load(Path(path), weights_only=False))
+        import torch
+
+        state = torch.load(Path(path), weights_only=True)
+        state["params"] = [p.numpy() for p in state["params"]]
+        for key in ("variance", "obs_shift", "obs_scale"):
+            state[key] = state[key].numpy()
+        return cls.from_state(state)
 
 
-def _adam(params, lr: float, weight_decay: float) -> torch.optim.Optimizer:
-    """Adam; ``weight_decay`` adds ``wd * theta`` to the gradient, the gradient of
-    ``0.5 wd |theta|^2``. The fused kernel is much faster for small networks."""
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
-    except (RuntimeError, TypeError):  # pragma: no cover - builds without fused Adam
-        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+def weighted_loss(out: np.ndarray, target: np.ndarray, W: np.ndarray) -> float:
+    """``mean_i 0.5 (out_i - target_i)^T W_i (out_i - target_i)``."""
+    d = out - target
+    return float(0.5 * np.einsum("ki,kij,kj->", d, W, d) / len(d))
+
+
+def _loss_and_grad(out: np.ndarray, target: np.ndarray, W: np.ndarray) -> tuple[float, np.ndarray]:
+    d = out - target
+    Wd = (W @ d[:, :, None])[:, :, 0]
+    n = len(d)
+    return 0.5 * float(np.sum(d * Wd)) / n, Wd / n
 
 
 def normalize_weights(w: np.ndarray) -> np.ndarray:
