@@ -37,6 +37,7 @@ from memgps.algorithms.policy_linearization import PolicyLinearization
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
 from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, adapt_step_multiplier, kl_penalty_term
+from memgps.core.state import optional, record_from_state, record_state, value_from_state, value_state
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
 from memgps.timing import Stopwatch
@@ -94,6 +95,36 @@ class BADMMAlgorithm:
         self.iteration_count = 0
         self.previous: _Previous | None = None
         self.clock = Stopwatch()
+
+    # -------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        """Everything the next iteration needs, as a state tree (see
+        :mod:`memgps.core.state`), the policy's included."""
+        return {
+            "controllers": value_state(self.controllers),
+            "dynamics_models": self.dynamics_models.state_dict(),
+            "linearizations": [lin.state_dict() for lin in self.linearizations],
+            "lam": self.lam.copy(),
+            "nu": self.nu.copy(),
+            "eta": self.eta.copy(),
+            "step_mult": self.step_mult.copy(),
+            "iteration_count": self.iteration_count,
+            "previous": optional(self.previous, record_state),
+            "policy": self.policy.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.controllers = value_from_state(LinearGaussianController, state["controllers"])
+        self.dynamics_models.load_state_dict(state["dynamics_models"])
+        for lin, saved in zip(self.linearizations, state["linearizations"], strict=True):
+            lin.load_state_dict(saved)
+        self.lam = np.array(state["lam"], dtype=float)
+        self.nu = np.array(state["nu"], dtype=float)
+        self.eta = np.array(state["eta"], dtype=float)
+        self.step_mult = np.array(state["step_mult"], dtype=float)
+        self.iteration_count = int(state["iteration_count"])
+        self.previous = optional(state["previous"], lambda s: record_from_state(_Previous, s))
+        self.policy.load_state_dict(state["policy"])
 
     # ---------------------------------------------------------- main loop
     def iteration(self, samples: SampleBatch) -> dict:

@@ -7,8 +7,20 @@ loads them from TOML and rejects unknown keys.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Literal
+
+
+def _finite(obj) -> None:
+    """Every float setting must be finite: NaN passes every comparison
+    (``nan < 0`` is false) and would only fail later, deep in a run."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        for v in value if isinstance(value, tuple) else (value,):
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError(f"{type(obj).__name__}.{f.name} must be finite; got {value!r}")
 
 
 def _positive(obj, *names: str) -> None:
@@ -16,6 +28,13 @@ def _positive(obj, *names: str) -> None:
         value = getattr(obj, name)
         if not value > 0:
             raise ValueError(f"{type(obj).__name__}.{name} must be > 0; got {value!r}")
+
+
+def _non_negative(obj, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not value >= 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be >= 0; got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -34,6 +53,7 @@ class SamplingConfig:
     renormalize_noise: bool = True
 
     def __post_init__(self) -> None:
+        _finite(self)
         if self.samples_per_condition < 2:
             raise ValueError(
                 f"SamplingConfig.samples_per_condition must be >= 2 (dynamics are fitted per condition); "
@@ -73,10 +93,10 @@ class DynamicsConfig:
     initial_state_var: float = 1e-6
 
     def __post_init__(self) -> None:
+        _finite(self)
         _positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "prior_strength",
                   "max_em_iterations", "em_tol", "initial_state_var")
-        if self.regularization < 0:
-            raise ValueError(f"DynamicsConfig.regularization must be >= 0; got {self.regularization}")
+        _non_negative(self, "regularization")
 
 
 @dataclass(frozen=True)
@@ -104,8 +124,11 @@ class TrajOptConfig:
     eta_max: float = 1e16
 
     def __post_init__(self) -> None:
+        _finite(self)
         _positive(self, "kl_step", "initial_step_mult", "min_step_mult", "max_step_mult", "initial_eta",
                   "eta_tol", "max_eta_iterations", "eta_min", "eta_max")
+        if not self.eta_min < self.eta_max:
+            raise ValueError(f"TrajOptConfig needs eta_min < eta_max; got {self.eta_min}, {self.eta_max}")
         if not self.min_step_mult <= self.initial_step_mult <= self.max_step_mult:
             raise ValueError(
                 "TrajOptConfig needs min_step_mult <= initial_step_mult <= max_step_mult; got "
@@ -129,10 +152,8 @@ class MemoryConfig:
     initial_action_var: float = 0.1
 
     def __post_init__(self) -> None:
-        if self.dim < 0:
-            raise ValueError(f"MemoryConfig.dim must be >= 0; got {self.dim}")
-        if self.action_cost < 0:
-            raise ValueError(f"MemoryConfig.action_cost must be >= 0; got {self.action_cost}")
+        _finite(self)
+        _non_negative(self, "dim", "action_cost")
         _positive(self, "initial_action_var")
 
 
@@ -161,7 +182,10 @@ class PolicyPriorConfig:
     def __post_init__(self) -> None:
         if self.mode not in ("replace", "add"):
             raise ValueError(f"PolicyPriorConfig.mode must be 'replace' or 'add'; got {self.mode!r}")
-        _positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "strength")
+        _finite(self)
+        _positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "strength",
+                  "max_em_iterations", "em_tol")
+        _non_negative(self, "regularization")
 
 
 @dataclass(frozen=True)
@@ -208,10 +232,10 @@ class BADMMConfig:
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
     def __post_init__(self) -> None:
+        _finite(self)
         _positive(self, "inner_iterations", "init_policy_weight", "exp_step_increase", "exp_step_decrease",
                   "max_policy_weight")
-        if self.policy_dual_rate < 0:
-            raise ValueError(f"BADMMConfig.policy_dual_rate must be >= 0; got {self.policy_dual_rate}")
+        _non_negative(self, "policy_dual_rate", "policy_weight_step", "exp_step_upper", "exp_step_lower")
         if self.policy_weight_update not in ("exp_step", "dual_gradient"):
             raise ValueError(
                 f"BADMMConfig.policy_weight_update must be 'exp_step' or 'dual_gradient'; "

@@ -72,6 +72,14 @@ class DynamicsModels:
             for m in range(num_conditions)
         ]
 
+    def state_dict(self) -> dict:
+        """Each condition's trajectory buffer and mixture (warm start and generator)."""
+        return {"priors": [prior.state_dict() for prior in self.priors]}
+
+    def load_state_dict(self, state: dict) -> None:
+        for prior, saved in zip(self.priors, state["priors"], strict=True):
+            prior.load_state_dict(saved)
+
     def fit(self, samples: SampleBatch) -> LinearGaussianDynamics:
         """Update the priors with ``samples`` and fit every condition's dynamics."""
         cfg = self.config

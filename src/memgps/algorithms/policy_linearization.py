@@ -23,6 +23,7 @@ import numpy as np
 from memgps.algorithms.config import PolicyPriorConfig
 from memgps.core.dynamics import GMMPrior, condition_gaussian, map_covariance
 from memgps.core.lingauss import LinearGaussianController
+from memgps.core.state import optional
 
 
 class PolicyLinearization:
@@ -45,6 +46,16 @@ class PolicyLinearization:
         )
         self._states: np.ndarray | None = None  # (n_traj, T, dX) buffer ("add" mode)
         self._obs: np.ndarray | None = None
+
+    def state_dict(self) -> dict:
+        """The prior's mixture (the next fit's warm start) and generator, and
+        the sample buffer."""
+        return {"prior": self.prior.state_dict(), "states": optional(self._states), "obs": optional(self._obs)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.prior.load_state_dict(state["prior"])
+        self._states = optional(state["states"])
+        self._obs = optional(state["obs"])
 
     def add_samples(self, X: np.ndarray, O: np.ndarray) -> None:
         """Store the new samples' states ``(N, T, dX)`` and observations ``(N, T, dO)``."""

@@ -22,6 +22,7 @@ from memgps.algorithms.local_models import DynamicsModels, evaluate_costs, kl_st
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
 from memgps.core.lqr import QuadraticTerm, TrajOptReport, adapt_step_multiplier
+from memgps.core.state import optional, record_from_state, record_state, value_from_state, value_state
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
 from memgps.timing import Stopwatch
@@ -68,6 +69,23 @@ class TrajOptAlgorithm:
         self.step_mult = np.full(M, trajopt.initial_step_mult)
         self.previous: LocalModel | None = None
         self.clock = Stopwatch()
+
+    def state_dict(self) -> dict:
+        """Everything the next iteration needs, as a state tree (see :mod:`memgps.core.state`)."""
+        return {
+            "controllers": value_state(self.controllers),
+            "dynamics_models": self.dynamics_models.state_dict(),
+            "eta": self.eta.copy(),
+            "step_mult": self.step_mult.copy(),
+            "previous": optional(self.previous, record_state),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.controllers = value_from_state(LinearGaussianController, state["controllers"])
+        self.dynamics_models.load_state_dict(state["dynamics_models"])
+        self.eta = np.array(state["eta"], dtype=float)
+        self.step_mult = np.array(state["step_mult"], dtype=float)
+        self.previous = optional(state["previous"], lambda s: record_from_state(LocalModel, s))
 
     def iteration(self, samples: SampleBatch) -> dict:
         with self.clock("costs"):

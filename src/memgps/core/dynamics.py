@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from memgps.core.gmm import GaussianMixture, fit_gmm, num_clusters_for
+from memgps.core.state import generator_state, optional, set_generator_state
 
 
 def _sym(a: np.ndarray) -> np.ndarray:
@@ -203,9 +204,24 @@ def fit_dynamics(
         raise ValueError(f"fit_dynamics needs at least 2 time steps; got T={T}")
     check_finite("X", X)
     check_finite("U", U)
+    if not (np.isfinite(regularization) and regularization >= 0):
+        raise ValueError(f"regularization must be finite and >= 0; got {regularization}")
+    if not (np.isfinite(initial_state_var) and initial_state_var > 0):
+        raise ValueError(f"initial_state_var must be finite and > 0; got {initial_state_var}")
     Z = np.swapaxes(transition_points(X, U), 0, 1)  # (T-1, N, D)
     mean, covar = map_covariance(Z, prior)
-    F, f, S = condition_gaussian(mean, covar, dX + dU, regularization)
+    try:
+        F, f, S = condition_gaussian(mean, covar, dX + dU, regularization)
+    except np.linalg.LinAlgError:
+        F = None
+    if F is None or not (np.all(np.isfinite(F)) and np.all(np.isfinite(S))):
+        # Without a prior, samples that agree at some step make the [x; u]
+        # covariance singular there; only the ridge can make it invertible.
+        raise ValueError(
+            f"the covariance of [x_t; u_t] is singular (regularization={regularization}, "
+            f"{'with' if prior is not None else 'without'} a prior): the {N} samples do not vary "
+            "enough to fit dynamics; use regularization > 0 (e.g. 1e-6) or a prior"
+        )
     Fm = np.zeros((T, dX, dX + dU))
     fv = np.zeros((T, dX))
     dyn_covar = np.zeros((T, dX, dX))
@@ -256,6 +272,17 @@ class GMMPrior:
         )
         return self.gmm
 
+    def state_dict(self) -> dict:
+        """The fitted mixture (the next fit's warm start) and the generator."""
+        return {
+            "mixture": optional(self.gmm, GaussianMixture.state_dict),
+            "rng": generator_state(self._rng),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.gmm = optional(state["mixture"], GaussianMixture.from_state_dict)
+        set_generator_state(self._rng, state["rng"])
+
     def query(self, points: np.ndarray) -> NIWPrior:
         """The prior at each step, from that step's points ``(..., N, D)``.
 
@@ -293,6 +320,14 @@ class DynamicsPriorGMM:
         self._buffer = pts if self._buffer is None else np.concatenate([self._buffer, pts])
         self._buffer = self._buffer[-self.max_trajectories :]
         self.gmm.fit(self._buffer.reshape(-1, self._buffer.shape[-1]))
+
+    def state_dict(self) -> dict:
+        """The trajectory buffer and the mixture fitted to it."""
+        return {"buffer": optional(self._buffer), "gmm": self.gmm.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._buffer = optional(state["buffer"], lambda b: np.array(b, dtype=float))
+        self.gmm.load_state_dict(state["gmm"])
 
     @property
     def num_trajectories(self) -> int:

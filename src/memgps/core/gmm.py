@@ -36,6 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack
 
+from memgps.core.state import value_state
+
 LOG_2PI = np.log(2.0 * np.pi)
 RESPONSIBILITY_FLOOR = 1e-8
 
@@ -79,6 +81,21 @@ class GaussianMixture:
 
     def log_likelihood(self, Z: np.ndarray) -> float:
         return float(np.sum(_logsumexp_rows(self.log_joint(Z))))
+
+    def state_dict(self) -> dict:
+        """The mixture as a state tree (see :mod:`memgps.core.state`)."""
+        return value_state(self)
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> GaussianMixture:
+        return cls(
+            weights=np.array(state["weights"], dtype=float),
+            means=np.array(state["means"], dtype=float),
+            covars=np.array(state["covars"], dtype=float),
+            chol=np.array(state["chol"], dtype=float),
+            num_points=int(state["num_points"]),
+            iterations=int(state["iterations"]),
+        )
 
     def moments(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and covariance of the mixture re-weighted by ``weights``.
@@ -216,8 +233,15 @@ def fit_gmm(
         iterations ran).
     """
     Z = np.asarray(Z, dtype=float)
-    if Z.ndim != 2:
-        raise ValueError(f"Z must be (N, D); got shape {Z.shape}")
+    if Z.ndim != 2 or Z.shape[0] < 1 or Z.shape[1] < 1:
+        raise ValueError(f"Z must be (N, D) with at least one point and one dimension; got shape {Z.shape}")
+    if not (np.isfinite(reg) and reg >= 0):
+        # A negative ridge would make the covariances indefinite.
+        raise ValueError(f"reg must be finite and >= 0; got {reg}")
+    if not (np.isfinite(tol) and tol >= 0):
+        raise ValueError(f"tol must be finite and >= 0; got {tol}")
+    if int(max_iterations) < 1:
+        raise ValueError(f"max_iterations must be >= 1; got {max_iterations}")
     if not np.all(np.isfinite(Z)):
         bad = np.argwhere(~np.isfinite(Z))[0]
         raise ValueError(f"Z has non-finite entries (first at point {bad[0]}, dimension {bad[1]})")

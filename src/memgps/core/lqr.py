@@ -422,12 +422,12 @@ def solve_kl_constrained(
             Lagrange-multiplier term already folded in).
         dynamics: fitted dynamics ``(B, ...)``.
         reference: the controller the KL is measured against, ``(B, ...)``.
-        kl_target: ``epsilon`` per condition, ``(B,)`` or scalar, ``> 0``.
-        eta0: warm start per condition.
+        kl_target: ``epsilon`` per condition, ``(B,)`` or scalar, finite and ``> 0``.
+        eta0: warm start per condition, finite and ``> 0`` (clipped to the bracket).
         policy_term: the BADMM ``nu_t KL(p || pi)`` term, or ``None``.
         reference_term: ``kl_penalty_term(reference)`` if already computed
             (BADMM solves against the same reference several times).
-        eta_min, eta_max: the search bracket.
+        eta_min, eta_max: the search bracket, ``0 < eta_min < eta_max < inf``.
         tol: relative tolerance on the KL.
         max_iterations: eta values tried per condition at most.
         pd_initial_increase: first increment of eta when ``Q_uu`` is not
@@ -442,7 +442,9 @@ def solve_kl_constrained(
         is always finite.
 
     Raises:
-        ValueError: non-finite or mis-shaped inputs (naming the field).
+        ValueError: non-finite or mis-shaped inputs, a dynamics covariance
+            that is not positive semi-definite, or search settings out of
+            range (naming the argument).
     """
     unbatched = reference.K.ndim == 3
     if unbatched:
@@ -456,10 +458,9 @@ def solve_kl_constrained(
     B, T, dU, dX = reference.K.shape
     D = dX + dU
     _check_inputs(cost, dynamics, reference, policy_term, B, T, D)
-    target = np.broadcast_to(np.asarray(kl_target, float), (B,)).copy()
-    if np.any(~(target > 0)):
-        raise ValueError(f"kl_target must be > 0 for every condition; got {target}")
-    eta = np.clip(np.broadcast_to(np.asarray(eta0, float), (B,)).copy(), eta_min, eta_max)
+    _check_search_settings(eta_min, eta_max, tol, max_iterations, pd_initial_increase)
+    target = _per_condition_values("kl_target", kl_target, B)
+    eta = np.clip(_per_condition_values("eta0", eta0, B), eta_min, eta_max)
 
     kl_term = kl_penalty_term(reference) if reference_term is None else reference_term
     pol_terms = None
@@ -623,6 +624,47 @@ def _merge(old: LinearGaussianController, new: LinearGaussianController, rows: n
     return LinearGaussianController(*fields)
 
 
+def _per_condition_values(name: str, value, B: int) -> np.ndarray:
+    """``value`` (a scalar or ``(B,)``) as ``(B,)``, each finite and ``> 0``."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim > 1 or (arr.ndim == 1 and arr.shape[0] != B):
+        raise ValueError(f"{name} must be a scalar or have one entry per condition, shape ({B},); got shape {arr.shape}")
+    arr = np.broadcast_to(arr, (B,)).copy()
+    bad = ~(np.isfinite(arr) & (arr > 0))
+    if bad.any():
+        b = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name} must be finite and > 0 for every condition; got {arr[b]} for condition {b}")
+    return arr
+
+
+def _check_search_settings(eta_min, eta_max, tol, max_iterations, pd_initial_increase) -> None:
+    # Each of these can otherwise stall the search: log(0), an empty bracket,
+    # or a PD repair that never leaves a non-finite eta.
+    for name, value in (("eta_min", eta_min), ("eta_max", eta_max), ("tol", tol),
+                        ("pd_initial_increase", pd_initial_increase)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be finite and > 0; got {value}")
+    if not eta_min < eta_max:
+        raise ValueError(f"eta_min must be < eta_max; got eta_min={eta_min}, eta_max={eta_max}")
+    if int(max_iterations) < 1:
+        raise ValueError(f"max_iterations must be >= 1; got {max_iterations}")
+
+
+def _check_covariance(name: str, covar: np.ndarray) -> None:
+    """Symmetric positive semi-definite up to round-off, else ``ValueError``."""
+    if not np.allclose(covar, np.swapaxes(covar, -1, -2), rtol=1e-8, atol=1e-12):
+        raise ValueError(f"{name} must be symmetric")
+    eig = np.linalg.eigvalsh(covar)
+    scale = np.maximum(np.abs(eig).max(axis=-1, keepdims=True), 1e-300)
+    bad = eig < -1e-8 * scale
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad.any(axis=-1))[0])
+        raise ValueError(
+            f"{name} must be positive semi-definite; at index {index} its smallest eigenvalue is "
+            f"{eig[index].min():.3g}"
+        )
+
+
 def _check_inputs(cost, dynamics, reference, policy_term, B, T, D) -> None:
     if cost.C.shape != (B, T, D, D) or cost.c.shape != (B, T, D):
         raise ValueError(
@@ -634,6 +676,8 @@ def _check_inputs(cost, dynamics, reference, policy_term, B, T, D) -> None:
     check_finite("cost.C", cost.C)
     check_finite("cost.c", cost.c)
     dynamics.check_finite()
+    _check_covariance("dynamics.covar", dynamics.covar)
+    _check_covariance("dynamics.x0_covar", dynamics.x0_covar)
     for f in ("K", "k", "covar", "precision", "chol"):
         check_finite(f"reference.{f}", getattr(reference, f))
     if policy_term is not None:

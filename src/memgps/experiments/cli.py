@@ -12,11 +12,15 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
+from memgps.errors import RunFolderError
 from memgps.experiments.config import METHODS, ConfigError, resolve
+from memgps.experiments.run_folder import RESULTS_FILE
+from memgps.experiments.signals import exit_code, signals_interrupt
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -35,42 +39,102 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _default_out(task: str, method: str, seed: int) -> Path:
+    from memgps.experiments.run_folder import RunFolder
+
     base = Path("runs") / f"{task}-{method}-seed{seed}"
     path, k = base, 1
-    while (path / "results.json").exists():
+    while RunFolder(path).holds_run():
         path = base.with_name(f"{base.name}-{k}")
         k += 1
     return path
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    from memgps.experiments.runner import RESULTS_FILE, train
+def _resume_conflicts(args: argparse.Namespace) -> list[str]:
+    """Flags that make no sense with ``--resume`` (the run keeps its own config)."""
+    flags = {"--task": args.task, "--method": args.method, "--seed": args.seed, "--iterations": args.iterations,
+             "--samples": args.samples, "--config": args.config, "--out": args.out, "--overwrite": args.overwrite}
+    return [flag for flag, value in flags.items() if value not in (None, False)]
 
-    config = resolve(_overrides(args), args.config)
-    out = Path(args.out) if args.out else _default_out(config.task, config.method, config.seed)
-    if (out / RESULTS_FILE).exists() and not args.overwrite:
-        print(f"error: {out} already holds a run (results.json); pass --overwrite or another --out", file=sys.stderr)
-        return 2
-    print(f"memgps: training {config.task}/{config.method} seed {config.seed} for {config.iterations} iterations -> {out}")
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from memgps.experiments import runner
+
+    if args.resume is not None:
+        conflicts = _resume_conflicts(args)
+        if conflicts:
+            print(f"error: --resume continues a run with its own config.toml; drop {', '.join(conflicts)}", file=sys.stderr)
+            return 2
+        out = Path(args.resume)
+        config = runner.load_run_config(out)
+        if _is_complete(out, config):
+            print(f"memgps: {out} is complete ({config.iterations} iterations); nothing to resume")
+            return 0
+        mode = "resume"
+    else:
+        config = resolve(_overrides(args), args.config)
+        out = Path(args.out) if args.out else _default_out(config.task, config.method, config.seed)
+        mode = "overwrite" if args.overwrite else "new"
+    verb = "resuming" if mode == "resume" else "training"
+    print(f"memgps: {verb} {config.task}/{config.method} seed {config.seed} for {config.iterations} iterations -> {out}")
+    run = None
     try:
-        results = train(config, out, progress=not args.no_progress, plots=not args.no_plots)
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: results of the finished iterations are in {out / RESULTS_FILE}", file=sys.stderr)
-        return 130
+        with runner.open_run(config, out, mode=mode, progress=not args.no_progress, plots=not args.no_plots) as run:
+            results = run.run()
+    except KeyboardInterrupt as exc:
+        print(f"\n{_stopped(out, run, config)}", file=sys.stderr)
+        return exit_code(exc)
+    except RunFolderError:
+        raise
+    except Exception as exc:
+        if run is None or os.environ.get("MEMGPS_DEBUG"):
+            raise
+        print(f"error: the run failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(_where_results_are(out, run, config), file=sys.stderr)
+        return 1
     final = results["final"]
     print(
         "final distance per condition: "
         + " ".join(f"{d:.4f}" for d in final["distance"])
         + f"  (success {sum(final['success'])}/{len(final['success'])}, {results['wall_s']:.1f} s)"
     )
-    print(f"results: {out / RESULTS_FILE}; plots: {out / 'distance_vs_samples.png'}, {out / 'trajectories.png'}")
+    print(f"results: {out / RESULTS_FILE}")
+    if not args.no_plots:
+        print(f"plots: {out / 'distance_vs_samples.png'}, {out / 'cost_vs_samples.png'}, {out / 'trajectories.png'}")
     return 0
+
+
+def _is_complete(out: Path, config) -> bool:
+    from memgps.experiments.runner import load_results
+
+    if not (out / RESULTS_FILE).is_file():
+        return False
+    results = load_results(out)
+    return results.get("status") == "complete" and len(results["iterations"]) >= config.iterations
+
+
+def _stopped(out: Path, run, config) -> str:
+    """What a stopped ``memgps train`` left behind, in one line."""
+    if run is None:
+        return "interrupted before the run started; nothing was written"
+    return "interrupted: " + _where_results_are(out, run, config)
+
+
+def _where_results_are(out: Path, run, config) -> str:
+    if run.restored:
+        return f"the run stopped before its first iteration finished; the run it was replacing is back in {out}"
+    done = run.finished_iterations
+    if done == 0:
+        return f"the run stopped before its first iteration finished; {out / RESULTS_FILE} records why"
+    return (
+        f"{done} of {config.iterations} iterations are in {out / RESULTS_FILE}; "
+        f"continue with: memgps train --resume {out}"
+    )
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from memgps.experiments.plots import plot_run
 
-    for path in plot_run(args.run_dir):
+    for path in plot_run(args.run_dir):  # errors (a damaged results.json, no iteration) name the file
         print(path)
     return 0
 
@@ -84,17 +148,18 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from memgps.experiments.sweep import parse_seeds, run_sweep
+    from memgps.experiments.sweep import parse_seeds, run_sweep, sweep_task
 
     try:
         seeds = parse_seeds(args.seeds)
     except ValueError as exc:
         print(f"error: --seeds: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out or f"runs/sweep-{args.task}")
     overrides = _overrides(args)
+    task = sweep_task(args.task, overrides, args.config)
+    out = Path(args.out or f"runs/sweep-{task}")
     summary = run_sweep(
-        task=args.task,
+        task=task,
         methods=args.methods,
         seeds=seeds,
         out_dir=out,
@@ -109,7 +174,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     print(format_summary(summary))
     print(f"summary: {out / 'summary.json'}, {out / 'summary.md'}, {out / 'comparison.png'}")
-    return 0
+    return 0 if all(r["status"] == "complete" for r in summary) else 1
 
 
 def cmd_config(args: argparse.Namespace) -> int:
@@ -131,19 +196,27 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--samples", type=int, help="samples per condition per iteration (default 5)")
         p.add_argument("--config", help="TOML file of settings (see docs/configuration.md)")
 
+    task_help = "task name (memgps tasks lists them; default: the --config file's task, else nav2d)"
     train = sub.add_parser("train", help="train one method on one task")
-    train.add_argument("--task", default="nav2d", help="task name (memgps tasks lists them; default nav2d)")
+    train.add_argument("--task", default=None, help=task_help)
     train.add_argument("--method", choices=METHODS, default=None, help="default: memory")
     train.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     train.add_argument("--out", help="run folder (default runs/TASK-METHOD-seedN)")
-    train.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    train.add_argument(
+        "--overwrite", action="store_true",
+        help="replace the run in --out (it is deleted once the new run has finished its first iteration)",
+    )
+    train.add_argument(
+        "--resume", metavar="DIR", default=None,
+        help="continue the stopped (interrupted, killed or failed) run in DIR from its last finished iteration",
+    )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("--no-plots", action="store_true", help="do not draw the plots")
     common(train)
     train.set_defaults(func=cmd_train)
 
     sweep = sub.add_parser("sweep", help="train several methods and seeds, in parallel, and compare")
-    sweep.add_argument("--task", default="nav2d")
+    sweep.add_argument("--task", default=None, help=task_help)
     sweep.add_argument("--methods", nargs="+", choices=METHODS, default=["memory", "feedforward"])
     sweep.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
     sweep.add_argument("--workers", type=int, default=2, help="parallel runs (local backend)")
@@ -166,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.set_defaults(func=cmd_plot)
 
     config = sub.add_parser("config", help="print the resolved configuration of a run as TOML")
-    config.add_argument("--task", default="nav2d")
+    config.add_argument("--task", default=None, help=task_help)
     config.add_argument("--method", choices=METHODS, default=None)
     config.add_argument("--seed", type=int, default=None)
     config.add_argument("--describe", action="store_true", help="print the reference of every setting (markdown)")
@@ -179,12 +252,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or 0)
-    except (ConfigError, FileNotFoundError) as exc:
+        with signals_interrupt():
+            args = build_parser().parse_args(argv)
+            return int(args.func(args) or 0)
+    except (ConfigError, RunFolderError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:  # before or after a run (a run's own interrupt is handled in cmd_train)
+        print("\ninterrupted", file=sys.stderr)
+        return exit_code(exc)
 
 
 if __name__ == "__main__":  # pragma: no cover

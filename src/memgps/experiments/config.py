@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import tomllib
 import types
 import typing
@@ -82,6 +83,8 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}; got {self.method!r}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0; got {self.seed}")
         if self.iterations < 1:
             raise ValueError(f"iterations must be >= 1; got {self.iterations}")
         if self.torch_threads < 1:
@@ -135,6 +138,8 @@ def _convert(value: Any, hint: Any, where: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where} must be a number; got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} must be a finite number; got {value!r}")
         return float(value)
     if hint is str:
         if not isinstance(value, str):
@@ -205,13 +210,7 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
 
     layers: list[Mapping[str, Any]] = []
     if file is not None:
-        path = Path(file)
-        if not path.is_file():
-            raise ConfigError(f"config file {str(path)!r} does not exist")
-        try:
-            layers.append(tomllib.loads(path.read_text()))
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from exc
+        layers.append(read_toml(file, "config file"))
     if overrides:
         layers.append(overrides)
     user: dict[str, Any] = {}
@@ -222,16 +221,48 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
     data = merge(task_defaults(task, method), user)
     data.setdefault("task", task)
     data.setdefault("method", method)
-    return from_dict(RunConfig, data)
+    config = from_dict(RunConfig, data)
+    check_task_options(config)
+    return config
+
+
+def check_task_options(config: RunConfig) -> None:
+    """Build the task once, so that bad ``task_options`` (a zero ``dt``, a
+    horizon of 1, ...) are errors when the config is loaded, not in a run."""
+    from memgps.tasks.registry import build_task
+
+    build_task(config.task, config.task_options)
+
+
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """Parse a TOML file; every failure is a :class:`ConfigError` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        reason = "is a folder, not a file" if path.is_dir() else "does not exist"
+        raise ConfigError(f"{what} {str(path)!r} {reason}")
+    try:
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{what} {str(path)!r} is not UTF-8 text (byte {exc.start}); TOML files must be UTF-8") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} {str(path)!r} is not valid TOML: {exc}") from exc
+    except OSError as exc:
+        raise ConfigError(f"{what} {str(path)!r} cannot be read: {exc.strerror or exc}") from exc
 
 
 def save_config(config: RunConfig, path: str | Path) -> None:
-    Path(path).write_text(tomli_w.dumps(to_dict(config)))
+    from memgps.core.state import write_atomic
+
+    write_atomic(path, tomli_w.dumps(to_dict(config)))
 
 
 def load_config(path: str | Path) -> RunConfig:
-    """Read a resolved ``config.toml`` (as written by a run) back."""
-    return from_dict(RunConfig, tomllib.loads(Path(path).read_text()))
+    """Read a resolved ``config.toml`` (as written by a run) back; errors name the file."""
+    data = read_toml(path, "run config")
+    try:
+        return from_dict(RunConfig, data)
+    except ConfigError as exc:
+        raise ConfigError(f"run config {str(path)!r}: {exc}") from exc
 
 
 # --------------------------------------------------------------------------- #

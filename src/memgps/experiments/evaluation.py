@@ -112,7 +112,7 @@ def rollout_policy_in_env(
         The :class:`EpisodeResult`, whose ``distance`` and ``success`` are the
         task metric.
     """
-    options = None if condition is None else {"condition": int(condition)}
+    options = None if condition is None else {"condition": condition}  # the env checks it
     obs, info = env.reset(seed=seed, options=options)
     policy.reset()
     states, observations, actions, memory = [], [], [], []

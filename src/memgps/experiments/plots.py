@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -28,18 +27,21 @@ COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
 def plot_run(run_dir: str | Path) -> list[Path]:
     """Draw both figures of ``run_dir``; returns their paths."""
-    from memgps.experiments.config import load_config
-    from memgps.experiments.runner import CONFIG_FILE, RESULTS_FILE, ROLLOUTS_FILE
+    from memgps.experiments.runner import ROLLOUTS_FILE, load_results, load_run_config
 
     run_dir = Path(run_dir)
-    results = json.loads((run_dir / RESULTS_FILE).read_text())
+    results = load_results(run_dir)
+    if not results["iterations"]:
+        from memgps.errors import RunFolderError
+
+        raise RunFolderError(f"{run_dir} has no finished iteration to plot (status {results.get('status')!r})")
     paths = [
         plot_distance_vs_samples(results, run_dir / "distance_vs_samples.png"),
         plot_cost_vs_samples(results, run_dir / "cost_vs_samples.png"),
     ]
     rollouts = run_dir / ROLLOUTS_FILE
     if rollouts.is_file():
-        config = load_config(run_dir / CONFIG_FILE)
+        config = load_run_config(run_dir)
         from memgps.tasks.registry import build_task
 
         task = build_task(config.task, config.task_options)

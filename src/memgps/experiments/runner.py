@@ -6,18 +6,27 @@ The loop reads like the paper's algorithm::
         samples = sample_teachers(...)        # run each teacher p_i(u|x)
         algorithm.iteration(samples)          # fit dynamics, optimize teachers, train policy
         evaluate(policy)                      # noise-free rollout from each condition
-        log(...)                              # results.json, progress.csv, policy.pt
+        log(...)                              # results.json, progress.csv, policy.pt, checkpoint.npz
 
 A run folder holds
 
 * ``config.toml`` -- the resolved configuration;
 * ``results.json`` -- per-iteration results (rewritten atomically after every
-  iteration, so an interrupted run leaves a valid file of what it finished);
+  iteration, so a stopped run leaves a valid file of what it finished);
+  ``"status"`` is ``"running"``, ``"complete"``, ``"interrupted"`` (Ctrl-C,
+  SIGTERM, SIGHUP) or ``"failed"`` (with ``"error"``);
 * ``progress.csv`` -- the same per-iteration distances as a table;
 * ``policy.pt`` -- the latest policy (memory and feedforward runs);
 * ``final_rollouts.npz`` -- the evaluation rollouts of the latest iteration;
-* ``distance_vs_samples.png``, ``trajectories.png`` -- the paper's plots,
-  drawn from the files above only (:mod:`memgps.experiments.plots`).
+* ``checkpoint.npz`` -- everything the next iteration needs (the
+  algorithm's state tree, the generators, the results so far), written last
+  in every iteration: :func:`resume` continues from it with the numbers an
+  uninterrupted run would have given;
+* ``distance_vs_samples.png``, ``cost_vs_samples.png``, ``trajectories.png``
+  -- the paper's plots, drawn from the files above only
+  (:mod:`memgps.experiments.plots`);
+* ``.lock`` (and, while a run replaces another, ``.replaced/``): see
+  :mod:`memgps.experiments.run_folder`.
 """
 
 from __future__ import annotations
@@ -25,8 +34,9 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -36,25 +46,26 @@ from memgps.algorithms.local_models import layout_for
 from memgps.algorithms.trajopt import TrajOptAlgorithm, summarize_reports
 from memgps.core.lingauss import LinearGaussianController
 from memgps.core.memory import MemoryLayout, pad_controller
-from memgps.experiments.config import RunConfig, load_config, save_config
+from memgps.core.state import generator_state, load_tree, save_tree, set_generator_state, write_atomic
+from memgps.errors import RunFolderError
+from memgps.experiments.config import RunConfig, load_config, save_config, to_dict
 from memgps.experiments.diagnostics import iteration_diagnostics
 from memgps.experiments.evaluation import TrainedPolicy
+from memgps.experiments.run_folder import (  # noqa: F401  (the file names are part of this module's API)
+    CHECKPOINT_FILE,
+    CONFIG_FILE,
+    POLICY_FILE,
+    PROGRESS_FILE,
+    RESULTS_FILE,
+    ROLLOUTS_FILE,
+    RunFolder,
+)
+from memgps.experiments.signals import signals_interrupt
 from memgps.sampling import run_augmented, run_policy, sample_teachers
 from memgps.tasks.base import Task
 from memgps.tasks.registry import build_task
 
-CONFIG_FILE = "config.toml"
-RESULTS_FILE = "results.json"
-PROGRESS_FILE = "progress.csv"
-POLICY_FILE = "policy.pt"
-ROLLOUTS_FILE = "final_rollouts.npz"
-
-
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
+CHECKPOINT_FORMAT = 1
 
 
 def initial_teachers(task: Task, layout: MemoryLayout, memory_action_var: float) -> LinearGaussianController:
@@ -113,104 +124,322 @@ def evaluate(config: RunConfig, task: Task, layout: MemoryLayout, algorithm, net
     return X, O
 
 
-def train(config: RunConfig, out_dir: str | Path, *, progress: bool = True, plots: bool = True) -> dict[str, Any]:
+def train(
+    config: RunConfig,
+    out_dir: str | Path,
+    *,
+    progress: bool = True,
+    plots: bool = True,
+    resume: bool = False,
+    overwrite: bool = False,
+) -> dict[str, Any]:
     """Run ``config`` and write its folder ``out_dir`` (see the module docstring).
 
-    Returns the results (the content of ``results.json``). On Ctrl-C the
-    results of the finished iterations are written, with ``"status":
-    "interrupted"``, and ``KeyboardInterrupt`` is raised again.
+    Args:
+        config: the run.
+        out_dir: its folder. Without ``resume`` or ``overwrite`` it must not
+            hold a run yet.
+        progress: show a progress bar.
+        plots: draw the plots at the end (also when the run stops early).
+        resume: continue the run in ``out_dir`` (made with ``config``) from
+            its last finished iteration.
+        overwrite: replace the run in ``out_dir``.
+
+    Returns:
+        The results (the content of ``results.json``).
+
+    Raises:
+        KeyboardInterrupt: Ctrl-C, or SIGTERM / SIGHUP as
+            :class:`~memgps.experiments.signals.Terminated`, after the finished
+            iterations are saved with ``"status": "interrupted"``.
+        RunFolderError: the folder is locked by another run, holds a run
+            (without ``resume`` / ``overwrite``), is not writable, or cannot
+            be resumed.
+        Exception: whatever failed inside the run, after the finished
+            iterations are saved with ``"status": "failed"`` and the error.
     """
+    if resume and overwrite:
+        raise ValueError("pass resume=True or overwrite=True, not both")
+    mode = "resume" if resume else "overwrite" if overwrite else "new"
+    with open_run(config, out_dir, mode=mode, progress=progress, plots=plots) as run:
+        return run.run()
+
+
+def resume(out_dir: str | Path, *, progress: bool = True, plots: bool = True) -> dict[str, Any]:
+    """Continue the run in ``out_dir`` with its own ``config.toml``."""
+    return train(load_run_config(out_dir), out_dir, progress=progress, plots=plots, resume=True)
+
+
+def load_run_config(run_dir: str | Path) -> RunConfig:
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        raise RunFolderError(f"{path} does not exist: is {str(run_dir)!r} a memgps run folder?")
+    return load_config(path)
+
+
+@contextmanager
+def open_run(
+    config: RunConfig, out_dir: str | Path, *, mode: str = "new", progress: bool = True, plots: bool = True
+) -> Iterator[Run]:
+    """The :class:`Run` of ``config`` in ``out_dir``, with the folder locked,
+    SIGTERM / SIGHUP raising like Ctrl-C, and BLAS limited to the run's threads."""
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(limits=config.blas_threads, user_api="blas"):
-        return _train(config, out_dir, progress, plots)
+    with signals_interrupt(), RunFolder(out_dir, mode) as folder:
+        with threadpool_limits(limits=config.blas_threads, user_api="blas"):
+            yield Run(config, folder, progress=progress, plots=plots)
 
 
-def _train(config: RunConfig, out_dir: str | Path, progress: bool, plots: bool) -> dict[str, Any]:
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    task = build_task(config.task, config.task_options)
-    layout = layout_for(task, config.memory_dim)
-    save_config(config, out / CONFIG_FILE)
-    algorithm, network = build_algorithm(config, task, layout)
-    rng = np.random.default_rng(np.random.SeedSequence(config.seed).spawn(1)[0])
-    M, N = task.num_conditions, config.sampling.samples_per_condition
-    conditions = np.arange(M)
-    thresholds = task.thresholds(conditions)
-    results: dict[str, Any] = {
+class Run:
+    """One training run writing its (locked) folder; :meth:`run` runs it.
+
+    After :meth:`run` returns or raises, ``results`` holds what was saved
+    and ``restored`` says whether the run stopped before its first iteration
+    and the run it was replacing came back (``--overwrite``).
+    """
+
+    def __init__(self, config: RunConfig, folder: RunFolder, *, progress: bool = True, plots: bool = True):
+        self.config = config
+        self.folder = folder
+        self.progress = progress
+        self.plots = plots
+        self.task: Task | None = None
+        self.algorithm = self.network = None
+        self.rng = np.random.default_rng(np.random.SeedSequence(config.seed).spawn(1)[0])
+        self.results = _new_results(config)
+        self.timing = {"sampling": 0.0, "evaluation": 0.0, "wall": 0.0}  # earlier sessions' wall time in "wall"
+        self.restored = False
+        self._start = time.perf_counter()
+        self._bar = None
+
+    def _setup(self) -> None:
+        """Build the task, the algorithm and the network."""
+        self.task = build_task(self.config.task, self.config.task_options)
+        self.layout = layout_for(self.task, self.config.memory_dim)
+        self.algorithm, self.network = build_algorithm(self.config, self.task, self.layout)
+        self.results["conditions"] = self.task.condition_names()
+        self.results["thresholds"] = self.task.thresholds(np.arange(self.task.num_conditions)).tolist()
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> dict[str, Any]:
+        resuming = self.folder.mode == "resume"
+        if resuming:
+            # Errors here leave the folder as it was: nothing is written yet.
+            self._setup()
+            self._restore()
+        try:
+            if not resuming:
+                self._setup()
+                save_config(self.config, self.folder.file(CONFIG_FILE))
+            self._start = time.perf_counter()
+            self.results["status"] = "running"
+            self.results.pop("error", None)
+            first = self.finished_iterations
+            self._bar = _progress_bar(self.config, self.progress, first)
+            for iteration in range(first, self.config.iterations):
+                self._iteration(iteration)
+                self.folder.discard_replaced()  # the new run has a checkpoint now
+        except KeyboardInterrupt:
+            self._stop("interrupted", None)
+            raise
+        except Exception as exc:
+            self._stop("failed", exc)
+            raise
+        self._finish("complete")
+        return self.results
+
+    @property
+    def finished_iterations(self) -> int:
+        return len(self.results["iterations"])
+
+    def _iteration(self, iteration: int) -> None:
+        config, task, M = self.config, self.task, self.task.num_conditions
+        t0 = time.perf_counter()
+        samples = sample_teachers(
+            task,
+            self.algorithm.controllers,
+            self.layout,
+            config.sampling.samples_per_condition,
+            self.rng,
+            smooth_noise_sigma=config.sampling.smooth_noise_sigma,
+            renormalize_noise=config.sampling.renormalize_noise,
+        )
+        t1 = time.perf_counter()
+        info = self.algorithm.iteration(samples)
+        t2 = time.perf_counter()
+        states, observations = evaluate(config, task, self.layout, self.algorithm, self.network)
+        conditions = np.arange(M)
+        distance = task.distance(states[..., : task.state_dim], conditions)
+        success = distance < np.asarray(self.results["thresholds"])
+        diagnostics = (
+            {}
+            if self.network is None
+            else iteration_diagnostics(
+                task, self.layout, self.algorithm.controllers, samples, self.network.mean, states, observations
+            )
+        )
+        t3 = time.perf_counter()
+        self.timing["sampling"] += t1 - t0
+        self.timing["evaluation"] += t3 - t2
+        self.results["iterations"].append(
+            {
+                "iteration": iteration,
+                "samples": (iteration + 1) * M * config.sampling.samples_per_condition,
+                "distance": distance.tolist(),
+                "success": success.tolist(),
+                "sample_cost": np.asarray(info["sample_cost"]).tolist(),
+                "step_mult": np.asarray(info["step_mult"]).tolist(),
+                "trajopt": summarize_reports(info["trajopt"]),
+                **_badmm_fields(info),
+                **({"diagnostics": diagnostics} if diagnostics else {}),
+                "iteration_s": round(t3 - t0, 4),
+            }
+        )
+        self.results["final"] = _final(distance, success)
+        self._update_timing()
+        self._write_iteration_files(states)
+        if self._bar is not None:
+            self._bar.update(1)
+            self._bar.set_postfix_str("d=[" + " ".join(f"{d:.3f}" for d in distance) + f"] ok={int(success.sum())}/{M}")
+
+    # ---------------------------------------------------------- stopping
+    def _stop(self, status: str, exc: BaseException | None) -> None:
+        """Save a run that stopped early; before its first iteration, bring
+        back the run it was replacing, if any, instead."""
+        if self.finished_iterations == 0 and self.folder.restore_replaced():
+            self.restored = True
+            if self._bar is not None:
+                self._bar.close()
+            return
+        if exc is not None:
+            self.results["error"] = f"{type(exc).__name__}: {exc}"
+        self._finish(status)
+
+    def _finish(self, status: str) -> None:
+        if self._bar is not None:
+            self._bar.close()
+        self.results["status"] = status
+        self._update_timing()
+        # results.json first: a second Ctrl-C during the plots loses only plots.
+        write_atomic(self.folder.file(RESULTS_FILE), json.dumps(self.results, indent=1))
+        if self.plots and self.results["iterations"]:
+            from memgps.experiments.plots import plot_run
+
+            plot_run(self.folder.path)
+
+    def _update_timing(self) -> None:
+        self.results["wall_s"] = round(self.timing["wall"] + time.perf_counter() - self._start, 3)
+        self.results["timing_s"] = {
+            "sampling": round(self.timing["sampling"], 4),
+            **(self.algorithm.clock.snapshot() if self.algorithm is not None else {}),
+            "evaluation": round(self.timing["evaluation"], 4),
+        }
+
+    # ------------------------------------------------------- checkpoints
+    def _write_iteration_files(self, states: np.ndarray) -> None:
+        folder, task = self.folder, self.task
+        write_atomic(folder.file(RESULTS_FILE), json.dumps(self.results, indent=1))
+        write_atomic(folder.file(PROGRESS_FILE), _progress_csv(self.results))
+        if self.network is not None:
+            self.network.save(folder.file(POLICY_FILE))
+        buf = io.BytesIO()
+        np.savez(
+            buf,
+            states=states,
+            trace_points=task.trace_points(states[..., : task.state_dim]),
+            memory=states[..., task.state_dim :],
+            iteration=self.finished_iterations - 1,
+        )
+        write_atomic(folder.file(ROLLOUTS_FILE), buf.getvalue())
+        # Last: a run killed before this line resumes from the previous
+        # iteration and redoes this one, identically.
+        save_tree(folder.file(CHECKPOINT_FILE), self.checkpoint())
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The state tree of ``checkpoint.npz``."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config": to_dict(self.config),
+            "results": self.results,
+            "rng": generator_state(self.rng),
+            "torch_rng": _torch_rng_state(self.network),
+            "timing": {
+                "sampling": self.timing["sampling"],
+                "evaluation": self.timing["evaluation"],
+                "wall": self.results["wall_s"],
+                "clock": dict(self.algorithm.clock.totals),
+            },
+            "algorithm": self.algorithm.state_dict(),
+        }
+
+    def _restore(self) -> None:
+        """Load the folder's checkpoint (none: the run stopped in its first
+        iteration, and starts again)."""
+        saved_config = load_run_config(self.folder.path)
+        if not same_config(saved_config, self.config):
+            raise RunFolderError(
+                f"{self.folder.file(CONFIG_FILE)} is another configuration than the one asked for; "
+                "resume the run with its own config (memgps train --resume DIR) or replace it (--overwrite)"
+            )
+        path = self.folder.file(CHECKPOINT_FILE)
+        if not path.exists():
+            return
+        try:
+            state = load_tree(path)
+        except ValueError as exc:
+            raise RunFolderError(f"{exc}; the run cannot be resumed (replace it with --overwrite)") from exc
+        if state.get("format") != CHECKPOINT_FORMAT or state.get("config") != _plain(to_dict(self.config)):
+            raise RunFolderError(f"{path} was not written by this run's configuration; replace the run with --overwrite")
+        try:
+            self._load_checkpoint(state)
+        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
+            raise RunFolderError(f"{path} does not fit this run ({type(exc).__name__}: {exc})") from exc
+
+    def _load_checkpoint(self, state: dict[str, Any]) -> None:
+        self.algorithm.load_state_dict(state["algorithm"])
+        set_generator_state(self.rng, state["rng"])
+        if state["torch_rng"] is not None:
+            import torch
+
+            torch.set_rng_state(torch.from_numpy(np.array(state["torch_rng"], dtype=np.uint8)))
+        self.results = state["results"]
+        timing = state["timing"]
+        self.timing = {"sampling": timing["sampling"], "evaluation": timing["evaluation"], "wall": timing["wall"]}
+        self.algorithm.clock.totals.update(timing["clock"])
+
+
+def same_config(a: RunConfig, b: RunConfig) -> bool:
+    """Equal settings, compared as plain data (a tuple in ``task_options``
+    equals the list a TOML file gives back)."""
+    return _plain(to_dict(a)) == _plain(to_dict(b))
+
+
+def _plain(data: Any) -> Any:
+    return json.loads(json.dumps(data))
+
+
+def _torch_rng_state(network) -> np.ndarray | None:
+    """torch's global generator (policy code may draw from it, e.g. dropout)."""
+    if network is None:
+        return None
+    import torch
+
+    return torch.get_rng_state().numpy().copy()
+
+
+def _new_results(config: RunConfig) -> dict[str, Any]:
+    return {
         "task": config.task,
         "method": config.method,
         "seed": config.seed,
         "status": "running",
-        "conditions": task.condition_names(),
-        "thresholds": thresholds.tolist(),
+        "conditions": [],
+        "thresholds": [],
         "iterations": [],
         "final": None,
         "wall_s": 0.0,
         "timing_s": {},
     }
-    sampling_s = evaluation_s = 0.0
-    bar = _progress_bar(config, progress)
-    try:
-        for iteration in range(config.iterations):
-            t0 = time.perf_counter()
-            samples = sample_teachers(
-                task,
-                algorithm.controllers,
-                layout,
-                N,
-                rng,
-                smooth_noise_sigma=config.sampling.smooth_noise_sigma,
-                renormalize_noise=config.sampling.renormalize_noise,
-            )
-            t1 = time.perf_counter()
-            info = algorithm.iteration(samples)
-            t2 = time.perf_counter()
-            states, observations = evaluate(config, task, layout, algorithm, network)
-            physical = states[..., : task.state_dim]
-            distance = task.distance(physical, conditions)
-            success = distance < thresholds
-            diagnostics = (
-                {}
-                if network is None
-                else iteration_diagnostics(
-                    task, layout, algorithm.controllers, samples, network.mean, states, observations
-                )
-            )
-            t3 = time.perf_counter()
-            sampling_s += t1 - t0
-            evaluation_s += t3 - t2
-            results["iterations"].append(
-                {
-                    "iteration": iteration,
-                    "samples": (iteration + 1) * M * N,
-                    "distance": distance.tolist(),
-                    "success": success.tolist(),
-                    "sample_cost": np.asarray(info["sample_cost"]).tolist(),
-                    "step_mult": np.asarray(info["step_mult"]).tolist(),
-                    "trajopt": summarize_reports(info["trajopt"]),
-                    **_badmm_fields(info),
-                    **({"diagnostics": diagnostics} if diagnostics else {}),
-                    "iteration_s": round(t3 - t0, 4),
-                }
-            )
-            results["final"] = _final(distance, success)
-            results["wall_s"] = round(time.perf_counter() - start, 3)
-            results["timing_s"] = {"sampling": round(sampling_s, 4), **algorithm.clock.snapshot(), "evaluation": round(evaluation_s, 4)}
-            _write_iteration_files(out, results, network, task, states, layout)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(
-                    "d=[" + " ".join(f"{d:.3f}" for d in distance) + f"] ok={int(success.sum())}/{M}"
-                )
-    except KeyboardInterrupt:
-        results["status"] = "interrupted"
-        _finish(out, results, start, plots, bar)
-        raise
-    results["status"] = "complete"
-    _finish(out, results, start, plots, bar)
-    return results
 
 
 def _badmm_fields(info: dict) -> dict[str, Any]:
@@ -226,29 +455,13 @@ def _final(distance: np.ndarray, success: np.ndarray) -> dict[str, Any]:
     return {"distance": distance.tolist(), "success": success.tolist(), "all_success": bool(success.all())}
 
 
-def _progress_bar(config: RunConfig, enabled: bool):
+def _progress_bar(config: RunConfig, enabled: bool, initial: int = 0):
     if not enabled:
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=config.iterations, desc=f"{config.task}/{config.method} seed {config.seed}", unit="it")
-
-
-def _write_iteration_files(out: Path, results: dict, network, task: Task, states: np.ndarray, layout) -> None:
-    write_atomic(out / RESULTS_FILE, json.dumps(results, indent=1))
-    write_atomic(out / PROGRESS_FILE, _progress_csv(results))
-    if network is not None:
-        network.save(out / POLICY_FILE)
-    physical = states[..., : task.state_dim]
-    buf = io.BytesIO()
-    np.savez(
-        buf,
-        states=states,
-        trace_points=task.trace_points(physical),
-        memory=states[..., task.state_dim :],
-        iteration=len(results["iterations"]) - 1,
-    )
-    write_atomic(out / ROLLOUTS_FILE, buf.getvalue())
+    desc = f"{config.task}/{config.method} seed {config.seed}"
+    return tqdm(total=config.iterations, initial=initial, desc=desc, unit="it")
 
 
 def _progress_csv(results: dict) -> str:
@@ -262,43 +475,44 @@ def _progress_csv(results: dict) -> str:
     return buf.getvalue()
 
 
-def _finish(out: Path, results: dict, start: float, plots: bool, bar) -> None:
-    if bar is not None:
-        bar.close()
-    results["wall_s"] = round(time.perf_counter() - start, 3)
-    write_atomic(out / RESULTS_FILE, json.dumps(results, indent=1))
-    if plots and results["iterations"]:
-        from memgps.experiments.plots import plot_run
-
-        plot_run(out)
-
-
 # --------------------------------------------------------------------------- #
 # Reading runs back
 # --------------------------------------------------------------------------- #
 def load_results(run_dir: str | Path) -> dict[str, Any]:
+    """The content of a run folder's ``results.json``; errors name the file."""
     path = Path(run_dir) / RESULTS_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: is {str(run_dir)!r} a memgps run folder?")
-    return json.loads(path.read_text())
+        raise RunFolderError(f"{path} does not exist: is {str(run_dir)!r} a memgps run folder?")
+    try:
+        results = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RunFolderError(f"{path} is not valid JSON ({exc}); it is damaged (empty or truncated?)") from exc
+    if not isinstance(results, dict) or not isinstance(results.get("iterations"), list):
+        raise RunFolderError(f"{path} is not a memgps results file (no list of iterations)")
+    return results
 
 
 def load_policy(run_dir: str | Path) -> TrainedPolicy:
     """The trained policy of a run folder, ready for
     :func:`~memgps.experiments.evaluation.rollout_policy_in_env`."""
     run_dir = Path(run_dir)
-    config_path = run_dir / CONFIG_FILE
-    if not config_path.is_file():
-        raise FileNotFoundError(f"{config_path} does not exist: is {str(run_dir)!r} a memgps run folder?")
-    config = load_config(config_path)
+    config = load_run_config(run_dir)
     if config.method == "trajopt":
         raise ValueError(f"{str(run_dir)!r} is a trajopt run: it trained linear-Gaussian teachers, no policy")
     policy_path = run_dir / POLICY_FILE
     if not policy_path.is_file():
-        raise FileNotFoundError(f"{policy_path} does not exist: the run has not finished an iteration")
+        raise RunFolderError(f"{policy_path} does not exist: the run has not finished an iteration")
     from memgps.policies.gaussian import GaussianMLPPolicy
 
-    task = build_task(config.task, config.task_options)
-    return TrainedPolicy(GaussianMLPPolicy.load(policy_path), layout_for(task, config.memory_dim), config.task)
-
-
+    try:
+        network = GaussianMLPPolicy.load(policy_path)
+    except ValueError as exc:
+        raise RunFolderError(str(exc)) from exc
+    layout = layout_for(build_task(config.task, config.task_options), config.memory_dim)
+    dims = (network.obs_dim, network.action_dim, network.memory_dim)
+    if dims != (layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim):
+        raise RunFolderError(
+            f"{policy_path} (inputs, outputs, memory {dims}) does not belong to the run of {run_dir / CONFIG_FILE} "
+            f"(which needs {(layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim)})"
+        )
+    return TrainedPolicy(network, layout, config.task)

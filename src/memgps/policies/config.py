@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -38,14 +39,18 @@ class PolicyConfig:
     init_weight_std: float = 0.1
 
     def __post_init__(self) -> None:
+        for name in ("init_var", "learning_rate", "weight_decay", "obs_std_floor", "memory_input_scale",
+                     "init_weight_std"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"PolicyConfig.{name} must be finite; got {getattr(self, name)!r}")
         if any(int(h) < 1 for h in self.hidden_sizes):
             raise ValueError(f"PolicyConfig.hidden_sizes must be positive; got {self.hidden_sizes}")
         for name in ("init_var", "learning_rate", "obs_std_floor", "memory_input_scale", "init_weight_std"):
-            if getattr(self, name) <= 0:
+            if not getattr(self, name) > 0:
                 raise ValueError(f"PolicyConfig.{name} must be > 0; got {getattr(self, name)}")
         if self.train_iterations < 1:
             raise ValueError(f"PolicyConfig.train_iterations must be >= 1; got {self.train_iterations}")
         if self.batch_size < 0:
             raise ValueError(f"PolicyConfig.batch_size must be >= 0; got {self.batch_size}")
-        if self.weight_decay < 0:
+        if not self.weight_decay >= 0:
             raise ValueError(f"PolicyConfig.weight_decay must be >= 0; got {self.weight_decay}")

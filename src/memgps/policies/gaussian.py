@@ -191,19 +191,50 @@ class GaussianMLPPolicy:
         self.obs_scale[:n_phys] = 1.0 / std
         self.normalization_frozen = True
 
-    # -------------------------------------------------------- persistence
-    def state(self) -> dict:
-        """Everything needed to rebuild the policy (tensors and plain data)."""
+    # ------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        """Everything training changes, as a state tree (see
+        :mod:`memgps.core.state`): weights, Adam's moments, the minibatch
+        generator, the variance and the input normalization. With it a
+        policy built from the same arguments continues training exactly."""
         return {
-            "obs_dim": self.obs_dim,
-            "action_dim": self.action_dim,
-            "memory_dim": self.memory_dim,
-            "config": asdict(self.config),
-            "seed": self.seed,
-            "net": self.net.state_dict(),
+            "net": {name: _array(t) for name, t in self.net.state_dict().items()},
+            "optimizer": _optimizer_state(self.optimizer),
+            "generator": _array(self._generator.get_state()),
             "variance": self.variance.copy(),
             "obs_shift": self.obs_shift.copy(),
             "obs_scale": self.obs_scale.copy(),
+            "normalization_frozen": self.normalization_frozen,
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict({name: torch.from_numpy(np.array(a)) for name, a in state["net"].items()})
+        _load_optimizer_state(self.optimizer, state["optimizer"])
+        self._generator.set_state(torch.from_numpy(np.array(state["generator"], dtype=np.uint8)))
+        self.variance = np.array(state["variance"], dtype=np.float64)
+        self.obs_shift = np.array(state["obs_shift"], dtype=np.float64)
+        self.obs_scale = np.array(state["obs_scale"], dtype=np.float64)
+        self.normalization_frozen = bool(state["normalization_frozen"])
+        self.updates = int(state["updates"])
+
+    # -------------------------------------------------------- persistence
+    def state(self) -> dict:
+        """What ``policy.pt`` holds: the constructor's arguments, the weights
+        and the normalization, as tensors and plain data only, so that
+        :meth:`load` can use ``torch.load(weights_only=True)``. (Training
+        state, Adam's moments and the generator, lives in run checkpoints.)"""
+        return {
+            "format": POLICY_FILE_FORMAT,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "memory_dim": self.memory_dim,
+            "config": _plain_config(self.config),
+            "seed": self.seed,
+            "net": self.net.state_dict(),
+            "variance": torch.from_numpy(self.variance.copy()),
+            "obs_shift": torch.from_numpy(self.obs_shift.copy()),
+            "obs_scale": torch.from_numpy(self.obs_scale.copy()),
             "normalization_frozen": self.normalization_frozen,
             "updates": self.updates,
         }
@@ -214,9 +245,9 @@ class GaussianMLPPolicy:
         cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
         policy = cls(state["obs_dim"], state["action_dim"], state["memory_dim"], PolicyConfig(**cfg), state["seed"])
         policy.net.load_state_dict(state["net"])
-        policy.variance = np.asarray(state["variance"], dtype=np.float64)
-        policy.obs_shift = np.asarray(state["obs_shift"], dtype=np.float64)
-        policy.obs_scale = np.asarray(state["obs_scale"], dtype=np.float64)
+        policy.variance = _numpy(state["variance"])
+        policy.obs_shift = _numpy(state["obs_shift"])
+        policy.obs_scale = _numpy(state["obs_scale"])
         policy.normalization_frozen = bool(state["normalization_frozen"])
         policy.updates = int(state["updates"])
         return policy
@@ -230,7 +261,68 @@ class GaussianMLPPolicy:
 
     @classmethod
     def load(cls, path: str | Path) -> GaussianMLPPolicy:
-        return cls.from_state(torch.load(Path(path), weights_only=False))
+        """Read a policy written by :meth:`save`.
+
+        Only tensors and plain data are unpickled (``weights_only=True``): a
+        crafted file cannot run code. Raises :class:`ValueError` naming the
+        file if it is empty, truncated, corrupt or not a memgps policy.
+        """
+        path = Path(path)
+        try:
+            state = torch.load(path, weights_only=True)
+        except Exception as exc:  # torch raises many types (pickle, zip, EOF, runtime)
+            raise ValueError(f"{path} is not a readable memgps policy file ({_first_line(exc)})") from exc
+        try:
+            return cls.from_state(state)
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"{path} is not a memgps policy file ({type(exc).__name__}: {_first_line(exc)})") from exc
+
+
+POLICY_FILE_FORMAT = 2
+"""Version of :meth:`GaussianMLPPolicy.state`; 2: tensors only (1 held NumPy arrays)."""
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def _plain_config(config: PolicyConfig) -> dict:
+    cfg = asdict(config)
+    cfg["hidden_sizes"] = [int(h) for h in cfg["hidden_sizes"]]  # a list unpickles under weights_only
+    return cfg
+
+
+def _array(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy().copy()
+
+
+def _numpy(value) -> np.ndarray:
+    return (value.numpy() if torch.is_tensor(value) else np.asarray(value)).astype(np.float64)
+
+
+def _optimizer_state(optimizer: torch.optim.Optimizer) -> dict:
+    """The per-parameter state (for Adam: ``step``, ``exp_avg``, ``exp_avg_sq``),
+    one entry per parameter in order (``None`` before the first step).
+    Hyper-parameters are not saved: they come from the config."""
+    state = optimizer.state_dict()["state"]
+    count = sum(len(g["params"]) for g in optimizer.param_groups)
+    return {
+        "params": [
+            None if i not in state else {k: _array(v) if torch.is_tensor(v) else v for k, v in state[i].items()}
+            for i in range(count)
+        ]
+    }
+
+
+def _load_optimizer_state(optimizer: torch.optim.Optimizer, saved: dict) -> None:
+    current = optimizer.state_dict()
+    state = {
+        i: {k: torch.from_numpy(np.array(v)) if isinstance(v, np.ndarray) else v for k, v in s.items()}
+        for i, s in enumerate(saved["params"])
+        if s is not None
+    }
+    optimizer.load_state_dict({"state": state, "param_groups": current["param_groups"]})
 
 
 def _adam(params, lr: float, weight_decay: float) -> torch.optim.Optimizer:

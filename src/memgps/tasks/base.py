@@ -73,6 +73,23 @@ def as_points(value, name: str, count: int | None = None) -> np.ndarray:
     return arr
 
 
+def check_settings(task, *, horizon_min: int = 2, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = ()) -> None:
+    """Validate a task dataclass's scalar settings, with errors that name them:
+    ``horizon`` an integer ``>= horizon_min`` (dynamics are fitted between
+    consecutive steps), the ``positive`` ones finite and ``> 0``, the
+    ``non_negative`` ones finite and ``>= 0``."""
+    horizon = task.horizon
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < horizon_min:
+        raise ValueError(f"horizon must be an integer >= {horizon_min}; got {horizon!r}")
+    for names, ok, expected in ((positive, lambda v: v > 0, "> 0"), (non_negative, lambda v: v >= 0, ">= 0")):
+        for name in names:
+            value = getattr(task, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not (
+                np.isfinite(value) and ok(value)
+            ):
+                raise ValueError(f"{name} must be a finite number {expected}; got {value!r}")
+
+
 class BatchedSystem(ABC):
     """``B`` independent copies of a task's system, stepped together.
 

@@ -56,12 +56,12 @@ class TaskEnv(gym.Env):
         condition = options.pop("condition", None)
         if options:
             raise ValueError(f"unknown reset options {sorted(options)}; the only option is 'condition'")
+        M = self.task.num_conditions
         if condition is None:
-            condition = int(self.np_random.integers(self.task.num_conditions))
-        if not 0 <= int(condition) < self.task.num_conditions:
-            raise ValueError(
-                f"options['condition'] must be in [0, {self.task.num_conditions}); got {condition}"
-            )
+            condition = int(self.np_random.integers(M))
+        # Integers only: int(1.9) would silently start condition 1.
+        if isinstance(condition, (bool, np.bool_)) or not isinstance(condition, (int, np.integer)) or not 0 <= condition < M:
+            raise ValueError(f"options['condition'] must be an integer in [0, {M}); got {condition!r}")
         self._condition = int(condition)
         self._t = 0
         self._states[:] = 0.0

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
-from memgps.tasks.base import BatchedSystem, Task, as_points
+from memgps.tasks.base import BatchedSystem, Task, as_points, check_settings
 from memgps.tasks.env import TaskEnv
 
 _R = np.sqrt(0.5)
@@ -116,7 +116,11 @@ class Nav2DTask(Task):
     def __post_init__(self):
         starts = as_points(self.starts, "starts")
         target = as_points(self.target, "target", count=1)
-        if self.horizon < 2 or self.horizon % 2:
+        check_settings(
+            self, positive=("dt", "max_speed", "initial_action_var"),
+            non_negative=("position_weight", "switch_weight", "action_weight"),
+        )
+        if self.horizon % 2:
             raise ValueError(f"horizon must be an even number >= 2; got {self.horizon}")
         if not isinstance(self.observe_phase, (bool, np.bool_)):
             raise ValueError(f"observe_phase must be true or false; got {self.observe_phase!r}")

@@ -22,7 +22,7 @@ import numpy as np
 
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
 from memgps.core.initialization import init_lqr
-from memgps.tasks.base import BatchedSystem, Task, as_points
+from memgps.tasks.base import BatchedSystem, Task, as_points, check_settings
 from memgps.tasks.env import TaskEnv
 
 DEFAULT_STARTS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
@@ -83,6 +83,10 @@ class PointMassTask(Task):
     success_threshold = 0.05
 
     def __post_init__(self):
+        check_settings(
+            self, positive=("dt", "initial_action_var"),
+            non_negative=("position_weight", "final_weight", "velocity_weight", "action_weight"),
+        )
         starts = as_points(self.starts, "starts")
         goal = as_points(self.goal, "goal", count=1)
         object.__setattr__(self, "starts", starts)

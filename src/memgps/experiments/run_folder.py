@@ -1,0 +1,179 @@
+"""A run folder: one writer at a time, and never the files of two runs mixed.
+
+* **Lock.** A run holds an exclusive ``fcntl.flock`` on ``.lock`` while it
+  writes the folder. The kernel drops the lock when the process ends, however
+  it ends (``kill -9`` included), so a stale lock cannot block a resume; a
+  second writer gets :class:`~memgps.errors.RunFolderError` at once.
+* **Replacing a run** (``--overwrite``). The old run's files move into
+  ``.replaced/``; the folder then only ever holds the new run's files. Once
+  the new run has finished (and checkpointed) its first iteration,
+  ``.replaced/`` is deleted. If the new run stops before that, in an orderly
+  way (an error, Ctrl-C, SIGTERM), the old run is moved back. After a
+  ``kill -9`` in that window the folder holds the new run's ``config.toml``
+  only; ``.replaced/`` stays until the new run (resumed) finishes an
+  iteration, or another ``--overwrite`` replaces it.
+
+The folder counts as holding a run when it has any of ``config.toml``,
+``results.json`` or ``checkpoint.npz``.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import os
+import shutil
+from pathlib import Path
+from typing import Literal
+
+from memgps.errors import RunFolderError
+
+CONFIG_FILE = "config.toml"
+RESULTS_FILE = "results.json"
+PROGRESS_FILE = "progress.csv"
+POLICY_FILE = "policy.pt"
+ROLLOUTS_FILE = "final_rollouts.npz"
+CHECKPOINT_FILE = "checkpoint.npz"
+LOCK_FILE = ".lock"
+REPLACED_DIR = ".replaced"
+RUN_MARKERS = (CONFIG_FILE, RESULTS_FILE, CHECKPOINT_FILE)
+
+Mode = Literal["new", "overwrite", "resume"]
+
+
+class RunFolder:
+    """The folder of one run, locked by this process between :meth:`open`
+    and :meth:`close` (or as a context manager).
+
+    Args:
+        path: the folder (created if missing).
+        mode: ``"new"`` (refuse a folder that holds a run), ``"overwrite"``
+            (move a run there aside) or ``"resume"`` (the folder must hold a
+            run).
+    """
+
+    def __init__(self, path: str | Path, mode: Mode = "new"):
+        if mode not in ("new", "overwrite", "resume"):
+            raise ValueError(f"mode must be 'new', 'overwrite' or 'resume'; got {mode!r}")
+        self.path = Path(path)
+        self.mode = mode
+        self._lock_fd: int | None = None
+
+    def __enter__(self) -> RunFolder:
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def file(self, name: str) -> Path:
+        return self.path / name
+
+    def holds_run(self) -> bool:
+        return any((self.path / name).exists() for name in RUN_MARKERS)
+
+    @property
+    def replaced(self) -> Path:
+        return self.path / REPLACED_DIR
+
+    # ------------------------------------------------------------------ open
+    def open(self) -> None:
+        """Create and lock the folder, then prepare it for ``mode``."""
+        self._create()
+        self._lock()
+        try:
+            self._prepare()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        if self._lock_fd is not None:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def _create(self) -> None:
+        if self.path.exists() and not self.path.is_dir():
+            raise RunFolderError(f"run folder {str(self.path)!r} is a file; expected a folder (or a path to create)")
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RunFolderError(f"cannot create run folder {str(self.path)!r}: {exc.strerror or exc}") from exc
+
+    def _lock(self) -> None:
+        lock_path = self.path / LOCK_FILE
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise RunFolderError(
+                f"run folder {str(self.path)!r} is not writable ({exc.strerror or exc}); choose another folder"
+            ) from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            if exc.errno in (errno.EAGAIN, errno.EACCES):
+                raise RunFolderError(
+                    f"run folder {str(self.path)!r} is in use by another memgps process (pid {owner}); "
+                    "wait for it to finish or choose another folder"
+                ) from exc
+            raise RunFolderError(f"cannot lock run folder {str(self.path)!r}: {exc.strerror or exc}") from exc
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._lock_fd = fd
+
+    def _prepare(self) -> None:
+        if self.replaced.exists() and (self.path / CHECKPOINT_FILE).exists():
+            # The run that replaced the old one finished an iteration, but was
+            # killed before it could delete it.
+            self.discard_replaced()
+        if self.mode == "new" and self.holds_run():
+            raise RunFolderError(
+                f"run folder {str(self.path)!r} already holds a run; continue it with --resume, "
+                "replace it with --overwrite, or choose another folder"
+            )
+        if self.mode == "resume" and not self.holds_run():
+            raise RunFolderError(f"run folder {str(self.path)!r} holds no run to resume (no {CONFIG_FILE})")
+        if self.mode == "overwrite" and self.holds_run():
+            self._move_aside()
+
+    # ------------------------------------------------------------ replacing
+    def _entries(self) -> list[Path]:
+        """Everything in the folder but the lock and the replaced run."""
+        return [p for p in self.path.iterdir() if p.name not in (LOCK_FILE, REPLACED_DIR)]
+
+    def _move_aside(self) -> None:
+        if self.replaced.exists():
+            # An earlier replacement was killed before its first iteration:
+            # the folder holds that run's config only, .replaced the last run
+            # with results. Keep the latter.
+            self._remove(self._entries())
+            return
+        self.replaced.mkdir()
+        for entry in self._entries():
+            entry.rename(self.replaced / entry.name)
+
+    def restore_replaced(self) -> bool:
+        """Put the replaced run back (removing the new run's files); returns
+        whether there was one."""
+        if not self.replaced.is_dir():
+            return False
+        self._remove(self._entries())
+        for entry in self.replaced.iterdir():
+            entry.rename(self.path / entry.name)
+        self.replaced.rmdir()
+        return True
+
+    def discard_replaced(self) -> None:
+        if self.replaced.exists():
+            shutil.rmtree(self.replaced)
+
+    @staticmethod
+    def _remove(entries: list[Path]) -> None:
+        for entry in entries:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
