@@ -134,27 +134,56 @@ def _problem(seed, dX=4, dU=2, T=30, B=3, diagonal=1.0):
     return dyn, cost, ref
 
 
+def assert_valid_solution(ctrl, reports, reference, dynamics, targets, tol=0.1):
+    """What the solver promises for any well-formed input: a finite controller
+    and, per condition, a status whose claim holds."""
+    assert ctrl.is_finite()
+    assert len(reports) == reference.K.shape[0]
+    kl = None
+    with np.errstate(all="ignore"):
+        kl = controller_kl(ctrl, reference, forward_pass(ctrl, dynamics)).sum(axis=-1)
+    for b, (rep, target) in enumerate(zip(reports, np.broadcast_to(targets, (len(reports),)))):
+        assert isinstance(rep.status, SolveStatus) and rep.kl_target == target
+        assert np.isfinite(rep.eta) and rep.eta > 0 and rep.backward_passes >= 1
+        returned_reference = all(
+            np.array_equal(getattr(ctrl, f)[b], getattr(reference, f)[b]) for f in ("K", "k", "covar")
+        )
+        if rep.status == SolveStatus.NOT_POSITIVE_DEFINITE:
+            assert returned_reference and not rep.ok and rep.kl == 0.0
+        elif rep.status == SolveStatus.CONVERGED:
+            assert abs(rep.kl - target) <= tol * target, rep
+        elif rep.status == SolveStatus.CONSTRAINT_INACTIVE:
+            assert rep.kl < target, rep
+        else:  # MAX_ITERATIONS: the best feasible controller, or the reference
+            assert rep.kl <= (1 + tol) * target or returned_reference, rep
+        if np.isfinite(kl[b]) and not returned_reference:
+            assert rep.kl == pytest.approx(kl[b], rel=1e-6, abs=1e-9 * target)
+
+
 @pytest.mark.parametrize("target", [0.05, 1.0, 20.0])
 def test_eta_search_reaches_the_kl_target(target):
     dyn, cost, ref = _problem(3)
     ctrl, reports = solve_kl_constrained(cost, dyn, ref, kl_target=target, eta0=1.0)
+    assert [r.status for r in reports] == [SolveStatus.CONVERGED] * 3
     kl = controller_kl(ctrl, ref, forward_pass(ctrl, dyn)).sum(axis=-1)
     for b, rep in enumerate(reports):
-        if rep.status == SolveStatus.CONSTRAINT_INACTIVE:
-            assert kl[b] <= target
-            continue
-        assert rep.status == SolveStatus.CONVERGED, rep
         assert abs(kl[b] - target) <= 0.1 * target, (kl[b], target)
         assert rep.kl == pytest.approx(kl[b], rel=1e-9)
-        assert rep.backward_passes >= 1
-    assert ctrl.is_finite()
+    assert_valid_solution(ctrl, reports, ref, dyn, target)
 
 
 def test_eta_search_reports_inactive_constraint_when_the_optimum_is_close():
     dyn, cost, ref = _problem(4, B=1)
-    ctrl, reports = solve_kl_constrained(cost, dyn, ref, kl_target=1e6, eta0=1.0)
-    assert reports[0].status == SolveStatus.CONSTRAINT_INACTIVE
-    assert reports[0].kl < 1e6
+    ctrl, reports = solve_kl_constrained(cost, dyn, ref, kl_target=1e6, eta0=1.0, eta_min=1e-6)
+    rep = reports[0]
+    assert rep.status == SolveStatus.CONSTRAINT_INACTIVE
+    # Inactive means: even at the smallest eta allowed the KL stays below the target.
+    assert rep.eta == pytest.approx(1e-6, rel=1e-9)
+    kl = controller_kl(ctrl, ref, forward_pass(ctrl, dyn)).sum()
+    assert kl < 1e6 and rep.kl == pytest.approx(kl, rel=1e-9)
+    # And it is (nearly) the unconstrained optimum: a larger budget changes nothing.
+    again, _ = solve_kl_constrained(cost, dyn, ref, kl_target=1e9, eta0=1.0, eta_min=1e-6)
+    np.testing.assert_allclose(again.K, ctrl.K)
 
 
 def test_eta_search_with_a_policy_term_converges():
@@ -168,10 +197,10 @@ def test_eta_search_with_a_policy_term_converges():
     nu[:, T // 2 :] = 1.0
     ctrl, reports = solve_kl_constrained(cost, dyn, ref, kl_target=2.0, policy_term=PolicyTerm(pol, nu))
     kl = controller_kl(ctrl, ref, forward_pass(ctrl, dyn)).sum(axis=-1)
+    assert [r.status for r in reports] == [SolveStatus.CONVERGED] * 2
     for b, rep in enumerate(reports):
-        assert rep.status in (SolveStatus.CONVERGED, SolveStatus.CONSTRAINT_INACTIVE)
-        if rep.status == SolveStatus.CONVERGED:
-            assert abs(kl[b] - 2.0) <= 0.2
+        assert abs(kl[b] - 2.0) <= 0.2
+    assert_valid_solution(ctrl, reports, ref, dyn, 2.0)
 
 
 def test_policy_term_pulls_the_solution_towards_the_policy():
@@ -197,8 +226,11 @@ def test_non_positive_definite_cost_is_repaired_by_raising_eta():
     ctrl, reports = solve_kl_constrained(QuadraticTerm(C, cost.c), dyn, ref, kl_target=0.5, eta0=1e-3)
     assert ctrl.is_finite()
     assert reports[0].status == SolveStatus.CONVERGED
-    assert reports[0].eta > 5.0 / 1.0 * 0.1  # must have risen to make Q_uu PD
+    # At the last step (no value function yet) Q_uu = C_uu / eta + P_ref = (1 - 5 / eta) I
+    # (reference variance 1): positive definite only for eta > 5.
+    assert reports[0].eta > 5.0
     assert np.all(np.linalg.eigvalsh(ctrl.precision[0]) > 0)
+    assert_valid_solution(ctrl, reports, ref, dyn, 0.5)
 
 
 def test_hopeless_cost_returns_the_reference_with_a_status_not_an_exception():
@@ -218,8 +250,8 @@ def test_ill_conditioned_dynamics_do_not_crash():
     Fm[..., :-1, :, :] *= 1e6  # wildly unstable fitted model
     bad = LinearGaussianDynamics(Fm, dyn.fv, dyn.covar, dyn.x0_mean, dyn.x0_covar)
     ctrl, reports = solve_kl_constrained(cost, bad, ref, kl_target=1.0)
-    assert ctrl.is_finite()
-    assert reports[0].status in set(SolveStatus)
+    assert reports[0].status == SolveStatus.NOT_POSITIVE_DEFINITE  # the sweeps overflow at every eta
+    assert_valid_solution(ctrl, reports, ref, bad, 1.0)
 
 
 @pytest.mark.parametrize("field", ["Fm", "fv", "x0_mean"])
@@ -244,3 +276,94 @@ def test_unbatched_inputs_are_returned_unbatched():
     ctrl, reports = solve_kl_constrained(QuadraticTerm(cost.C[0], cost.c[0]), dyn[0], ref[0], kl_target=1.0)
     assert ctrl.K.shape == ref.K.shape[1:]
     assert len(reports) == 1
+
+
+# --------------------------------------------------------------------------- #
+# Fuzz: random ill-conditioned, non-PD, huge and tiny problems, and NaN input
+# --------------------------------------------------------------------------- #
+def _random_spd(rng, shape, n, log_scale, log_condition, allow_singular=True):
+    """Random symmetric PSD matrices ``shape + (n, n)`` with eigenvalues spread
+    over ``10**log_condition`` around ``10**log_scale`` (sometimes one zero)."""
+    Q, _ = np.linalg.qr(rng.normal(size=shape + (n, n)))
+    eig = 10.0 ** (log_scale + rng.uniform(-log_condition / 2, log_condition / 2, size=shape + (n,)))
+    if allow_singular and rng.random() < 0.2:
+        eig[..., 0] = 0.0
+    return _sym_matrix(Q @ (eig[..., None] * np.swapaxes(Q, -1, -2)))
+
+
+def _sym_matrix(a):
+    return 0.5 * (a + np.swapaxes(a, -1, -2))
+
+
+def _fuzz_problem(rng):
+    B, T, dX, dU = int(rng.integers(1, 4)), int(rng.integers(2, 16)), int(rng.integers(1, 6)), int(rng.integers(1, 4))
+    D = dX + dU
+    gain = 10.0 ** rng.uniform(-1, 3) if rng.random() < 0.3 else 1.0  # sometimes wildly unstable
+    Fm = gain * rng.normal(size=(B, T, dX, D)) / np.sqrt(D)
+    Fm[:, -1] = 0.0
+    covar = _random_spd(rng, (B, T), dX, rng.uniform(-8, 1), rng.uniform(0, 12))
+    dyn = LinearGaussianDynamics(
+        Fm, rng.normal(size=(B, T, dX)), covar, rng.normal(size=(B, dX)),
+        _random_spd(rng, (B,), dX, rng.uniform(-8, 0), rng.uniform(0, 8)),
+    )
+    scale = 10.0 ** rng.uniform(-8, 8)  # huge and tiny costs
+    C = _sym_matrix(rng.normal(size=(B, T, D, D)))
+    if rng.random() < 0.5:  # make it PSD, possibly ill-conditioned; else leave it indefinite
+        C = _random_spd(rng, (B, T), D, 0.0, rng.uniform(0, 12))
+    cost = QuadraticTerm(scale * C, scale * rng.normal(size=(B, T, D)))
+    ref_cov = _random_spd(rng, (B, T), dU, rng.uniform(-6, 6), rng.uniform(0, 8), allow_singular=False)
+    reference = LinearGaussianController.from_covariance(rng.normal(size=(B, T, dU, dX)), rng.normal(size=(B, T, dU)), ref_cov)
+    policy_term = None
+    if rng.random() < 0.4:
+        policy = LinearGaussianController.from_covariance(
+            rng.normal(size=(B, T, dU, dX)), rng.normal(size=(B, T, dU)), np.broadcast_to(np.eye(dU), (B, T, dU, dU))
+        )
+        nu = 10.0 ** rng.uniform(-6, 3, size=(B, T)) * (rng.random((B, T)) < 0.8)  # some exactly 0
+        policy_term = PolicyTerm(policy, nu)
+    target = 10.0 ** rng.uniform(-4, 4, size=B)
+    eta0 = 10.0 ** rng.uniform(-6, 6, size=B)
+    return cost, dyn, reference, policy_term, target, eta0
+
+
+def test_fuzz_the_kl_constrained_solver():
+    import signal
+    import warnings
+
+    def hung(signum, frame):
+        raise AssertionError("the solver did not return within 120 s")
+
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(120)
+    rng = np.random.default_rng(2024)
+    statuses = set()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # overflow in deliberately absurd problems
+            for _ in range(150):
+                cost, dyn, ref, policy_term, target, eta0 = _fuzz_problem(rng)
+                ctrl, reports = solve_kl_constrained(cost, dyn, ref, target, eta0, policy_term=policy_term)
+                assert_valid_solution(ctrl, reports, ref, dyn, target)
+                statuses |= {r.status for r in reports}
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    assert statuses == set(SolveStatus)  # the fuzz reaches every outcome
+
+
+NAN_FIELDS = [
+    ("cost.C", lambda p: p[0].C), ("cost.c", lambda p: p[0].c),
+    ("dynamics.Fm", lambda p: p[1].Fm), ("dynamics.fv", lambda p: p[1].fv),
+    ("dynamics.covar", lambda p: p[1].covar), ("dynamics.x0_mean", lambda p: p[1].x0_mean),
+    ("reference.K", lambda p: p[2].K), ("reference.k", lambda p: p[2].k),
+]
+
+
+@pytest.mark.parametrize("name, array", NAN_FIELDS, ids=[n for n, _ in NAN_FIELDS])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_input_is_a_value_error_naming_the_array(name, array, bad):
+    problem = _fuzz_problem(np.random.default_rng(7))
+    a = array(problem)
+    a.flat[int(np.random.default_rng(8).integers(a.size))] = bad
+    cost, dyn, ref, policy_term, target, eta0 = problem
+    with pytest.raises(ValueError, match=name.replace(".", r"\.")):
+        solve_kl_constrained(cost, dyn, ref, target, eta0, policy_term=policy_term)

@@ -25,14 +25,19 @@ def test_trajectory_optimization_solves_the_point_mass_within_10_iterations(tmp_
     assert all(last < first for first, last in zip(costs[0], costs[-1]))
 
 
-def test_short_peg_sort_memory_run(tmp_path):
-    cfg = resolve({"task": "peg_sort", "method": "memory", "iterations": 2, "policy": {"train_iterations": 20}})
+def test_short_peg_sort_memory_run_learns(tmp_path):
+    cfg = resolve({"task": "peg_sort", "method": "memory", "iterations": 3, "policy": {"train_iterations": 20}})
     assert cfg.memory_dim == 7 and cfg.policy.hidden_sizes == (40, 40)
     results = runner.train(cfg, tmp_path, progress=False)
     rows = results["iterations"]
-    assert [r["samples"] for r in rows] == [10, 20]  # 2 holes x 5 samples
+    assert [r["samples"] for r in rows] == [10, 20, 30]  # 2 holes x 5 samples
     assert (tmp_path / "trajectories.png").is_file()
     assert results["thresholds"] == pytest.approx([0.12, 0.12])  # the hole depth
+    # Learning, not only bookkeeping: the teachers' cost falls in both conditions, by more than
+    # a tenth of its size (measured: about -320 to -550), and the policy was trained to imitate them.
+    first, last = rows[0]["sample_cost"], rows[-1]["sample_cost"]
+    assert all(b < a - 0.1 * abs(a) for a, b in zip(first, last)), (first, last)
+    assert all(r["policy_loss"] < r["policy_loss_start"] for r in rows[1:])
 
 
 def _sweep(tmp_path, task, methods, seeds):

@@ -14,7 +14,26 @@ Heavy modules load on first use, so ``import memgps.core`` stays light.
 
 from __future__ import annotations
 
+import os as _os
+import signal as _signal
+import sys as _sys
+
 __version__ = "0.1.0"
+
+
+def _defer_ctrl_c_if_cli() -> bool:
+    """Started as the ``memgps`` command: hold Ctrl-C (SIGINT) back while the
+    package imports. The command's ``main()`` releases it inside its handler,
+    so an early Ctrl-C ends it with "interrupted", not an import traceback.
+    Library use (any other program) is untouched."""
+    argv0 = (getattr(_sys, "argv", None) or [""])[0]
+    if _os.path.basename(argv0) != "memgps" or not hasattr(_signal, "pthread_sigmask"):
+        return False
+    _signal.pthread_sigmask(_signal.SIG_BLOCK, {_signal.SIGINT})
+    return True
+
+
+_SIGINT_DEFERRED = _defer_ctrl_c_if_cli()
 
 _LAZY = {
     "load_policy": ("memgps.experiments.runner", "load_policy"),

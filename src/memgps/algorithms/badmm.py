@@ -249,6 +249,9 @@ class BADMMAlgorithm:
         return kl
 
     def _updated_nu(self, kl: np.ndarray) -> np.ndarray:
+        """``nu`` after the policy KL ``(M, T)``; floored at ``1e-12`` (targets
+        divide by it). With ``"exp_step"`` a KL constant over time (zero
+        spread) doubles every ``nu_t``."""
         c = self.config
         if c.policy_weight_update == "dual_gradient":
             nu = np.maximum(self.nu + c.policy_weight_step * kl, 0.0)

@@ -22,6 +22,7 @@ import dataclasses
 import io
 import json
 import os
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -124,7 +125,7 @@ def load_tree(path: str | Path) -> Any:
             arrays = {name: archive[name] for name in archive.files}
         structure = json.loads(bytes(arrays.pop(TREE_MEMBER)).decode())
         return unflatten_tree(structure, arrays)
-    except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError) as exc:
+    except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path} is not a readable memgps state file ({type(exc).__name__}: {exc})") from exc
 
 

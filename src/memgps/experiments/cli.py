@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -75,10 +76,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         out = Path(args.out) if args.out else _default_out(config.task, config.method, config.seed)
         mode = "overwrite" if args.overwrite else "new"
     verb = "resuming" if mode == "resume" else "training"
-    print(f"memgps: {verb} {config.task}/{config.method} seed {config.seed} for {config.iterations} iterations -> {out}")
     run = None
     try:
         with runner.open_run(config, out, mode=mode, progress=not args.no_progress, plots=not args.no_plots) as run:
+            print(f"memgps: {verb} {config.task}/{config.method} seed {config.seed} for {config.iterations} "
+                  f"iterations -> {out}", flush=True)
             results = run.run()
     except KeyboardInterrupt as exc:
         print(f"\n{_stopped(out, run, config)}", file=sys.stderr)
@@ -124,7 +126,8 @@ def _where_results_are(out: Path, run, config) -> str:
         return f"the run stopped before its first iteration finished; the run it was replacing is back in {out}"
     done = run.finished_iterations
     if done == 0:
-        return f"the run stopped before its first iteration finished; {out / RESULTS_FILE} records why"
+        status = run.results.get("status")
+        return f"the run stopped before its first iteration finished ({out / RESULTS_FILE} marks it {status!r})"
     return (
         f"{done} of {config.iterations} iterations are in {out / RESULTS_FILE}; "
         f"continue with: memgps train --resume {out}"
@@ -252,7 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import memgps
+
     try:
+        if memgps._SIGINT_DEFERRED:  # a Ctrl-C during start-up is raised here, inside the handler
+            memgps._SIGINT_DEFERRED = False
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
         with signals_interrupt():
             args = build_parser().parse_args(argv)
             return int(args.func(args) or 0)

@@ -257,12 +257,36 @@ def save_config(config: RunConfig, path: str | Path) -> None:
 
 
 def load_config(path: str | Path) -> RunConfig:
-    """Read a resolved ``config.toml`` (as written by a run) back; errors name the file."""
+    """Read a resolved ``config.toml`` (as written by a run) back; errors name the file.
+
+    A run's config lists every setting, so a missing one means the file is
+    damaged (empty, truncated) or was written by another version of memgps:
+    both are errors rather than silent defaults.
+    """
     data = read_toml(path, "run config")
+    missing = _missing_settings(RunConfig, data)
+    if missing:
+        raise ConfigError(
+            f"run config {str(path)!r} is incomplete: no {missing[0]!r}"
+            f"{f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''}; "
+            "it is damaged or was written by another version of memgps"
+        )
     try:
         return from_dict(RunConfig, data)
     except ConfigError as exc:
         raise ConfigError(f"run config {str(path)!r}: {exc}") from exc
+
+
+def _missing_settings(cls, data: Mapping[str, Any], where: str = "") -> list[str]:
+    hints = _hints(cls)
+    missing = []
+    for f in dataclasses.fields(cls):
+        key = _join(where, f.name)
+        if f.name not in data:
+            missing.append(key)
+        elif dataclasses.is_dataclass(hints[f.name]) and isinstance(data[f.name], Mapping):
+            missing += _missing_settings(hints[f.name], data[f.name], key)
+    return missing
 
 
 # --------------------------------------------------------------------------- #

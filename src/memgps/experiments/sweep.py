@@ -68,6 +68,8 @@ def _run_one(config_dict: dict, out_dir: str, mode: str = "new") -> dict:
         )
         return summary_row(results, out_dir)
     except KeyboardInterrupt as exc:  # the run saved itself as "interrupted"
+        if _IN_POOL.is_set():  # the sweep (or whoever sent SIGTERM) stops this worker
+            os._exit(128 + signal.SIGTERM)
         return failed_row(config_dict, out_dir, exc, status="interrupted")
     except Exception as exc:
         return failed_row(config_dict, out_dir, exc)
@@ -246,6 +248,8 @@ def run_sweep(
 # --------------------------------------------------------------------------- #
 # Local process pool
 # --------------------------------------------------------------------------- #
+_IN_POOL = threading.Event()
+"""Set in the worker processes of the local pool."""
 _ORPHANED = threading.Event()
 """Set in a pool worker whose sweep process has died."""
 PARENT_POLL_S = 0.5
@@ -256,6 +260,7 @@ def _worker_init(parent_pid: int) -> None:
     """Pool worker start-up: leave Ctrl-C to the sweep process (which stops
     the workers with SIGTERM), and watch for the sweep process dying."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _IN_POOL.set()
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True, name="memgps-watch-parent").start()
 
 

@@ -1,0 +1,82 @@
+"""Helpers shared by the tests."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+TIMING_KEYS = {"iteration_s"}
+
+
+def numbers(results: dict) -> dict:
+    """``results.json`` without its timings: what must be identical between an
+    uninterrupted run and a resumed one."""
+    return {
+        **{k: v for k, v in results.items() if k not in ("wall_s", "timing_s")},
+        "iterations": [{k: v for k, v in row.items() if k not in TIMING_KEYS} for row in results["iterations"]],
+    }
+
+
+def read_results(run_dir: Path) -> dict:
+    return json.loads((Path(run_dir) / "results.json").read_text())
+
+
+def memgps_command() -> list[str]:
+    """The installed ``memgps`` command (next to this interpreter), else the CLI module."""
+    script = Path(sys.executable).with_name("memgps")
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "memgps.experiments.cli"]
+
+
+def memgps_process(*args: str, **kwargs) -> subprocess.Popen:
+    """``memgps ARGS`` in a fresh process."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [*memgps_command(), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        **kwargs,
+    )
+
+
+def wait_for(predicate, timeout: float = 60.0, interval: float = 0.05) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s")
+        time.sleep(interval)
+
+
+def finished_iterations(run_dir: Path) -> int:
+    try:
+        return len(read_results(run_dir)["iterations"])
+    except (FileNotFoundError, json.JSONDecodeError):
+        return 0
+
+
+@pytest.fixture(autouse=True, scope="session")
+def one_torch_thread():
+    """Small networks train fastest on one thread, and two threads per
+    process oversubscribe a busy 2-core machine badly (runs set this from
+    their config; tests that use the policy directly need it too)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+@pytest.fixture
+def toml_file(tmp_path):
+    """``toml_file(text)`` writes a TOML file and returns its path."""
+    counter = iter(range(10**6))
+
+    def write(text: str) -> Path:
+        path = tmp_path / f"config{next(counter)}.toml"
+        path.write_text(text)
+        return path
+
+    return write

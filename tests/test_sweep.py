@@ -1,0 +1,163 @@
+"""Sweeps: failures are recorded and the others go on; stopped runs resume,
+changed ones rerun; the workers stop with the sweep; the Ray backend."""
+
+import json
+import signal
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import finished_iterations, memgps_process, numbers, read_results, wait_for
+
+from memgps.experiments import runner
+from memgps.experiments.cli import main as cli_main
+from memgps.experiments.config import resolve
+from memgps.experiments.run_folder import RunFolder
+from memgps.experiments.sweep import failed_row, format_summary, plan_job, run_jobs, run_sweep
+
+POINTMASS = {"task": "pointmass", "method": "trajopt", "iterations": 3}
+
+
+def pointmass(**kw):
+    return resolve({**POINTMASS, **kw})
+
+
+def test_a_failing_run_is_recorded_and_the_others_go_on(tmp_path):
+    singular = pointmass(dynamics={"use_prior": False, "regularization": 0.0})  # 5 samples, 6-dim [x; u]
+    jobs = [(tmp_path / "good", pointmass()), (tmp_path / "singular", singular), (tmp_path / "locked", pointmass(seed=1))]
+    with RunFolder(tmp_path / "locked"):  # another process is writing this one
+        rows = run_jobs(jobs, workers=2, progress=False)
+    good, bad, locked = rows
+    assert good["status"] == "complete" and good["iterations"] == 3
+    assert bad["status"] == "failed" and "regularization > 0" in bad["error"]
+    assert read_results(tmp_path / "singular")["status"] == "failed"
+    assert locked["status"] == "failed" and "in use by another memgps process" in locked["error"]
+    text = format_summary(rows)
+    assert "singular failed: ValueError" in text and "| failed |" in text and "| complete |" in text
+
+
+def test_plan_job_reuses_resumes_or_replaces(tmp_path, monkeypatch):
+    assert plan_job(tmp_path / "empty", pointmass()) == ("new", None)
+    runner.train(pointmass(), tmp_path / "done", progress=False, plots=False)
+    action, results = plan_job(tmp_path / "done", pointmass())
+    assert action == "reuse" and results["status"] == "complete"
+    assert plan_job(tmp_path / "done", pointmass(iterations=4))[0] == "overwrite"
+    assert plan_job(tmp_path / "done", pointmass(sampling={"samples_per_condition": 6}))[0] == "overwrite"
+    (tmp_path / "done" / "config.toml").write_text("")  # damaged: run it again
+    assert plan_job(tmp_path / "done", pointmass())[0] == "overwrite"
+
+    real, calls = runner.sample_teachers, {"n": 0}
+
+    def interrupt_second(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "sample_teachers", interrupt_second)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train(pointmass(), tmp_path / "stopped", progress=False, plots=False)
+    assert plan_job(tmp_path / "stopped", pointmass())[0] == "resume"
+
+
+def test_rerunning_a_sweep_resumes_stopped_runs_and_reruns_changed_ones(tmp_path, monkeypatch):
+    expected = runner.train(pointmass(), tmp_path / "reference", progress=False, plots=False)
+    real, calls = runner.sample_teachers, {"n": 0}
+
+    def interrupt_second(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "sample_teachers", interrupt_second)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train(pointmass(), tmp_path / "stopped", progress=False, plots=False)
+    monkeypatch.undo()
+    runner.train(pointmass(), tmp_path / "changed", progress=False, plots=False)
+    reused_before = (tmp_path / "reference" / "results.json").read_bytes()
+
+    rows = run_jobs(
+        [(tmp_path / "reference", pointmass()), (tmp_path / "stopped", pointmass()),
+         (tmp_path / "changed", pointmass(iterations=4))],
+        workers=2, progress=False,
+    )
+    assert [r["status"] for r in rows] == ["complete"] * 3
+    assert (tmp_path / "reference" / "results.json").read_bytes() == reused_before  # not run again
+    assert numbers(read_results(tmp_path / "stopped")) == numbers(expected)  # resumed, same numbers
+    assert rows[2]["iterations"] == 4 and runner.load_run_config(tmp_path / "changed").iterations == 4
+
+
+def _workers_of(pid: int) -> list[int]:
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (a dead orphan may wait for a reaper)."""
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return False
+    return state != "Z"
+
+
+LONG_SWEEP = ["sweep", "--task", "pointmass", "--methods", "trajopt", "--seeds", "0,1", "--iterations", "100000"]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_stopping_the_sweep_process_stops_its_workers(tmp_path, sig):
+    out = tmp_path / "sweep"
+    proc = memgps_process(*LONG_SWEEP, "--out", str(out))
+    runs = [out / "trajopt-seed0", out / "trajopt-seed1"]
+    wait_for(lambda: all(finished_iterations(r) >= 1 for r in runs), timeout=120)
+    workers = _workers_of(proc.pid)
+    assert len(workers) >= 2
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in err
+    wait_for(lambda: not any(_running(w) for w in workers), timeout=30)
+    for run in runs:  # each worker saved its run before it stopped
+        results = read_results(run)
+        assert results["status"] == "interrupted" and len(results["iterations"]) >= 1
+        assert (run / "checkpoint.npz").is_file()
+
+
+def test_a_sweep_summary_records_failures(tmp_path):
+    with RunFolder(tmp_path / "trajopt-seed1"):
+        rows = run_sweep(task="pointmass", methods=["trajopt"], seeds=[0, 1], out_dir=tmp_path,
+                         overrides={"iterations": 2}, workers=1)
+    assert [r["status"] for r in rows] == ["complete", "failed"]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary[1]["status"] == "failed" and "in use" in summary[1]["error"]
+    assert "trajopt-seed1 failed: RunFolderError" in (tmp_path / "summary.md").read_text()
+    assert (tmp_path / "comparison.png").is_file()
+
+
+def test_failed_row_without_results():
+    row = failed_row({"method": "memory", "seed": 3, "task": "nav2d"}, "/nonexistent/run", ValueError("x"))
+    assert row["status"] == "failed" and row["error"] == "ValueError: x" and row["distance"] == []
+    assert "run failed: ValueError: x" in format_summary([row])
+
+
+@pytest.mark.ray
+def test_ray_backend_runs_a_two_run_pointmass_sweep(tmp_path):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        rows = run_sweep(task="pointmass", methods=["trajopt"], seeds=[0, 1], out_dir=tmp_path,
+                         overrides={"iterations": 2}, backend="ray")
+    finally:
+        ray.shutdown()
+    assert [(r["seed"], r["status"], r["iterations"]) for r in rows] == [(0, "complete", 2), (1, "complete", 2)]
+    local = runner.train(pointmass(iterations=2), tmp_path / "local", progress=False, plots=False)
+    assert numbers(read_results(tmp_path / "trajopt-seed0")) == numbers(local)
+
+
+def test_sweep_cli_takes_the_task_of_its_config_file(tmp_path, toml_file, capsys):
+    config = toml_file('task = "pointmass"\niterations = 1\n')
+    args = ["sweep", "--methods", "trajopt", "--seeds", "0", "--workers", "1", "--config", str(config)]
+    assert cli_main([*args, "--out", str(tmp_path / "s")]) == 0
+    assert read_results(tmp_path / "s" / "trajopt-seed0")["task"] == "pointmass"
+    assert "| complete |" in capsys.readouterr().out
