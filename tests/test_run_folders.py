@@ -3,6 +3,7 @@ errors for damaged files, safe policy loading, and the CLI's messages."""
 
 import errno
 import os
+import shutil
 import signal
 import time
 
@@ -65,10 +66,18 @@ def test_a_killed_writer_releases_the_lock(tmp_path):
 # --------------------------------------------------------------------------- #
 # Replacing a run never mixes two
 # --------------------------------------------------------------------------- #
-@pytest.fixture
-def memory_run(tmp_path):
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def pristine_memory_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pristine") / "run"
     runner.train(fast(), out, progress=False, plots=False)
+    return out
+
+
+@pytest.fixture
+def memory_run(tmp_path, pristine_memory_run):
+    """A complete nav2d memory run of its own (a copy: training one per test is slow)."""
+    out = tmp_path / "run"
+    shutil.copytree(pristine_memory_run, out)
     return out
 
 
@@ -285,3 +294,20 @@ def test_policy_file_holds_tensors_and_plain_data_only(memory_run):
 
     assert plain(state)
     assert isinstance(state["variance"], torch.Tensor) and not isinstance(state["variance"], np.ndarray)
+
+
+def test_policy_files_of_the_previous_format_still_load(memory_run, tmp_path):
+    # Format 1 held NumPy float64 arrays: allowed (array reconstruction only), nothing else is.
+    state = torch.load(memory_run / "policy.pt", weights_only=True)
+    for key in ("variance", "obs_shift", "obs_scale"):
+        state[key] = state[key].numpy()
+    state.pop("format")
+    torch.save(state, memory_run / "policy.pt")
+    policy = memgps.load_policy(memory_run)
+    np.testing.assert_array_equal(policy.network.variance, state["variance"])
+    _Evil.marker = tmp_path / "pwned"
+    state["payload"] = np.array([_Evil()], dtype=object)  # code hidden in an object array
+    torch.save(state, memory_run / "policy.pt")
+    with pytest.raises(RunFolderError, match="policy.pt"):
+        memgps.load_policy(memory_run)
+    assert not _Evil.marker.exists()

@@ -35,6 +35,7 @@ import csv
 import io
 import json
 import time
+import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -204,6 +205,7 @@ class Run:
         self.progress = progress
         self.plots = plots
         self.task: Task | None = None
+        self.layout: MemoryLayout | None = None
         self.algorithm = self.network = None
         self.rng = np.random.default_rng(np.random.SeedSequence(config.seed).spawn(1)[0])
         self.results = _new_results(config)
@@ -234,6 +236,7 @@ class Run:
             self._start = time.perf_counter()
             self.results["status"] = "running"
             self.results.pop("error", None)
+            self.results.pop("traceback", None)
             first = self.finished_iterations
             self._bar = _progress_bar(self.config, self.progress, first)
             for iteration in range(first, self.config.iterations):
@@ -313,6 +316,8 @@ class Run:
             return
         if exc is not None:
             self.results["error"] = f"{type(exc).__name__}: {exc}"
+            # Kept for debugging runs whose output nobody saw (sweep workers).
+            self.results["traceback"] = "".join(traceback.format_exception(exc))
         self._finish(status)
 
     def _finish(self, status: str) -> None:

@@ -287,6 +287,7 @@ def _run_local(jobs: list[tuple[dict, str, str]], workers: int, progress: bool =
         max_workers=max(1, workers), mp_context=get_context("spawn"), initializer=_worker_init, initargs=(os.getpid(),)
     )
     futures = {pool.submit(_run_one, cfg, run_dir, mode): (cfg, run_dir) for cfg, run_dir, mode in jobs}
+    stopped = False
     try:
         with tqdm(total=len(futures), desc="sweep", unit="run", disable=not progress) as bar:
             for fut in as_completed(futures):
@@ -295,9 +296,12 @@ def _run_local(jobs: list[tuple[dict, str, str]], workers: int, progress: bool =
                 bar.update(1)
                 bar.set_postfix_str(f"{row['method']} seed {row['seed']}: {_outcome(row)}")
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM on the sweep process
+        stopped = True
         _stop_workers(pool, futures)
         raise
-    pool.shutdown()
+    finally:
+        if not stopped:
+            pool.shutdown(cancel_futures=True)
     return rows
 
 

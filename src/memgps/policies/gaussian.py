@@ -269,7 +269,8 @@ class GaussianMLPPolicy:
         """
         path = Path(path)
         try:
-            state = torch.load(path, weights_only=True)
+            with torch.serialization.safe_globals(_numpy_array_globals()):
+                state = torch.load(path, weights_only=True)
         except Exception as exc:  # torch raises many types (pickle, zip, EOF, runtime)
             raise ValueError(f"{path} is not a readable memgps policy file ({_first_line(exc)})") from exc
         try:
@@ -280,6 +281,18 @@ class GaussianMLPPolicy:
 
 POLICY_FILE_FORMAT = 2
 """Version of :meth:`GaussianMLPPolicy.state`; 2: tensors only (1 held NumPy arrays)."""
+
+
+def _numpy_array_globals() -> list:
+    """What format-1 policy files need besides tensors: NumPy's float64 array
+    reconstruction. These build arrays from bytes and run no other code, so
+    old run folders stay loadable without trusting arbitrary pickles."""
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:  # pragma: no cover - NumPy 1.x
+        from numpy.core.multiarray import _reconstruct
+    names = [_reconstruct, (_reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype]
+    return names + [np.dtypes.Float64DType] if hasattr(np, "dtypes") else names
 
 
 def _first_line(exc: BaseException) -> str:
