@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from memgps.core.state import generator_state, set_generator_state
 from memgps.policies.config import PolicyConfig
 
 
@@ -257,19 +258,69 @@ class GaussianMLPPolicy:
         self.obs_scale[:n_phys] = 1.0 / std
         self.normalization_frozen = True
 
-    # -------------------------------------------------------- persistence
-    def state(self) -> dict:
-        """Everything needed to rebuild the policy (arrays and plain data)."""
+    # ------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        """Everything training changes, as a state tree (see
+        :mod:`memgps.core.state`): weights, Adam's moments, the minibatch
+        generator, the variance and the input normalization. With it a
+        policy built from the same arguments continues training exactly."""
         return {
-            "obs_dim": self.obs_dim,
-            "action_dim": self.action_dim,
-            "memory_dim": self.memory_dim,
-            "config": asdict(self.config),
-            "seed": self.seed,
             "params": [p.copy() for p in self.net.params],
+            "adam": {
+                "m": [m.copy() for m in self.optimizer.m],
+                "v": [v.copy() for v in self.optimizer.v],
+                "steps": self.optimizer.steps,
+            },
+            "generator": generator_state(self._rng),
             "variance": self.variance.copy(),
             "obs_shift": self.obs_shift.copy(),
             "obs_scale": self.obs_scale.copy(),
+            "normalization_frozen": self.normalization_frozen,
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self._set_params(state["params"])
+        self.optimizer.m = [np.array(m, dtype=np.float64) for m in state["adam"]["m"]]
+        self.optimizer.v = [np.array(v, dtype=np.float64) for v in state["adam"]["v"]]
+        self.optimizer.steps = int(state["adam"]["steps"])
+        set_generator_state(self._rng, state["generator"])
+        self.variance = np.array(state["variance"], dtype=np.float64)
+        self.obs_shift = np.array(state["obs_shift"], dtype=np.float64)
+        self.obs_scale = np.array(state["obs_scale"], dtype=np.float64)
+        self.normalization_frozen = bool(state["normalization_frozen"])
+        self.updates = int(state["updates"])
+
+    def _set_params(self, params) -> None:
+        params = [np.array(p, dtype=np.float64) for p in params]
+        if [p.shape for p in params] != [p.shape for p in self.net.params]:
+            raise ValueError(
+                f"parameter shapes {[p.shape for p in params]} do not match the network's "
+                f"{[p.shape for p in self.net.params]}"
+            )
+        # In place: the optimizer holds no references, but callers may.
+        for mine, new in zip(self.net.params, params):
+            mine[...] = new
+
+    # -------------------------------------------------------- persistence
+    def state(self) -> dict:
+        """What ``policy.pt`` holds: the constructor's arguments, the weights
+        and the normalization, as tensors and plain data only, so that
+        :meth:`load` can use ``torch.load(weights_only=True)``. (Training
+        state, Adam's moments and the generator, lives in run checkpoints.)"""
+        import torch
+
+        return {
+            "format": POLICY_FILE_FORMAT,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "memory_dim": self.memory_dim,
+            "config": _plain_config(self.config),
+            "seed": self.seed,
+            "params": [torch.from_numpy(p.copy()) for p in self.net.params],
+            "variance": torch.from_numpy(self.variance.copy()),
+            "obs_shift": torch.from_numpy(self.obs_shift.copy()),
+            "obs_scale": torch.from_numpy(self.obs_scale.copy()),
             "normalization_frozen": self.normalization_frozen,
             "updates": self.updates,
         }
@@ -279,14 +330,16 @@ class GaussianMLPPolicy:
         cfg = dict(state["config"])
         cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
         policy = cls(state["obs_dim"], state["action_dim"], state["memory_dim"], PolicyConfig(**cfg), state["seed"])
-        params = [np.asarray(p, dtype=np.float64) for p in state["params"]]
-        if [p.shape for p in params] != [p.shape for p in policy.net.params]:
-            raise ValueError("the saved parameters do not match the network's layer sizes")
-        policy.net.params[:] = params
-        policy.optimizer = Adam(policy.net.params, policy.config.learning_rate, policy.config.weight_decay)
-        policy.variance = np.asarray(state["variance"], dtype=np.float64)
-        policy.obs_shift = np.asarray(state["obs_shift"], dtype=np.float64)
-        policy.obs_scale = np.asarray(state["obs_scale"], dtype=np.float64)
+        if "params" in state:
+            params = [_numpy(p) for p in state["params"]]
+        else:  # formats 1 and 2: a torch nn.Sequential state dict, weights (out, in)
+            net = state["net"]
+            names = sorted({k.rsplit(".", 1)[0] for k in net}, key=int)
+            params = [a for n in names for a in (_numpy(net[f"{n}.weight"]).T, _numpy(net[f"{n}.bias"]))]
+        policy._set_params(params)
+        policy.variance = _numpy(state["variance"])
+        policy.obs_shift = _numpy(state["obs_shift"])
+        policy.obs_scale = _numpy(state["obs_scale"])
         policy.normalization_frozen = bool(state["normalization_frozen"])
         policy.updates = int(state["updates"])
         return policy
@@ -297,22 +350,64 @@ class GaussianMLPPolicy:
 
         path = Path(path)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        state = self.state()
-        state["params"] = [torch.from_numpy(p) for p in state["params"]]
-        for key in ("variance", "obs_shift", "obs_scale"):
-            state[key] = torch.from_numpy(state[key])
-        torch.save(state, tmp)
+        torch.save(self.state(), tmp)
         tmp.replace(path)
 
     @classmethod
     def load(cls, path: str | Path) -> GaussianMLPPolicy:
+        """Read a policy written by :meth:`save`.
+
+        Only tensors and plain data are unpickled (``weights_only=True``): a
+        crafted file cannot run code. Raises :class:`ValueError` naming the
+        file if it is empty, truncated, corrupt or not a memgps policy.
+        """
         import torch
 
-        state = torch.load(Path(path), weights_only=True)
-        state["params"] = [p.numpy() for p in state["params"]]
-        for key in ("variance", "obs_shift", "obs_scale"):
-            state[key] = state[key].numpy()
-        return cls.from_state(state)
+        path = Path(path)
+        try:
+            with torch.serialization.safe_globals(_numpy_array_globals()):
+                state = torch.load(path, weights_only=True)
+        except Exception as exc:  # torch raises many types (pickle, zip, EOF, runtime)
+            raise ValueError(f"{path} is not a readable memgps policy file ({_first_line(exc)})") from exc
+        try:
+            return cls.from_state(state)
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"{path} is not a memgps policy file ({type(exc).__name__}: {_first_line(exc)})") from exc
+
+
+POLICY_FILE_FORMAT = 3
+"""Version of :meth:`GaussianMLPPolicy.state`: 3, the weights as a list of
+``(in, out)`` / ``(out,)`` tensors; 2, a torch ``nn.Sequential`` state dict;
+1, the same with NumPy arrays. All three load."""
+
+
+def _numpy_array_globals() -> list:
+    """What format-1 policy files need besides tensors: NumPy's float64 array
+    reconstruction. These build arrays from bytes and run no other code, so
+    old run folders stay loadable without trusting arbitrary pickles."""
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:  # pragma: no cover - NumPy 1.x
+        from numpy.core.multiarray import _reconstruct
+    names = [_reconstruct, (_reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype]
+    return names + [np.dtypes.Float64DType] if hasattr(np, "dtypes") else names
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def _plain_config(config: PolicyConfig) -> dict:
+    cfg = asdict(config)
+    cfg["hidden_sizes"] = [int(h) for h in cfg["hidden_sizes"]]  # a list unpickles under weights_only
+    return cfg
+
+
+def _numpy(value) -> np.ndarray:
+    if hasattr(value, "detach"):  # a tensor
+        value = value.detach().cpu().numpy()
+    return np.array(value, dtype=np.float64)
 
 
 def weighted_loss(out: np.ndarray, target: np.ndarray, W: np.ndarray) -> float:
