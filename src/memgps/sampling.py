@@ -144,8 +144,6 @@ def sample_teachers(
     N, T = num_samples, task.horizon
     conditions = np.repeat(np.arange(M), N)
     noise = sample_noise(rng, (M * N, T, layout.aug_action_dim), smooth_noise_sigma, renormalize_noise)
-    import os
-    noise = noise * float(os.environ.get("MEMGPS_NOISE_SCALE", "1"))
     K, k, L = controllers.K[conditions], controllers.k[conditions], controllers.chol[conditions]
 
     def act(t: int, x: np.ndarray, o: np.ndarray) -> np.ndarray:

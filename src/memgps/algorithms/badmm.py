@@ -94,7 +94,9 @@ class BADMMAlgorithm:
         self.step_mult = np.full(M, trajopt.initial_step_mult)
         self.iteration_count = 0
         self.previous: _Previous | None = None
-        self._buffer: list = []
+        # The policy the run delivers: an average of the trained network over iterations.
+        self.delivered_policy = policy.clone() if config.policy_averaging > 0 else policy
+        self._average_mass = 0.0
         self.clock = Stopwatch()
 
     # -------------------------------------------------------------- state
@@ -112,6 +114,8 @@ class BADMMAlgorithm:
             "iteration_count": self.iteration_count,
             "previous": optional(self.previous, record_state),
             "policy": self.policy.state_dict(),
+            "delivered_policy": None if self.delivered_policy is self.policy else self.delivered_policy.get_parameters(),
+            "average_mass": self._average_mass,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -126,6 +130,10 @@ class BADMMAlgorithm:
         self.iteration_count = int(state["iteration_count"])
         self.previous = optional(state["previous"], lambda s: record_from_state(_Previous, s))
         self.policy.load_state_dict(state["policy"])
+        if self.delivered_policy is not self.policy:
+            self.delivered_policy.copy_from(self.policy)
+            self.delivered_policy.set_parameters(state["delivered_policy"])
+        self._average_mass = float(state["average_mass"])
 
     # ---------------------------------------------------------- main loop
     def iteration(self, samples: SampleBatch) -> dict:
@@ -158,10 +166,8 @@ class BADMMAlgorithm:
             with clock("trajopt"):
                 teachers, reports = self.optimize_teachers(cost, dynamics, sampled, policy_lin, sampled_term)
 
+        self.update_delivered_policy()
         self.previous = _Previous(cost, dynamics, sampled, policy_lin)
-        if self.config.policy_sample_buffer > 1:
-            self._buffer.append((samples, getattr(self, "_last_rows", None)))
-            self._buffer = self._buffer[-(self.config.policy_sample_buffer - 1):]
         self.controllers = teachers
         self.iteration_count += 1
         return {
@@ -179,6 +185,29 @@ class BADMMAlgorithm:
         }
 
     # ------------------------------------------------------------- steps
+    def update_delivered_policy(self) -> None:
+        """Fold this iteration's network into the delivered policy, a
+        bias-corrected exponential moving average of the weights with decay
+        ``beta = policy_averaging``: ``avg_k = sum_j beta^(k-j) theta_j / sum_j beta^(k-j)``.
+
+        Each iteration's network is fitted to 5 fresh samples per condition,
+        so it carries their noise; averaging a few iterations cancels much of
+        it (Polyak-Ruppert averaging of a stochastic approximation). The
+        teachers keep tracking the trained network itself.
+        """
+        beta = self.config.policy_averaging
+        if beta <= 0:
+            return
+        mass = beta * self._average_mass + 1.0
+        keep = beta * self._average_mass / mass
+        averaged = [
+            keep * a + (1.0 - keep) * p
+            for a, p in zip(self.delivered_policy.get_parameters(), self.policy.get_parameters())
+        ]
+        self.delivered_policy.copy_from(self.policy)
+        self.delivered_policy.set_parameters(averaged)
+        self._average_mass = mass
+
     def ent_reg(self) -> float:
         """The policy's variance penalty for this iteration (log-linear schedule)."""
         sched = np.asarray(self.config.ent_reg_schedule, dtype=float)
@@ -213,34 +242,13 @@ class BADMMAlgorithm:
             previous, predicted, actual, self.step_mult, min_multiplier=c.min_step_mult, max_multiplier=c.max_step_mult
         )
 
-    def policy_memory_replay(self, samples: SampleBatch) -> tuple[np.ndarray, np.ndarray]:
-        """The samples' physical trajectories with the memory the *policy* would
-        have written along them: ``h_{t+1} = h_t + a_pi([o_t; h_t])``, ``h_0 = 0``.
-
-        Memory is virtual, so this needs no new rollout. Returns augmented
-        states and observations ``(M, N, T, ...)``."""
-        layout = samples.layout
-        dX, dO, dU = layout.state_dim, layout.obs_dim, layout.action_dim
-        X = samples.states.copy()
-        O = samples.observations.copy()
-        T = X.shape[2]
-        h = np.zeros(X.shape[:2] + (layout.memory_dim,))
-        for t in range(T):
-            X[:, :, t, dX:] = h
-            O[:, :, t, dO:] = h
-            h = h + self.policy.mean(O[:, :, t])[..., dU:]
-        return X, O
-
     def policy_targets(
         self, samples: SampleBatch, teachers: LinearGaussianController
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Training rows for the policy: ``obs (R, dO)``, ``mean (R, dU)``,
         ``precision (R, dU, dU)``, ``weight (R,)`` with ``R = M N T``."""
-        return self._targets_at(samples.states, samples.observations, teachers)
-
-    def _targets_at(self, states, observations, teachers):
-        M, N, T, _ = states.shape
-        mu_p = teachers.mean_actions(states)
+        M, N, T, _ = samples.states.shape
+        mu_p = teachers.mean_actions(samples.states)
         if self.config.target_mean_correction == "exact":
             shift = np.einsum("mtuv,mtv->mtu", teachers.covar, self.lam) / self.nu[..., None]
         else:
@@ -248,8 +256,9 @@ class BADMMAlgorithm:
         target = mu_p - shift[:, None]
         dU = target.shape[-1]
         precision = np.broadcast_to(teachers.precision[:, None], (M, N, T, dU, dU))
-        weight = np.broadcast_to(self.nu[:, None], (M, N, T))
-        obs = observations
+        nu = self.nu if self.config.policy_row_weights == "nu" else np.ones_like(self.nu)
+        weight = np.broadcast_to(nu[:, None], (M, N, T))
+        obs = samples.observations
         return (
             obs.reshape(-1, obs.shape[-1]),
             target.reshape(-1, dU),
@@ -258,17 +267,7 @@ class BADMMAlgorithm:
         )
 
     def train_policy(self, samples: SampleBatch, teachers: LinearGaussianController, ent_reg: float):
-        rows = self.policy_targets(samples, teachers)
-        if self.config.memory_replay and samples.layout.memory_dim:
-            Xr, Or = self.policy_memory_replay(samples)
-            replay = self._targets_at(Xr, Or, teachers)
-            rows = tuple(np.concatenate([a, b]) for a, b in zip(rows, replay))
-        if self.config.policy_sample_buffer > 1:
-            old = [self.policy_targets(s, teachers) if self.config.buffer_targets == "current" else r
-                   for s, r in self._buffer]
-            self._last_rows = rows
-            rows = tuple(np.concatenate([r[i] for r in [*old, rows]]) for i in range(4))
-        return self.policy.fit(*rows, ent_reg=ent_reg)
+        return self.policy.fit(*self.policy_targets(samples, teachers), ent_reg=ent_reg)
 
     def dual_step(self, samples: SampleBatch, teachers: LinearGaussianController, update_nu: bool) -> np.ndarray:
         """Update ``lambda`` (and ``nu`` if asked); returns the policy KL ``(M, T)``."""

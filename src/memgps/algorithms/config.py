@@ -232,9 +232,8 @@ class BADMMConfig:
     max_policy_weight: float = 1e6
     ent_reg_schedule: tuple[float, ...] = (1e-3, 1e-3, 1e-2, 1e-1)
     target_mean_correction: Literal["exact", "reference"] = "exact"
-    memory_replay: bool = False
-    policy_sample_buffer: int = 1
-    buffer_targets: Literal["current", "original"] = "current"
+    policy_averaging: float = 0.0
+    policy_row_weights: Literal["nu", "uniform"] = "nu"
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
     def __post_init__(self) -> None:

@@ -222,6 +222,12 @@ class Run:
         self.results["conditions"] = self.task.condition_names()
         self.results["thresholds"] = self.task.thresholds(np.arange(self.task.num_conditions)).tolist()
 
+    @property
+    def delivered_policy(self):
+        """The policy the run evaluates and saves (``None`` for trajopt): the
+        algorithm's averaged network if it keeps one, else the network."""
+        return getattr(self.algorithm, "delivered_policy", self.network)
+
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, Any]:
         resuming = self.folder.mode == "resume"
@@ -270,7 +276,7 @@ class Run:
         t1 = time.perf_counter()
         info = self.algorithm.iteration(samples)
         t2 = time.perf_counter()
-        states, observations = evaluate(config, task, self.layout, self.algorithm, self.network)
+        states, observations = evaluate(config, task, self.layout, self.algorithm, self.delivered_policy)
         conditions = np.arange(M)
         distance = task.distance(states[..., : task.state_dim], conditions)
         success = distance < np.asarray(self.results["thresholds"])
@@ -278,7 +284,7 @@ class Run:
             {}
             if self.network is None
             else iteration_diagnostics(
-                task, self.layout, self.algorithm.controllers, samples, self.network.mean, states, observations
+                task, self.layout, self.algorithm.controllers, samples, self.delivered_policy.mean, states, observations
             )
         )
         t3 = time.perf_counter()
@@ -346,7 +352,7 @@ class Run:
         write_atomic(folder.file(RESULTS_FILE), json.dumps(self.results, indent=1))
         write_atomic(folder.file(PROGRESS_FILE), _progress_csv(self.results))
         if self.network is not None:
-            self.network.save(folder.file(POLICY_FILE))
+            self.delivered_policy.save(folder.file(POLICY_FILE))
         buf = io.BytesIO()
         np.savez(
             buf,

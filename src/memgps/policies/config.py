@@ -26,6 +26,9 @@ class PolicyConfig:
             factor instead of being standardized: memory is nearly constant
             early in training, and standardizing it would blow it up.
         init_weight_std: standard deviation of the initial weights (biases start at 0).
+        weight_clip: row weights (BADMM's ``nu_t``) are scaled to mean 1 and
+            clipped at this multiple of their median, so that a few large
+            ``nu_t`` cannot dominate (the reference's rule, 2); 0 keeps them unclipped.
     """
 
     hidden_sizes: tuple[int, ...] = (40, 40)
@@ -37,6 +40,7 @@ class PolicyConfig:
     obs_std_floor: float = 1e-3
     memory_input_scale: float = 1.0
     init_weight_std: float = 0.1
+    weight_clip: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("init_var", "learning_rate", "weight_decay", "obs_std_floor", "memory_input_scale",
@@ -54,3 +58,5 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.batch_size must be >= 0; got {self.batch_size}")
         if not self.weight_decay >= 0:
             raise ValueError(f"PolicyConfig.weight_decay must be >= 0; got {self.weight_decay}")
+        if not (self.weight_clip == 0 or self.weight_clip >= 1):
+            raise ValueError(f"PolicyConfig.weight_clip must be 0 (no clipping) or >= 1; got {self.weight_clip}")

@@ -219,7 +219,7 @@ class GaussianMLPPolicy:
         for name, arr in (("obs", obs), ("target_mean", target_mean), ("target_precision", target_precision), ("weights", weights)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{name} has non-finite entries")
-        w = normalize_weights(np.asarray(weights, dtype=np.float64))
+        w = normalize_weights(np.asarray(weights, dtype=np.float64), self.config.weight_clip)
         if not self.normalization_frozen:
             self._freeze_normalization(obs)
 
@@ -257,6 +257,30 @@ class GaussianMLPPolicy:
         self.obs_shift[:n_phys] = phys.mean(axis=0)
         self.obs_scale[:n_phys] = 1.0 / std
         self.normalization_frozen = True
+
+    # -------------------------------------------------------- parameters
+    def get_parameters(self) -> list[np.ndarray]:
+        """Copies of the network's weights and biases (for averaging)."""
+        return [p.copy() for p in self.net.params]
+
+    def set_parameters(self, params) -> None:
+        """Replace the network's weights and biases (shapes must match)."""
+        self._set_params(params)
+
+    def clone(self) -> GaussianMLPPolicy:
+        """An independent copy (weights, variance, normalization; a fresh optimizer)."""
+        other = GaussianMLPPolicy(self.obs_dim, self.action_dim, self.memory_dim, self.config, self.seed)
+        other.copy_from(self)
+        return other
+
+    def copy_from(self, other: GaussianMLPPolicy) -> None:
+        """Take ``other``'s weights, variance and input normalization."""
+        self._set_params(other.net.params)
+        self.variance = other.variance.copy()
+        self.obs_shift = other.obs_shift.copy()
+        self.obs_scale = other.obs_scale.copy()
+        self.normalization_frozen = other.normalization_frozen
+        self.updates = other.updates
 
     # ------------------------------------------------------------- state
     def state_dict(self) -> dict:
@@ -423,15 +447,18 @@ def _loss_and_grad(out: np.ndarray, target: np.ndarray, W: np.ndarray) -> tuple[
     return 0.5 * float(np.sum(d * Wd)) / n, Wd / n
 
 
-def normalize_weights(w: np.ndarray) -> np.ndarray:
-    """Scale weights to mean 1, clip at twice the median of the non-negligible
-    ones, and divide by that median."""
+def normalize_weights(w: np.ndarray, clip: float = 2.0) -> np.ndarray:
+    """Scale weights to mean 1, clip at ``clip`` times the median of the
+    non-negligible ones, and divide by that median (``clip = 0``: scale to
+    mean 1 only)."""
     if np.any(w < 0):
         raise ValueError("weights must be non-negative")
     total = w.sum()
     if total <= 0:
         return np.ones_like(w)
     w = w * (len(w) / total)
+    if clip == 0:
+        return w
     big = w[w > 1e-2]
     med = np.median(big) if big.size else 1.0
-    return np.minimum(w, 2.0 * med) / med
+    return np.minimum(w, clip * med) / med
