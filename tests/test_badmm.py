@@ -52,8 +52,10 @@ def test_policy_targets_shift_the_teacher_mean_by_the_multipliers(mode):
     algorithm.lam = rng.normal(size=algorithm.lam.shape)
     algorithm.nu = rng.uniform(0.01, 2.0, size=algorithm.nu.shape)
     teachers = algorithm.controllers
-    obs, target, precision, weight = algorithm.policy_targets(samples, teachers)
     M, N, T, _ = samples.states.shape
+    targets = algorithm.policy_targets(samples, teachers)
+    assert [a.shape[:3] for a in targets] == [(M, N, T)] * 4  # per sample trajectory
+    obs, target, precision, weight = (np.reshape(a, (M * N * T,) + a.shape[3:]) for a in targets)
     for r in rng.choice(M * N * T, size=40, replace=False):
         m, n, t = np.unravel_index(r, (M, N, T))
         x = samples.states[m, n, t]

@@ -106,7 +106,7 @@ def test_config_errors_name_the_field():
     with pytest.raises(ConfigError, match="kl_step must be > 0"):
         resolve({"trajopt": {"kl_step": -1.0}})
     with pytest.raises(ConfigError, match="method must be one of"):
-        resolve({"method": "lstm"})
+        resolve({"method": "gru"})
     with pytest.raises(ConfigError, match="unknown task 'nav3d'"):
         resolve({"task": "nav3d"})
     with pytest.raises(ConfigError, match="bad task_options for task 'nav2d'"):

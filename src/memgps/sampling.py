@@ -163,16 +163,88 @@ def sample_teachers(
     )
 
 
+def policy_stepper(policy, batch_size: int) -> Callable[[np.ndarray], np.ndarray]:
+    """``step(o (B, dO+dH)) -> mean (B, dU+dH)`` of a policy over ``batch_size``
+    trajectories, carrying its hidden state from call to call.
+
+    ``policy`` follows the stepping protocol of :mod:`memgps.policies.base`
+    (``initial_state`` / ``step``), or is a plain function of the current
+    input, ``mean([o; h]) -> [u; a]``.
+    """
+    if not hasattr(policy, "step"):
+        return policy
+    state = policy.initial_state(batch_size)
+
+    def step(o: np.ndarray) -> np.ndarray:
+        nonlocal state
+        mean, state = policy.step(o, state)
+        return mean
+
+    return step
+
+
 def run_policy(
     task: Task,
-    policy_mean: Callable[[np.ndarray], np.ndarray],
+    policy,
     layout: MemoryLayout,
     conditions: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-    """Noise-free rollouts of a policy ``mean([o; h]) -> [u; a]`` (one per condition by default).
+    """Noise-free rollouts of a policy (one per condition by default).
+
+    Args:
+        task: the task.
+        policy: a policy with the stepping protocol (a sequence policy carries
+            its hidden state along each rollout), or a function
+            ``mean([o; h]) -> [u; a]``.
+        layout: memory layout.
+        conditions: ``(B,)`` the condition of each rollout.
 
     Returns the same arrays as :func:`run_augmented`, ``(B, T, ...)``.
     """
     if conditions is None:
         conditions = np.arange(task.num_conditions)
-    return run_augmented(task, np.asarray(conditions), lambda t, x, o: policy_mean(o), layout)
+    conditions = np.asarray(conditions)
+    step = policy_stepper(policy, len(conditions))
+    return run_augmented(task, conditions, lambda t, x, o: step(o), layout)
+
+
+def sample_policy(
+    task: Task,
+    policy,
+    layout: MemoryLayout,
+    num_samples: int,
+    rng: np.random.Generator,
+    *,
+    smooth_noise_sigma: float = 0.0,
+    renormalize_noise: bool = True,
+) -> SampleBatch:
+    """``num_samples`` rollouts of the *policy itself* from each condition, with
+    its Gaussian noise ``[u; a] = mu + sqrt(var) eps`` (what direct policy
+    search samples; ``eps`` drawn like the teachers' exploration noise).
+
+    Args:
+        task: the task (conditions ``0 .. M-1``).
+        policy: a policy with the stepping protocol and a ``variance``.
+        layout: memory layout; memory moves as for teachers (``h' = h + a``
+            plus the model's ``1e-6`` noise).
+        num_samples: ``N`` per condition.
+        rng: the generator (action and memory noise).
+        smooth_noise_sigma, renormalize_noise: see :func:`~memgps.core.lingauss.sample_noise`.
+    """
+    M, N, T = task.num_conditions, num_samples, task.horizon
+    conditions = np.repeat(np.arange(M), N)
+    noise = sample_noise(rng, (M * N, T, layout.aug_action_dim), smooth_noise_sigma, renormalize_noise)
+    step = policy_stepper(policy, M * N)
+    std = np.sqrt(np.asarray(policy.variance, dtype=float))
+
+    def act(t: int, x: np.ndarray, o: np.ndarray) -> np.ndarray:
+        return step(o) + std * noise[:, t]
+
+    X, U, O, extras = run_augmented(task, conditions, act, layout, memory_noise_rng=rng)
+    return SampleBatch(
+        states=_reshape(X, M, N),
+        actions=_reshape(U, M, N),
+        observations=_reshape(O, M, N),
+        layout=layout,
+        extras={key: _reshape(v, M, N) for key, v in extras.items()},
+    )

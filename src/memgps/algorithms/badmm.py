@@ -56,8 +56,11 @@ class BADMMAlgorithm:
 
     Args:
         task: the task.
-        policy: the network to train (a :class:`~memgps.policies.GaussianMLPPolicy`
-            or anything with ``mean``, ``variance`` and ``fit``).
+        policy: the network to train: any :class:`~memgps.policies.base.GaussianPolicy`
+            (the MLP, or a sequence policy such as the LSTM). BADMM calls
+            ``mean`` on ``(M, N, T, dO)`` arrays (time on the second-to-last
+            axis), reads ``variance`` and calls ``fit`` on per-trajectory
+            arrays ``(M N, T, ...)``; it never asks which kind it has.
         initial_controllers: ``(M, ...)`` teachers on the augmented system.
         memory_action_cost: weight of ``0.5 |a|^2`` on memory writes.
         config, trajopt, dynamics: settings.
@@ -234,8 +237,8 @@ class BADMMAlgorithm:
     def policy_targets(
         self, samples: SampleBatch, teachers: LinearGaussianController
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Training rows for the policy: ``obs (R, dO)``, ``mean (R, dU)``,
-        ``precision (R, dU, dU)``, ``weight (R,)`` with ``R = M N T``."""
+        """Training targets for the policy, per sample trajectory: ``obs (M, N, T, dO)``,
+        ``mean (M, N, T, dU)``, ``precision (M, N, T, dU, dU)``, ``weight (M, N, T)``."""
         return self._targets_at(samples.states, samples.observations, teachers)
 
     def _targets_at(self, states, observations, teachers):
@@ -249,22 +252,16 @@ class BADMMAlgorithm:
         dU = target.shape[-1]
         precision = np.broadcast_to(teachers.precision[:, None], (M, N, T, dU, dU))
         weight = np.broadcast_to(self.nu[:, None], (M, N, T))
-        obs = observations
-        return (
-            obs.reshape(-1, obs.shape[-1]),
-            target.reshape(-1, dU),
-            precision.reshape(-1, dU, dU),
-            weight.reshape(-1),
-        )
+        return observations, target, precision, weight
 
     def train_policy(self, samples: SampleBatch, teachers: LinearGaussianController, ent_reg: float):
-        rows = self.policy_targets(samples, teachers)
+        rows = trajectories(self.policy_targets(samples, teachers))
         if self.config.memory_replay and samples.layout.memory_dim:
             Xr, Or = self.policy_memory_replay(samples)
-            replay = self._targets_at(Xr, Or, teachers)
+            replay = trajectories(self._targets_at(Xr, Or, teachers))
             rows = tuple(np.concatenate([a, b]) for a, b in zip(rows, replay))
         if self.config.policy_sample_buffer > 1:
-            old = [self.policy_targets(s, teachers) if self.config.buffer_targets == "current" else r
+            old = [trajectories(self.policy_targets(s, teachers)) if self.config.buffer_targets == "current" else r
                    for s, r in self._buffer]
             self._last_rows = rows
             rows = tuple(np.concatenate([r[i] for r in [*old, rows]]) for i in range(4))
@@ -322,6 +319,11 @@ class BADMMAlgorithm:
             reference_term=sampled_term,
         )
         return new, reports
+
+
+def trajectories(targets: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """Targets ``(M, N, T, ...)`` as ``(M N, T, ...)``: one row per sample trajectory."""
+    return tuple(np.reshape(a, (-1,) + np.shape(a)[2:]) for a in targets)
 
 
 def policy_kl(

@@ -254,3 +254,40 @@ class BADMMConfig:
             )
         if not self.ent_reg_schedule or any(v < 0 for v in self.ent_reg_schedule):
             raise ValueError(f"BADMMConfig.ent_reg_schedule must be non-empty and >= 0; got {self.ent_reg_schedule}")
+
+
+@dataclass(frozen=True)
+class RWRConfig:
+    """Reward-weighted regression (Peters and Schaal 2007; Kober and Peters
+    2009), the paper's direct policy search baseline, with memory states.
+
+    Attributes:
+        policy: ``"linear"`` (a linear-Gaussian policy on ``[o; h]``, fitted in
+            closed form; the paper's reported variant) or ``"mlp"`` (the
+            method's Gaussian MLP, fitted by Adam on the weighted samples).
+        ess_fraction: how sharply episodes are weighted. Each condition's
+            ``beta`` in ``w_i = exp(-beta (J_i - min J))`` is set, every
+            iteration, so that the weights' effective sample size
+            ``(sum w)^2 / sum w^2`` is ``ess_fraction * N`` (``N`` samples per
+            condition); 1 would weight all samples equally, small values keep
+            only the best one.
+        ridge: ridge on the linear policy's (standardized) input weights.
+        variance_floor: the policy's variance (refitted each iteration as the
+            weighted variance of the actions about the new mean) is kept at
+            least this fraction of its initial value, so that exploration
+            never stops entirely.
+    """
+
+    policy: Literal["linear", "mlp"] = "linear"
+    ess_fraction: float = 0.5
+    ridge: float = 1e-4
+    variance_floor: float = 1e-3
+
+    def __post_init__(self) -> None:
+        _finite(self)
+        if self.policy not in ("linear", "mlp"):
+            raise ValueError(f"RWRConfig.policy must be 'linear' or 'mlp'; got {self.policy!r}")
+        if not 0.0 < self.ess_fraction < 1.0:
+            raise ValueError(f"RWRConfig.ess_fraction must be in (0, 1); got {self.ess_fraction}")
+        _non_negative(self, "ridge")
+        _positive(self, "variance_floor")

@@ -4,6 +4,7 @@
 
     memgps train --task nav2d --method memory --seed 0          # one run
     memgps sweep --task nav2d --methods memory feedforward --seeds 0-4
+    memgps reproduce --quick                                     # the paper's comparison, small
     memgps plot runs/nav2d-memory-seed0                          # redraw plots
     memgps config --task peg_sort --method memory                # the settings a run would use
     memgps tasks                                                 # what can be trained
@@ -36,7 +37,15 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
         out["iterations"] = args.iterations
     if getattr(args, "samples", None) is not None:
         out["sampling"] = {"samples_per_condition": args.samples}
+    if getattr(args, "policy", None) is not None:
+        out["rwr"] = {"policy": args.policy}
     return out
+
+
+def _check_policy_flag(args: argparse.Namespace, config) -> None:
+    """``--policy`` chooses RWR's policy; with any other method it would be silently ignored."""
+    if getattr(args, "policy", None) is not None and config.method != "rwr":
+        raise ConfigError(f"--policy applies to --method rwr only (its linear or mlp policy); the method is {config.method!r}")
 
 
 def _default_out(task: str, method: str, seed: int) -> Path:
@@ -53,7 +62,8 @@ def _default_out(task: str, method: str, seed: int) -> Path:
 def _resume_conflicts(args: argparse.Namespace) -> list[str]:
     """Flags that make no sense with ``--resume`` (the run keeps its own config)."""
     flags = {"--task": args.task, "--method": args.method, "--seed": args.seed, "--iterations": args.iterations,
-             "--samples": args.samples, "--config": args.config, "--out": args.out, "--overwrite": args.overwrite}
+             "--samples": args.samples, "--config": args.config, "--out": args.out, "--overwrite": args.overwrite,
+             "--policy": args.policy}
     return [flag for flag, value in flags.items() if value not in (None, False)]
 
 
@@ -73,6 +83,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         mode = "resume"
     else:
         config = resolve(_overrides(args), args.config)
+        _check_policy_flag(args, config)
         out = Path(args.out) if args.out else _default_out(config.task, config.method, config.seed)
         mode = "overwrite" if args.overwrite else "new"
     verb = "resuming" if mode == "resume" else "training"
@@ -180,13 +191,47 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0 if all(r["status"] == "complete" for r in summary) else 1
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from memgps.experiments.reproduce import QUICK_SEEDS, QUICK_TASKS, format_summary, report, run_reproduction, variants_named
+    from memgps.experiments.sweep import parse_seeds
+    from memgps.tasks.registry import get_task_spec, reproduction_tasks
+
+    out = Path(args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce"))
+    if args.report_only:
+        summary = report(out)
+    else:
+        try:
+            seeds = parse_seeds(args.seeds) if args.seeds else list(QUICK_SEEDS if args.quick else range(5))
+        except ValueError as exc:
+            print(f"error: --seeds: {exc}", file=sys.stderr)
+            return 2
+        tasks = args.tasks or list(QUICK_TASKS if args.quick else reproduction_tasks())
+        for task in tasks:
+            get_task_spec(task)  # an unknown task is an error naming it, before anything runs
+        summary = run_reproduction(
+            tasks=tasks,
+            variants=variants_named(args.methods),
+            seeds=seeds,
+            out_dir=out,
+            overrides={"iterations": args.iterations} if args.iterations else None,
+            config_file=args.config,
+            workers=args.workers,
+            backend=args.backend,
+        )
+    print(format_summary(summary))
+    print(f"results: {out / 'results_figure.png'}, {out / 'traces.png'}, {out / 'summary.md'}, {out / 'summary.json'}")
+    return 0 if not summary.get("failed_runs") else 1
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     from memgps.experiments.config import config_toml, describe_settings
 
     if args.describe:
         print(describe_settings())
         return 0
-    print(config_toml(resolve(_overrides(args), args.config)), end="")
+    config = resolve(_overrides(args), args.config)
+    _check_policy_flag(args, config)
+    print(config_toml(config), end="")
     return 0
 
 
@@ -198,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--iterations", type=int, help="outer iterations (default: the task's)")
         p.add_argument("--samples", type=int, help="samples per condition per iteration (default 5)")
         p.add_argument("--config", help="TOML file of settings (see docs/configuration.md)")
+        p.add_argument(
+            "--policy", choices=["linear", "mlp"], default=None,
+            help="RWR's policy (rwr.policy): linear-Gaussian (default) or the Gaussian MLP",
+        )
 
     task_help = "task name (memgps tasks lists them; default: the --config file's task, else nav2d)"
     train = sub.add_parser("train", help="train one method on one task")
@@ -236,6 +285,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common(sweep)
     sweep.set_defaults(func=cmd_sweep)
+
+    rep = sub.add_parser(
+        "reproduce", help="the paper's comparison: tasks x methods x seeds, its results figure and summary"
+    )
+    rep.add_argument("--quick", action="store_true", help="nav2d only, seeds 0-1 (about 10 minutes on 2 cores)")
+    rep.add_argument("--tasks", nargs="+", default=None,
+                     help="default: every registered paper task (memgps tasks); --quick: nav2d")
+    rep.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+                     help="some of memory feedforward lstm hybrid rwr-5 rwr-25 (default: all)")
+    rep.add_argument("--seeds", default=None, help="e.g. 0-4 (default), or 0,2,7; --quick: 0-1")
+    rep.add_argument("--iterations", type=int, help="outer iterations of every run (default: each task's and method's)")
+    rep.add_argument("--config", help="TOML file of settings applied to every run (below the methods' own)")
+    rep.add_argument("--workers", type=int, default=2, help="parallel runs (local backend)")
+    rep.add_argument("--backend", choices=["local", "ray"], default="local", help="process pool or Ray")
+    rep.add_argument("--out", help="folder (default runs/reproduce, --quick: runs/reproduce-quick)")
+    rep.add_argument("--report-only", action="store_true",
+                     help="train nothing: redraw the figures and summaries from the run folders in --out")
+    rep.set_defaults(func=cmd_reproduce)
 
     plot = sub.add_parser("plot", help="redraw the plots of a run folder")
     plot.add_argument("run_dir")

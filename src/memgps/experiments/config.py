@@ -33,6 +33,7 @@ from memgps.algorithms.config import (
     BADMMConfig,
     DynamicsConfig,
     MemoryConfig,
+    RWRConfig,
     SamplingConfig,
     TrajOptConfig,
 )
@@ -42,7 +43,12 @@ from memgps.tasks.registry import merge
 
 __all__ = ["RunConfig", "ConfigError", "resolve", "load_config", "save_config", "from_dict", "to_dict"]
 
-METHODS = ("memory", "feedforward", "trajopt")
+METHODS = ("memory", "feedforward", "lstm", "hybrid", "rwr", "trajopt")
+"""Every training method; see :attr:`RunConfig.method`."""
+BADMM_METHODS = ("memory", "feedforward", "lstm", "hybrid")
+"""The methods trained by BADMM guided policy search (with teachers)."""
+MEMORY_METHODS = ("memory", "rwr")
+"""The methods whose policy reads and writes memory states."""
 
 
 @dataclass(frozen=True)
@@ -52,14 +58,22 @@ class RunConfig:
     Attributes:
         task: registered task name (``memgps tasks`` lists them).
         method: ``"memory"`` (BADMM GPS with memory states, the paper's
-            method), ``"feedforward"`` (the same without memory) or
-            ``"trajopt"`` (linear-Gaussian teachers alone, no policy).
+            method), ``"feedforward"`` (the same without memory), ``"lstm"``
+            (the same BADMM loop training an LSTM policy on the physical
+            system by backpropagation through time), ``"hybrid"`` (a ReLU
+            and an LSTM branch side by side as the first layer, trained like
+            ``"lstm"``), ``"rwr"`` (reward-weighted regression of a policy with
+            memory states, no teachers; see ``rwr``) or ``"trajopt"``
+            (linear-Gaussian teachers alone, no policy).
         seed: seeds sampling, the GMMs and the network; the same seed gives
             the same numbers.
         iterations: outer iterations.
         task_options: constructor arguments of the task (for nav2d e.g.
             ``starts`` and ``target``); checked by the task.
-        sampling, dynamics, trajopt, badmm, memory, policy: see their classes.
+        sampling, dynamics, trajopt, badmm, memory, policy, rwr: see their
+            classes (``rwr`` is read by the ``"rwr"`` method only; ``policy``
+            configures every network, ``lstm_size`` and the sequence settings
+            the recurrent ones).
         torch_threads: threads PyTorch may use (small networks run fastest on one).
         blas_threads: threads NumPy's BLAS may use during the run. The core's
             matrices are small, and thread hand-offs cost more than they save
@@ -67,7 +81,7 @@ class RunConfig:
     """
 
     task: str = "nav2d"
-    method: Literal["memory", "feedforward", "trajopt"] = "memory"
+    method: Literal["memory", "feedforward", "lstm", "hybrid", "rwr", "trajopt"] = "memory"
     seed: int = 0
     iterations: int = 20
     task_options: Mapping[str, Any] = field(default_factory=dict)
@@ -77,6 +91,7 @@ class RunConfig:
     badmm: BADMMConfig = field(default_factory=BADMMConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+    rwr: RWRConfig = field(default_factory=RWRConfig)
     torch_threads: int = 1
     blas_threads: int = 1
 
@@ -95,8 +110,8 @@ class RunConfig:
 
     @property
     def memory_dim(self) -> int:
-        """Memory states the method uses: ``memory.dim`` for ``"memory"``, else 0."""
-        return self.memory.dim if self.method == "memory" else 0
+        """Memory states the method uses: ``memory.dim`` for ``"memory"`` and ``"rwr"``, else 0."""
+        return self.memory.dim if self.method in MEMORY_METHODS else 0
 
 
 # --------------------------------------------------------------------------- #

@@ -8,8 +8,9 @@
     result = memgps.rollout_policy_in_env(policy, env, condition=1)
     print(result.distance, result.success)
 
-The policy carries its memory from step to step (``h_0 = 0``, ``h_{t+1} = h_t + a_t``);
-rollouts are noise-free unless a generator is passed.
+The policy carries its memory from step to step (``h_0 = 0``, ``h_{t+1} = h_t + a_t``)
+and, for recurrent policies (LSTM, hybrid), its hidden state; rollouts are
+noise-free unless a generator is passed.
 """
 
 from __future__ import annotations
@@ -22,11 +23,12 @@ from memgps.core.memory import MemoryLayout
 
 
 class TrainedPolicy:
-    """A trained network together with its memory.
+    """A trained network together with its memory and hidden state.
 
     Args:
-        network: a :class:`~memgps.policies.GaussianMLPPolicy` (input ``[o; h]``,
-            output ``[u; a]``).
+        network: any policy of :mod:`memgps.policies` (input ``[o; h]``,
+            output ``[u; a]``; the stepping protocol of
+            :mod:`memgps.policies.base`).
         layout: the memory layout of the task it was trained on.
         task_name: registry name of that task.
     """
@@ -36,17 +38,19 @@ class TrainedPolicy:
         self.layout = layout
         self.task_name = task_name
         self.memory = np.zeros(layout.memory_dim)
+        self.hidden = network.initial_state(1)
 
     @property
     def memory_dim(self) -> int:
         return self.layout.memory_dim
 
     def reset(self) -> None:
-        """Clear the memory (``h = 0``); call at the start of every episode."""
+        """Clear the memory (``h = 0``) and the hidden state; call at the start of every episode."""
         self.memory = np.zeros(self.layout.memory_dim)
+        self.hidden = self.network.initial_state(1)
 
     def act(self, observation: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        """The physical action for ``observation`` (``(dO,)``); updates the memory.
+        """The physical action for ``observation`` (``(dO,)``); updates the memory and the hidden state.
 
         With ``rng`` the action is sampled from the policy's Gaussian, else its mean.
         """
@@ -56,14 +60,17 @@ class TrainedPolicy:
                 f"observation has shape {obs.shape}; this policy was trained on observations of "
                 f"shape ({self.layout.obs_dim},) (task {self.task_name!r})"
             )
-        noise = None if rng is None else rng.standard_normal(self.layout.aug_action_dim)
-        ua = self.network.act(self.layout.augment(obs, self.memory), noise)
+        mean, self.hidden = self.network.step(self.layout.augment(obs, self.memory)[None], self.hidden)
+        ua = mean[0]
+        if rng is not None:
+            ua = ua + np.sqrt(self.network.variance) * rng.standard_normal(self.layout.aug_action_dim)
         u, a = self.layout.split_actions(ua)
         self.memory = self.memory + a
         return u
 
     def mean_batch(self, aug_obs: np.ndarray) -> np.ndarray:
-        """Network mean on augmented observations ``(..., dO+dH)`` (no memory update)."""
+        """Network mean on augmented observations ``(..., dO+dH)`` (no memory
+        update); a recurrent network reads ``(..., T, dO)`` as trajectories."""
         return self.network.mean(aug_obs)
 
 

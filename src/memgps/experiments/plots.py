@@ -163,3 +163,96 @@ def plot_comparison(summary: Sequence[dict], path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+# --------------------------------------------------------------------------- #
+# memgps reproduce: the paper's Fig. 4 and its trace rows
+# --------------------------------------------------------------------------- #
+def plot_reproduction_results(by_task: dict, path: Path) -> Path:
+    """One row per task, one panel per condition: distance against samples,
+    one line per method (median over seeds, band min-max), threshold dashed.
+
+    ``by_task``: task -> list of :class:`~memgps.experiments.reproduce.MethodRuns`.
+    """
+    tasks = [t for t, runs in by_task.items() if runs]
+    cols = max(len(runs[0].results[0]["iterations"][-1]["distance"]) for t, runs in by_task.items() if runs)
+    fig, axes = plt.subplots(len(tasks), cols, figsize=(3.3 * cols, 2.9 * len(tasks)), squeeze=False)
+    for row, task in enumerate(tasks):
+        methods = by_task[task]
+        first = methods[0].results[0]
+        M = len(first["iterations"][-1]["distance"])
+        names = _condition_names(first, M)
+        thresholds = first.get("thresholds") or []
+        for m in range(cols):
+            ax = axes[row][m]
+            if m >= M:
+                ax.axis("off")
+                continue
+            for k, runs in enumerate(methods):
+                samples, distance = runs.curves()
+                d = np.maximum(distance[:, :, m], 1e-6)  # log axis
+                color = COLORS[k % len(COLORS)]
+                ax.plot(samples, np.median(d, axis=0), color=color, lw=1.5, label=runs.label)
+                if len(d) > 1:
+                    ax.fill_between(samples, d.min(axis=0), d.max(axis=0), color=color, alpha=0.15, lw=0)
+            if m < len(thresholds):
+                ax.axhline(thresholds[m], color="k", ls="--", lw=1)
+            ax.set_yscale("log")
+            ax.set_title(f"{task}: {names[m]}", fontsize=9)
+            ax.grid(True, which="both", alpha=0.3)
+            ax.set_xlabel("training samples", fontsize=8)
+            if m == 0:
+                ax.set_ylabel("distance (dashed: threshold)", fontsize=8)
+        axes[row][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_reproduction_traces(by_task: dict, path: Path) -> Path:
+    """One row per task, one panel per method: the first seed's noise-free
+    traces of every condition at its last iteration (3D traces in the y-z
+    side view), with the task's landmarks."""
+    from memgps.experiments.runner import ROLLOUTS_FILE, load_run_config
+    from memgps.tasks.registry import build_task
+
+    tasks = [t for t, runs in by_task.items() if runs]
+    cols = max(len(by_task[t]) for t in tasks)
+    fig, axes = plt.subplots(len(tasks), cols, figsize=(2.8 * cols, 2.8 * len(tasks)), squeeze=False)
+    for row, task in enumerate(tasks):
+        for col in range(cols):
+            ax = axes[row][col]
+            if col >= len(by_task[task]):
+                ax.axis("off")
+                continue
+            runs = by_task[task][col]
+            rollouts = runs.run_dirs[0] / ROLLOUTS_FILE
+            if not rollouts.is_file():
+                ax.axis("off")
+                continue
+            with np.load(rollouts) as data:
+                traces = data["trace_points"]
+            config = load_run_config(runs.run_dirs[0])
+            landmarks = build_task(config.task, config.task_options).landmarks()
+            _draw_traces(ax, traces, landmarks, runs.results[0])
+            ax.set_title(f"{task}: {runs.label} (seed {runs.results[0]['seed']})", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _draw_traces(ax, traces: np.ndarray, landmarks: dict, results: dict) -> None:
+    i, j = (0, 1) if traces.shape[-1] == 2 else (1, 2)
+    success = (results.get("final") or {}).get("success", [None] * len(traces))
+    for m, tr in enumerate(traces):
+        color = COLORS[m % len(COLORS)]
+        ax.plot(tr[:, i], tr[:, j], color=color, lw=1.2, ls="-" if success[m] else ":")
+        ax.plot(tr[0, i], tr[0, j], "o", color=color, ms=3)
+    for k, pts in enumerate(landmarks.values()):
+        pts = np.atleast_2d(np.asarray(pts, dtype=float))
+        ax.scatter(pts[:, i], pts[:, j], marker="*^sD"[k % 4], s=50, edgecolor="k", facecolor="none", zorder=5)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.tick_params(labelsize=6)
+    ax.grid(True, alpha=0.3)

@@ -16,7 +16,7 @@ A run folder holds
   ``"status"`` is ``"running"``, ``"complete"``, ``"interrupted"`` (Ctrl-C,
   SIGTERM, SIGHUP) or ``"failed"`` (with ``"error"``);
 * ``progress.csv`` -- the same per-iteration distances as a table;
-* ``policy.pt`` -- the latest policy (memory and feedforward runs);
+* ``policy.pt`` -- the latest policy (every method but trajopt);
 * ``final_rollouts.npz`` -- the evaluation rollouts of the latest iteration;
 * ``checkpoint.npz`` -- everything the next iteration needs (the
   algorithm's state tree, the generators, the results so far), written last
@@ -62,7 +62,7 @@ from memgps.experiments.run_folder import (  # noqa: F401  (the file names are p
     RunFolder,
 )
 from memgps.experiments.signals import signals_interrupt
-from memgps.sampling import run_augmented, run_policy, sample_teachers
+from memgps.sampling import SampleBatch, run_augmented, run_policy, sample_policy, sample_teachers
 from memgps.tasks.base import Task
 from memgps.tasks.registry import build_task
 
@@ -92,13 +92,12 @@ def build_algorithm(config: RunConfig, task: Task, layout: MemoryLayout):
     import torch
 
     from memgps.algorithms.badmm import BADMMAlgorithm
-    from memgps.policies.gaussian import GaussianMLPPolicy
 
     torch.set_num_threads(config.torch_threads)
     torch.manual_seed(config.seed)
-    network = GaussianMLPPolicy(
-        layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, config.policy, seed=config.seed
-    )
+    if config.method == "rwr":
+        return build_rwr(config, task, layout, teachers)
+    network = build_network(config, layout)
     algorithm = BADMMAlgorithm(
         task,
         network,
@@ -113,12 +112,63 @@ def build_algorithm(config: RunConfig, task: Task, layout: MemoryLayout):
     return algorithm, network
 
 
+def build_network(config: RunConfig, layout: MemoryLayout):
+    """The policy network BADMM trains: the MLP (``memory``, ``feedforward``)
+    or a recurrent network (``lstm``, ``hybrid``) on ``[o; h]``."""
+    if config.method in ("lstm", "hybrid"):
+        from memgps.policies.recurrent import GaussianRecurrentPolicy
+
+        return GaussianRecurrentPolicy(
+            layout.aug_obs_dim, layout.aug_action_dim, config.policy, seed=config.seed, architecture=config.method
+        )
+    from memgps.policies.gaussian import GaussianMLPPolicy
+
+    return GaussianMLPPolicy(layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, config.policy, seed=config.seed)
+
+
+def build_rwr(config: RunConfig, task: Task, layout: MemoryLayout, teachers: LinearGaussianController):
+    """RWR and its policy (linear or MLP, ``config.rwr.policy``), starting at
+    zero mean with the initial teachers' exploration variance (averaged over
+    conditions and time)."""
+    from memgps.algorithms.rwr import RWRAlgorithm
+
+    variance = np.diagonal(teachers.covar, axis1=-2, axis2=-1).mean(axis=(0, 1))
+    if config.rwr.policy == "linear":
+        from memgps.policies.linear import LinearGaussianPolicy
+
+        network = LinearGaussianPolicy(
+            layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, variance, config.policy.obs_std_floor
+        )
+    else:
+        network = build_network(config, layout)
+        network.variance = variance.copy()
+    algorithm = RWRAlgorithm(
+        task, network, memory_action_cost=config.memory.action_cost, config=config.rwr, initial_variance=variance
+    )
+    return algorithm, network
+
+
+def collect_samples(config: RunConfig, task: Task, layout: MemoryLayout, algorithm, network, rng) -> SampleBatch:
+    """One iteration's samples: the teachers' (GPS and trajopt), or the
+    noisy policy's own (RWR, which has no teachers)."""
+    sampling = config.sampling
+    if config.method == "rwr":
+        return sample_policy(
+            task, network, layout, sampling.samples_per_condition, rng,
+            smooth_noise_sigma=sampling.smooth_noise_sigma, renormalize_noise=sampling.renormalize_noise,
+        )
+    return sample_teachers(
+        task, algorithm.controllers, layout, sampling.samples_per_condition, rng,
+        smooth_noise_sigma=sampling.smooth_noise_sigma, renormalize_noise=sampling.renormalize_noise,
+    )
+
+
 def evaluate(config: RunConfig, task: Task, layout: MemoryLayout, algorithm, network) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-free rollout from each condition: of the network, or (trajopt) of
-    the teachers' means. Returns the augmented states ``(M, T, dX+dH)`` and
-    observations ``(M, T, dO+dH)``."""
+    """Noise-free rollout from each condition: of the network (a recurrent one
+    carrying its hidden state), or (trajopt) of the teachers' means. Returns
+    the augmented states ``(M, T, dX+dH)`` and observations ``(M, T, dO+dH)``."""
     if network is not None:
-        X, _, O, _ = run_policy(task, network.mean, layout)
+        X, _, O, _ = run_policy(task, network, layout)
         return X, O
     c = algorithm.controllers
     X, _, O, _ = run_augmented(task, np.arange(task.num_conditions), lambda t, x, o: c.act(t, x), layout)
@@ -258,15 +308,7 @@ class Run:
     def _iteration(self, iteration: int) -> None:
         config, task, M = self.config, self.task, self.task.num_conditions
         t0 = time.perf_counter()
-        samples = sample_teachers(
-            task,
-            self.algorithm.controllers,
-            self.layout,
-            config.sampling.samples_per_condition,
-            self.rng,
-            smooth_noise_sigma=config.sampling.smooth_noise_sigma,
-            renormalize_noise=config.sampling.renormalize_noise,
-        )
+        samples = collect_samples(config, task, self.layout, self.algorithm, self.network, self.rng)
         t1 = time.perf_counter()
         info = self.algorithm.iteration(samples)
         t2 = time.perf_counter()
@@ -276,7 +318,7 @@ class Run:
         success = distance < np.asarray(self.results["thresholds"])
         diagnostics = (
             {}
-            if self.network is None
+            if self.network is None or self.algorithm.controllers is None
             else iteration_diagnostics(
                 task, self.layout, self.algorithm.controllers, samples, self.network.mean, states, observations
             )
@@ -291,9 +333,9 @@ class Run:
                 "distance": distance.tolist(),
                 "success": success.tolist(),
                 "sample_cost": np.asarray(info["sample_cost"]).tolist(),
-                "step_mult": np.asarray(info["step_mult"]).tolist(),
-                "trajopt": summarize_reports(info["trajopt"]),
+                **_trajopt_fields(info),
                 **_badmm_fields(info),
+                **_rwr_fields(info),
                 **({"diagnostics": diagnostics} if diagnostics else {}),
                 "iteration_s": round(t3 - t0, 4),
             }
@@ -456,6 +498,17 @@ def _badmm_fields(info: dict) -> dict[str, Any]:
     return out
 
 
+def _trajopt_fields(info: dict) -> dict[str, Any]:
+    if "trajopt" not in info:  # RWR has no teachers
+        return {}
+    return {"step_mult": np.asarray(info["step_mult"]).tolist(), "trajopt": summarize_reports(info["trajopt"])}
+
+
+def _rwr_fields(info: dict) -> dict[str, Any]:
+    keys = ("rwr_beta", "rwr_ess", "policy_variance")
+    return {key: np.asarray(info[key]).tolist() for key in keys if info.get(key) is not None}
+
+
 def _final(distance: np.ndarray, success: np.ndarray) -> dict[str, Any]:
     return {"distance": distance.tolist(), "success": success.tolist(), "all_success": bool(success.all())}
 
@@ -507,10 +560,10 @@ def load_policy(run_dir: str | Path) -> TrainedPolicy:
     policy_path = run_dir / POLICY_FILE
     if not policy_path.is_file():
         raise RunFolderError(f"{policy_path} does not exist: the run has not finished an iteration")
-    from memgps.policies.gaussian import GaussianMLPPolicy
+    from memgps.policies.files import load_policy_file
 
     try:
-        network = GaussianMLPPolicy.load(policy_path)
+        network = load_policy_file(policy_path)
     except ValueError as exc:
         raise RunFolderError(str(exc)) from exc
     layout = layout_for(build_task(config.task, config.task_options), config.memory_dim, config.memory.noise_var)

@@ -25,7 +25,19 @@ class PolicyConfig:
         memory_input_scale: memory inputs ``h`` are multiplied by this fixed
             factor instead of being standardized: memory is nearly constant
             early in training, and standardizing it would blow it up.
-        init_weight_std: standard deviation of the initial weights (biases start at 0).
+        init_weight_std: standard deviation of the initial weights of the
+            feedforward layers (biases start at 0).
+        lstm_size: width of the LSTM layer of the recurrent policies
+            (methods ``lstm`` and ``hybrid``); 0 means the width of the first
+            hidden layer. ``lstm``: the LSTM replaces the first hidden layer;
+            ``hybrid``: it runs beside a ReLU layer of the first hidden width,
+            the two outputs concatenated (the paper's Fig. 2).
+        sequence_batch_size: trajectories per Adam step of the recurrent
+            policies, each trained through time over its whole length (0: all
+            trajectories); ``batch_size`` is the feedforward policies' rows.
+        max_grad_norm: recurrent policies: clip the gradient's norm to this
+            value before each Adam step (0: no clipping). Backpropagation
+            through time can produce rare huge gradients.
     """
 
     hidden_sizes: tuple[int, ...] = (40, 40)
@@ -37,10 +49,13 @@ class PolicyConfig:
     obs_std_floor: float = 1e-3
     memory_input_scale: float = 1.0
     init_weight_std: float = 0.1
+    lstm_size: int = 0
+    sequence_batch_size: int = 0
+    max_grad_norm: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("init_var", "learning_rate", "weight_decay", "obs_std_floor", "memory_input_scale",
-                     "init_weight_std"):
+                     "init_weight_std", "max_grad_norm"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"PolicyConfig.{name} must be finite; got {getattr(self, name)!r}")
         if any(int(h) < 1 for h in self.hidden_sizes):
@@ -54,3 +69,11 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.batch_size must be >= 0; got {self.batch_size}")
         if not self.weight_decay >= 0:
             raise ValueError(f"PolicyConfig.weight_decay must be >= 0; got {self.weight_decay}")
+        for name in ("lstm_size", "sequence_batch_size", "max_grad_norm"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PolicyConfig.{name} must be >= 0; got {getattr(self, name)}")
+
+    @property
+    def lstm_width(self) -> int:
+        """The LSTM layer's width: ``lstm_size``, or the first hidden layer's."""
+        return int(self.lstm_size) or int(self.hidden_sizes[0])

@@ -184,6 +184,17 @@ class GaussianMLPPolicy:
         mu = self.mean(obs)
         return mu if noise is None else mu + np.sqrt(self.variance) * noise
 
+    is_sequence = False
+    """A feedforward policy: ``mean`` depends on the current input only."""
+
+    def initial_state(self, batch_size: int) -> None:
+        """No hidden state (the protocol of :mod:`memgps.policies.base`)."""
+        return None
+
+    def step(self, obs: np.ndarray, state: None = None) -> tuple[np.ndarray, None]:
+        """``(mean(obs), None)``: one step of the stepping protocol."""
+        return self.mean(obs), None
+
     def _normalize(self, obs: np.ndarray) -> np.ndarray:
         return (obs - self.obs_shift) * self.obs_scale
 
@@ -198,14 +209,22 @@ class GaussianMLPPolicy:
     ) -> TrainReport:
         """Train the mean on teachers' action distributions and reset the variance.
 
+        Rows may come with any leading shape, e.g. per trajectory ``(S, T, ...)``
+        (what BADMM passes every policy): a feedforward policy flattens them.
+
         Args:
-            obs: ``(K, dO+dH)`` inputs.
+            obs: ``(K, dO+dH)`` inputs (or ``(..., dO+dH)``).
             target_mean: ``(K, dU+dH)``.
             target_precision: ``(K, dU+dH, dU+dH)``, symmetric positive definite.
             weights: ``(K,)`` non-negative row weights (BADMM's ``nu_t``).
             ent_reg: variance penalty (see the module docstring).
         """
         obs = np.asarray(obs, dtype=np.float64)
+        lead = obs.shape[:-1]
+        if np.shape(weights) == lead and len(lead) > 1:
+            obs, target_mean, target_precision, weights = _flatten_rows(
+                obs, target_mean, target_precision, weights, self.action_dim
+            )
         K = obs.shape[0]
         shapes = {
             "obs": (obs.shape, (K, self.obs_dim)),
@@ -346,12 +365,7 @@ class GaussianMLPPolicy:
 
     def save(self, path: str | Path) -> None:
         """Write the policy to ``path`` (atomically: a temporary file, then a rename)."""
-        import torch
-
-        path = Path(path)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save(self.state(), tmp)
-        tmp.replace(path)
+        save_policy_state(self.state(), path)
 
     @classmethod
     def load(cls, path: str | Path) -> GaussianMLPPolicy:
@@ -361,18 +375,41 @@ class GaussianMLPPolicy:
         crafted file cannot run code. Raises :class:`ValueError` naming the
         file if it is empty, truncated, corrupt or not a memgps policy.
         """
-        import torch
+        return policy_from_file(cls, path, read_policy_state(path))
 
-        path = Path(path)
-        try:
-            with torch.serialization.safe_globals(_numpy_array_globals()):
-                state = torch.load(path, weights_only=True)
-        except Exception as exc:  # torch raises many types (pickle, zip, EOF, runtime)
-            raise ValueError(f"{path} is not a readable memgps policy file ({_first_line(exc)})") from exc
-        try:
-            return cls.from_state(state)
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            raise ValueError(f"{path} is not a memgps policy file ({type(exc).__name__}: {_first_line(exc)})") from exc
+
+def read_policy_state(path: str | Path) -> dict:
+    """The content of a policy file, unpickling only tensors and plain data
+    (``weights_only=True``); :class:`ValueError` naming the file otherwise."""
+    import torch
+
+    path = Path(path)
+    try:
+        with torch.serialization.safe_globals(_numpy_array_globals()):
+            state = torch.load(path, weights_only=True)
+    except Exception as exc:  # torch raises many types (pickle, zip, EOF, runtime)
+        raise ValueError(f"{path} is not a readable memgps policy file ({_first_line(exc)})") from exc
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} is not a memgps policy file (it holds a {type(state).__name__}, not a table)")
+    return state
+
+
+def policy_from_file(cls, path: str | Path, state: dict):
+    """``cls.from_state(state)``; errors name the file."""
+    try:
+        return cls.from_state(state)
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ValueError(f"{path} is not a memgps policy file ({type(exc).__name__}: {_first_line(exc)})") from exc
+
+
+def save_policy_state(state: dict, path: str | Path) -> None:
+    """Write a policy file atomically (a temporary file, then a rename)."""
+    import torch
+
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
 
 
 POLICY_FILE_FORMAT = 3
@@ -408,6 +445,16 @@ def _numpy(value) -> np.ndarray:
     if hasattr(value, "detach"):  # a tensor
         value = value.detach().cpu().numpy()
     return np.array(value, dtype=np.float64)
+
+
+def _flatten_rows(obs, target_mean, target_precision, weights, action_dim: int):
+    """Per-trajectory arrays ``(S, T, ...)`` as rows ``(S T, ...)``."""
+    return (
+        obs.reshape(-1, obs.shape[-1]),
+        np.reshape(target_mean, (-1, action_dim)),
+        np.reshape(target_precision, (-1, action_dim, action_dim)),
+        np.reshape(weights, -1),
+    )
 
 
 def weighted_loss(out: np.ndarray, target: np.ndarray, W: np.ndarray) -> float:

@@ -30,6 +30,9 @@ class TaskSpec:
         method_defaults: further overrides per method.
         random_conditions: ``"module:function"``, ``function(rng) -> task_options``
             drawing a random condition set (``memgps sweep --random-conditions``).
+        reproduce: whether ``memgps reproduce`` runs the task by default (the
+            paper's tasks; not the point-mass demo). A newly registered task
+            is included unless it says otherwise.
     """
 
     name: str
@@ -38,6 +41,7 @@ class TaskSpec:
     defaults: Mapping[str, Any] = field(default_factory=dict)
     method_defaults: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     random_conditions: str | None = None
+    reproduce: bool = True
 
     def build(self, options: Mapping[str, Any] | None = None) -> Task:
         module, cls = self.factory.split(":")
@@ -84,6 +88,17 @@ def task_defaults(name: str, method: str) -> dict[str, Any]:
     return merge(dict(spec.defaults), dict(spec.method_defaults.get(method, {})))
 
 
+def reproduction_tasks() -> list[str]:
+    """The registered tasks ``memgps reproduce`` runs by default, in registration order."""
+    return [name for name, spec in TASKS.items() if spec.reproduce]
+
+
+RWR_DEFAULTS = {"iterations": 50}
+"""RWR's iterations are cheap (no dynamics, no trajectory optimization), so it
+gets 2.5 times GPS's 20; the results figure compares methods at equal
+samples, so the longer run only extends its curve."""
+
+
 def random_task_options(name: str, seed: int) -> dict[str, Any]:
     """``task_options`` of a condition set drawn at random from ``seed``
     (the task's own ``random_conditions(rng)``; see each task's docs)."""
@@ -100,6 +115,7 @@ register_task(
         name="pointmass",
         factory="memgps.tasks.pointmass:PointMassTask",
         description="2D double-integrator point mass reaching a goal from 4 starts (trajectory-only demo)",
+        reproduce=False,
         defaults={
             "iterations": 10,
             "trajopt": {"kl_step": 1.0},
@@ -123,6 +139,9 @@ register_task(
             "memory": {"dim": 4, "action_cost": 0.03, "initial_action_var": 0.01},
             "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0},
         },
+        method_defaults={
+            "rwr": RWR_DEFAULTS,
+        },
     )
 )
 
@@ -136,6 +155,9 @@ register_task(
             "iterations": 20,
             "memory": {"dim": 7},
             "policy": {"hidden_sizes": [40, 40]},
+        },
+        method_defaults={
+            "rwr": RWR_DEFAULTS,
         },
     )
 )

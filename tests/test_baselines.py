@@ -1,0 +1,233 @@
+"""The paper's baselines: LSTM and hybrid policies trained by GPS through time,
+RWR with memory states, and ``memgps reproduce`` (short settings only)."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from conftest import numbers
+
+import memgps
+from memgps.algorithms.rwr import ess_temperature
+from memgps.experiments import runner
+from memgps.experiments.cli import main as cli_main
+from memgps.experiments.config import resolve
+from memgps.policies.config import PolicyConfig
+from memgps.policies.linear import LinearGaussianPolicy
+from memgps.policies.recurrent import GaussianRecurrentPolicy, SequenceNet
+
+FAST = {"iterations": 2, "policy": {"train_iterations": 20}}
+
+
+def sequence_problem(rng, S=3, T=6, dO=2, dU=2):
+    obs = rng.normal(size=(S, T, dO))
+    target = rng.normal(size=(S, T, dU))
+    A = rng.normal(size=(S, T, dU, dU))
+    precision = A @ np.swapaxes(A, -1, -2) + 0.5 * np.eye(dU)
+    weights = rng.uniform(0.5, 1.5, size=(S, T))
+    return obs, target, precision, weights
+
+
+# --------------------------------------------------------------------------- #
+# Recurrent policies
+# --------------------------------------------------------------------------- #
+@pytest.mark.parametrize("architecture", ["lstm", "hybrid"])
+def test_bptt_gradient_of_the_sequence_loss_matches_finite_differences(architecture):
+    rng = np.random.default_rng(0)
+    obs, target, precision, weights = sequence_problem(rng)
+    config = PolicyConfig(hidden_sizes=(3, 4), lstm_size=3, init_weight_std=0.5)
+    policy = GaussianRecurrentPolicy(2, 2, config, seed=1, architecture=architecture, dtype="float64")
+    x, tgt, W = (torch.from_numpy(a) for a in (obs, target, precision * weights[..., None, None]))
+
+    def loss() -> float:
+        with torch.no_grad():
+            return policy._loss(x, tgt, W).item()
+
+    policy.net.zero_grad()
+    policy._loss(x, tgt, W).backward()
+    eps = 1e-6
+    for name, p in policy.net.named_parameters():
+        flat, grad = p.data.view(-1), p.grad.view(-1)
+        for i in rng.choice(flat.numel(), size=min(6, flat.numel()), replace=False):
+            old = flat[i].item()
+            flat[i] = old + eps
+            up = loss()
+            flat[i] = old - eps
+            down = loss()
+            flat[i] = old
+            assert grad[i].item() == pytest.approx((up - down) / (2 * eps), rel=1e-6, abs=1e-9), name
+
+
+def test_the_gradient_flows_back_through_time():
+    # A loss on the last step only still moves the recurrent weights through
+    # every earlier input: perturbing o_0 changes mu_{T-1}.
+    config = PolicyConfig(hidden_sizes=(4,))
+    policy = GaussianRecurrentPolicy(2, 1, config, seed=0, dtype="float64")
+    obs = np.random.default_rng(0).normal(size=(1, 8, 2))
+    moved = obs.copy()
+    moved[0, 0] += 1.0
+    assert abs(policy.mean(moved)[0, -1, 0] - policy.mean(obs)[0, -1, 0]) > 1e-6
+
+
+def test_hybrid_branch_shapes():
+    net = SequenceNet(obs_dim=3, action_dim=2, hidden_sizes=(5, 4), lstm_width=6, architecture="hybrid",
+                      dtype=torch.float64)
+    x = torch.zeros(7, 11, 3, dtype=torch.float64)
+    features, (h, c) = net.first_layer(x)
+    assert features.shape == (7, 11, 5 + 6)  # [ReLU branch; LSTM branch]
+    assert h.shape == c.shape == (1, 7, 6)
+    assert net.branch.weight.shape == (5, 3) and net.lstm.weight_ih_l0.shape == (4 * 6, 3)
+    linears = [m for m in net.head if isinstance(m, torch.nn.Linear)]
+    assert [tuple(m.weight.shape) for m in linears] == [(4, 11), (2, 4)]  # the rest of the feedforward net
+    out, _ = net(x)
+    assert out.shape == (7, 11, 2)
+    lstm = SequenceNet(3, 2, (5, 4), 6, "lstm", dtype=torch.float64)
+    assert lstm.branch is None and lstm.first_layer(x)[0].shape == (7, 11, 6)
+
+
+@pytest.mark.parametrize("architecture", ["lstm", "hybrid"])
+def test_stepping_equals_the_mean_over_whole_trajectories(architecture):
+    rng = np.random.default_rng(3)
+    obs, target, precision, weights = sequence_problem(rng, S=4, T=9, dO=3, dU=2)
+    policy = GaussianRecurrentPolicy(3, 2, PolicyConfig(hidden_sizes=(6,), train_iterations=5), 0, architecture)
+    policy.fit(obs, target, precision, weights)
+    state, steps = policy.initial_state(4), []
+    for t in range(9):
+        mu, state = policy.step(obs[:, t], state)
+        steps.append(mu)
+    np.testing.assert_allclose(np.stack(steps, axis=1), policy.mean(obs), rtol=1e-6, atol=1e-7)
+    # BADMM's (M, N, T, dO) arrays: time on the second-to-last axis.
+    np.testing.assert_array_equal(policy.mean(obs.reshape(2, 2, 9, 3)), policy.mean(obs).reshape(2, 2, 9, 2))
+    with pytest.raises(ValueError, match=r"expects \(\.\.\., T, 3\) sequences"):
+        policy.mean(obs[0, 0])
+
+
+def test_recurrent_training_lowers_the_loss_and_sets_the_closed_form_variance():
+    rng = np.random.default_rng(4)
+    obs, target, precision, weights = sequence_problem(rng, S=5, T=10)
+    policy = GaussianRecurrentPolicy(2, 2, PolicyConfig(hidden_sizes=(8,), train_iterations=200, learning_rate=1e-2), 0)
+    report = policy.fit(obs, target, precision, np.ones((5, 10)), ent_reg=0.1)
+    assert report.loss_end < report.loss_start and report.rows == 50
+    np.testing.assert_allclose(policy.variance, 1.0 / (np.einsum("stii->i", precision) / 50 + 0.2))
+    with pytest.raises(ValueError, match=r"weights has shape \(5,\); expected \(5, 10\)"):
+        policy.fit(obs, target, precision, np.ones(5))
+
+
+# --------------------------------------------------------------------------- #
+# RWR
+# --------------------------------------------------------------------------- #
+def test_rwr_weighted_regression_equals_its_closed_form():
+    rng = np.random.default_rng(5)
+    K, dO, dU, dH = 400, 5, 3, 2
+    obs = rng.normal(size=(K, dO)) * [1.0, 2.0, 0.5, 1.0, 1.0] + 3.0
+    A, b = rng.normal(size=(dO, dU)), rng.normal(size=dU)
+    actions = obs @ A + b + 0.1 * rng.normal(size=(K, dU))
+    weights = rng.exponential(size=K)
+    policy = LinearGaussianPolicy(dO, dU, dH, np.ones(dU))
+    policy.fit_weighted(obs, actions, weights, ridge=0.0, min_variance=1e-12)
+    # Weighted least squares in the raw inputs (the standardization is a
+    # reparameterization, invisible without a ridge), by its normal equations.
+    phi = np.hstack([obs, np.ones((K, 1))])
+    coef = np.linalg.solve(phi.T @ (weights[:, None] * phi), phi.T @ (weights[:, None] * actions))
+    np.testing.assert_allclose(policy.mean(obs), phi @ coef, rtol=1e-9, atol=1e-9)
+    residual = actions - phi @ coef
+    np.testing.assert_allclose(policy.variance, (weights[:, None] * residual**2).sum(0) / weights.sum(), rtol=1e-8)
+    np.testing.assert_allclose(coef[:dO], A, atol=0.03)  # and it recovers the true gains
+    # The floor holds the variance up when the data are exact.
+    policy.fit_weighted(obs, obs @ A + b, weights, ridge=0.0, min_variance=0.5)
+    np.testing.assert_allclose(policy.variance, 0.5)
+
+
+def test_ess_temperature_hits_the_target():
+    costs = np.array([3.0, 1.0, 7.0, 2.5, 10.0, 4.0])
+    w, beta = ess_temperature(costs, 0.5)
+    assert beta > 0 and w.sum() == pytest.approx(1.0)
+    assert 1.0 / np.sum(w**2) == pytest.approx(3.0, rel=1e-6)
+    assert np.argmax(w) == 1 and np.all(np.diff(w[np.argsort(costs)]) <= 0)  # cheaper episodes weigh more
+    np.testing.assert_allclose(ess_temperature(costs * 1000 + 5, 0.5)[0], w, rtol=1e-8)  # scale-free
+    w, beta = ess_temperature(np.full(4, 2.0), 0.5)
+    assert beta == 0.0 and np.all(w == 0.25)
+
+
+# --------------------------------------------------------------------------- #
+# Short runs of every new method
+# --------------------------------------------------------------------------- #
+@pytest.mark.parametrize(
+    "method, extra",
+    [("lstm", {}), ("hybrid", {}), ("rwr", {}), ("rwr", {"rwr": {"policy": "mlp"}})],
+    ids=["lstm", "hybrid", "rwr-linear", "rwr-mlp"],
+)
+def test_short_run_writes_a_folder_whose_policy_reproduces_the_distance(tmp_path, method, extra):
+    config = resolve({"task": "nav2d", "method": method, **FAST, **extra})
+    results = runner.train(config, tmp_path, progress=False)
+    assert results["status"] == "complete" and len(results["iterations"]) == 2
+    for name in ("config.toml", "progress.csv", "policy.pt", "checkpoint.npz", "distance_vs_samples.png",
+                 "trajectories.png"):
+        assert (tmp_path / name).is_file(), name
+    policy = memgps.load_policy(tmp_path)
+    assert policy.memory_dim == (4 if method == "rwr" else 0)
+    env = gym.make("memgps/Nav2D-v0")
+    for m in range(4):  # the hidden state (and memory) carried step by step in the env
+        ep = memgps.rollout_policy_in_env(policy, env, condition=m)
+        assert ep.distance == pytest.approx(results["final"]["distance"][m], rel=1e-6, abs=1e-9)
+    if method == "rwr":
+        row = results["iterations"][-1]
+        assert "trajopt" not in row and len(row["rwr_beta"]) == 4 and len(row["rwr_ess"]) == 4
+        np.testing.assert_allclose(row["rwr_ess"], 2.5, rtol=1e-5)  # ess_fraction 0.5 of 5 samples
+
+
+@pytest.mark.parametrize("method", ["lstm", "hybrid", "rwr"])
+def test_resume_gives_the_uninterrupted_numbers(tmp_path, monkeypatch, method):
+    config = resolve({"task": "nav2d", "method": method, "iterations": 3, "policy": {"train_iterations": 10}})
+    uninterrupted = runner.train(config, tmp_path / "a", progress=False, plots=False)
+    name = "sample_policy" if method == "rwr" else "sample_teachers"
+    real, calls = getattr(runner, name), {"n": 0}
+
+    def stop_in_the_third_iteration(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, name, stop_in_the_third_iteration)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train(config, tmp_path / "b", progress=False, plots=False)
+    monkeypatch.setattr(runner, name, real)
+    resumed = runner.resume(tmp_path / "b", progress=False, plots=False)
+    assert numbers(resumed) == numbers(uninterrupted)
+
+
+def test_policy_flag_applies_to_rwr_only(capsys):
+    assert cli_main(["config", "--task", "nav2d", "--method", "rwr", "--policy", "mlp"]) == 0
+    assert 'policy = "mlp"' in capsys.readouterr().out
+    assert cli_main(["config", "--task", "nav2d", "--method", "lstm", "--policy", "mlp"]) == 2
+    assert "--policy applies to --method rwr only" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- #
+# memgps reproduce
+# --------------------------------------------------------------------------- #
+def test_reproduce_on_a_tiny_setting(tmp_path, toml_file, capsys):
+    tiny = toml_file("[policy]\ntrain_iterations = 5\n")
+    out = tmp_path / "rep"
+    args = ["reproduce", "--tasks", "nav2d", "--seeds", "0", "--iterations", "1", "--config", str(tiny),
+            "--workers", "1", "--out", str(out)]
+    assert cli_main(args) == 0
+    for name in ("results_figure.png", "traces.png", "summary.md", "summary.json", "reproduction.json"):
+        assert (out / name).is_file(), name
+    summary = json.loads((out / "summary.json").read_text())
+    entries = summary["tasks"]["nav2d"]
+    assert list(entries) == ["memory", "feedforward", "lstm", "hybrid", "rwr-5", "rwr-25"]
+    assert entries["rwr-25"]["samples"] == 100 and entries["memory"]["samples"] == 20  # 4 conditions x N
+    for e in entries.values():
+        assert len(e["success_rate"]) == len(e["median_final_distance"]) == 4 and e["seeds"] == [0]
+    assert summary["failed_runs"] == []
+    assert (out / "nav2d" / "lstm-seed0" / "policy.pt").is_file()
+    capsys.readouterr()
+    assert cli_main(args) == 0  # every run is complete: reused, nothing trains
+    assert cli_main(["reproduce", "--out", str(out), "--report-only"]) == 0
+    assert "| rwr-25 |" in capsys.readouterr().out
+    assert cli_main(["reproduce", "--tasks", "nav3d", "--out", str(out)]) == 2
+    assert cli_main(["reproduce", "--methods", "gru", "--out", str(out)]) == 2
