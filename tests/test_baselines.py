@@ -209,6 +209,13 @@ def test_policy_flag_applies_to_rwr_only(capsys):
 # --------------------------------------------------------------------------- #
 # memgps reproduce
 # --------------------------------------------------------------------------- #
+def test_reproduce_runs_the_registered_paper_tasks():
+    from memgps.tasks.registry import reproduction_tasks
+
+    tasks = reproduction_tasks()
+    assert tasks[:2] == ["nav2d", "peg_sort"] and "pointmass" not in tasks
+
+
 def test_reproduce_on_a_tiny_setting(tmp_path, toml_file, capsys):
     tiny = toml_file("[policy]\ntrain_iterations = 5\n")
     out = tmp_path / "rep"

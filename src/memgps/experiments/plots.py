@@ -104,8 +104,10 @@ def plot_distance_vs_samples(results: dict, path: Path) -> Path:
 
 
 def plot_cost_vs_samples(results: dict, path: Path) -> Path:
-    """Mean total cost of the teachers' samples per condition against samples used."""
-    return _per_condition_lines(results, "sample_cost", "mean sample cost (teachers)", _run_title(results), path)
+    """Mean total cost of the iteration's samples per condition against samples
+    used: the teachers' samples, or (RWR, which has none) the policy's own."""
+    who = "policy samples" if results.get("method") == "rwr" else "teachers"
+    return _per_condition_lines(results, "sample_cost", f"mean sample cost ({who})", _run_title(results), path)
 
 
 def plot_trajectories(traces: np.ndarray, landmarks: dict, results: dict, title: str, path: Path) -> Path:

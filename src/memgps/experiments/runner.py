@@ -3,7 +3,7 @@
 The loop reads like the paper's algorithm::
 
     for iteration in range(config.iterations):
-        samples = sample_teachers(...)        # run each teacher p_i(u|x)
+        samples = collect_samples(...)        # run each teacher p_i(u|x) (RWR: the policy itself)
         algorithm.iteration(samples)          # fit dynamics, optimize teachers, train policy
         evaluate(policy)                      # noise-free rollout from each condition
         log(...)                              # results.json, progress.csv, policy.pt, checkpoint.npz

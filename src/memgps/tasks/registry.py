@@ -99,6 +99,10 @@ gets 2.5 times GPS's 20; the results figure compares methods at equal
 samples, so the longer run only extends its curve."""
 
 
+NAV2D_LSTM = {"policy": {"lstm_size": 20, "learning_rate": 1e-3, "train_iterations": 300}}
+"""nav2d's LSTM setting: the best of the tuning grid of docs/baselines.md."""
+
+
 def random_task_options(name: str, seed: int) -> dict[str, Any]:
     """``task_options`` of a condition set drawn at random from ``seed``
     (the task's own ``random_conditions(rng)``; see each task's docs)."""
@@ -140,6 +144,10 @@ register_task(
             "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0},
         },
         method_defaults={
+            # The best of the LSTM tuning grid (docs/baselines.md); the hybrid
+            # is trained like the LSTM, its LSTM branch as wide.
+            "lstm": NAV2D_LSTM,
+            "hybrid": NAV2D_LSTM,
             "rwr": RWR_DEFAULTS,
         },
     )
