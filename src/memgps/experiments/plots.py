@@ -194,7 +194,8 @@ def plot_reproduction_results(by_task: dict, path: Path) -> Path:
                 samples, distance = runs.curves()
                 d = np.maximum(distance[:, :, m], 1e-6)  # log axis
                 color = COLORS[k % len(COLORS)]
-                ax.plot(samples, np.median(d, axis=0), color=color, lw=1.5, label=runs.label)
+                # Markers: a run of one iteration is a single point.
+                ax.plot(samples, np.median(d, axis=0), color=color, lw=1.5, marker="o", ms=2, label=runs.label)
                 if len(d) > 1:
                     ax.fill_between(samples, d.min(axis=0), d.max(axis=0), color=color, alpha=0.15, lw=0)
             if m < len(thresholds):
