@@ -238,3 +238,36 @@ def test_reproduce_on_a_tiny_setting(tmp_path, toml_file, capsys):
     assert "| rwr-25 |" in capsys.readouterr().out
     assert cli_main(["reproduce", "--tasks", "nav3d", "--out", str(out)]) == 2
     assert cli_main(["reproduce", "--methods", "gru", "--out", str(out)]) == 2
+
+
+def test_run_folders_from_before_the_new_settings_still_load_and_resume(tmp_path, monkeypatch):
+    from memgps.core.state import load_tree, save_tree
+
+    config = resolve({"task": "nav2d", "method": "memory", "iterations": 2, "policy": {"train_iterations": 10}})
+    uninterrupted = runner.train(config, tmp_path / "a", progress=False, plots=False)
+    real, calls = runner.sample_teachers, {"n": 0}
+
+    def stop_in_the_second_iteration(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "sample_teachers", stop_in_the_second_iteration)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train(config, tmp_path / "b", progress=False, plots=False)
+    monkeypatch.setattr(runner, "sample_teachers", real)
+    # What a run folder of the previous version holds: no rwr table, no recurrent settings.
+    old = tmp_path / "b"
+    text = (old / "config.toml").read_text()
+    text = text[: text.index("[rwr]")] if "[rwr]" in text else text
+    lines = [line for line in text.splitlines() if line.split(" =")[0] not in ("lstm_size", "sequence_batch_size", "max_grad_norm")]
+    (old / "config.toml").write_text("\n".join(lines) + "\n")
+    tree = load_tree(old / "checkpoint.npz")
+    del tree["config"]["rwr"]
+    for key in ("lstm_size", "sequence_batch_size", "max_grad_norm"):
+        del tree["config"]["policy"][key]
+    save_tree(old / "checkpoint.npz", tree)
+    memgps.load_policy(old)
+    resumed = runner.resume(old, progress=False, plots=False)
+    assert numbers(resumed) == numbers(uninterrupted)

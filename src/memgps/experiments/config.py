@@ -276,9 +276,10 @@ def load_config(path: str | Path) -> RunConfig:
 
     A run's config lists every setting, so a missing one means the file is
     damaged (empty, truncated) or was written by another version of memgps:
-    both are errors rather than silent defaults.
+    both are errors rather than silent defaults, except for the settings
+    added after run folders existed (:data:`ADDED_SETTINGS`).
     """
-    data = read_toml(path, "run config")
+    data = with_added_settings(read_toml(path, "run config"))
     missing = _missing_settings(RunConfig, data)
     if missing:
         raise ConfigError(
@@ -290,6 +291,33 @@ def load_config(path: str | Path) -> RunConfig:
         return from_dict(RunConfig, data)
     except ConfigError as exc:
         raise ConfigError(f"run config {str(path)!r}: {exc}") from exc
+
+
+ADDED_SETTINGS: dict[str, Any] = {
+    "policy.lstm_size": 0,
+    "policy.sequence_batch_size": 0,
+    "policy.max_grad_norm": 0.0,
+    "rwr": to_dict(RWRConfig()),
+}
+"""Settings newer than some run folders, with the value that does what the
+versions before them did (the MLP never reads the recurrent settings; only
+RWR reads ``rwr``): a ``config.toml`` (or checkpoint) written before they
+existed gets these, so older runs still load, plot and resume."""
+
+
+def with_added_settings(data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` (a run's plain config) with the :data:`ADDED_SETTINGS` it lacks."""
+    out = _plain(dict(data))
+    for key, value in ADDED_SETTINGS.items():
+        *tables, name = key.split(".")
+        node = out
+        for table in tables:
+            node = node.get(table)
+            if not isinstance(node, dict):
+                break
+        else:
+            node.setdefault(name, _plain(value))
+    return out
 
 
 def _missing_settings(cls, data: Mapping[str, Any], where: str = "") -> list[str]:

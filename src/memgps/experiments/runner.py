@@ -49,7 +49,7 @@ from memgps.core.lingauss import LinearGaussianController
 from memgps.core.memory import MemoryLayout, pad_controller
 from memgps.core.state import generator_state, load_tree, save_tree, set_generator_state, write_atomic
 from memgps.errors import RunFolderError
-from memgps.experiments.config import RunConfig, load_config, save_config, to_dict
+from memgps.experiments.config import RunConfig, load_config, save_config, to_dict, with_added_settings
 from memgps.experiments.diagnostics import iteration_diagnostics
 from memgps.experiments.evaluation import TrainedPolicy
 from memgps.experiments.run_folder import (  # noqa: F401  (the file names are part of this module's API)
@@ -435,7 +435,9 @@ class Run:
             state = load_tree(path)
         except ValueError as exc:
             raise RunFolderError(f"{exc}; the run cannot be resumed (replace it with --overwrite)") from exc
-        if state.get("format") != CHECKPOINT_FORMAT or state.get("config") != _plain(to_dict(self.config)):
+        saved = state.get("config")
+        saved = with_added_settings(saved) if isinstance(saved, dict) else saved
+        if state.get("format") != CHECKPOINT_FORMAT or saved != _plain(to_dict(self.config)):
             raise RunFolderError(f"{path} was not written by this run's configuration; replace the run with --overwrite")
         try:
             self._load_checkpoint(state)
