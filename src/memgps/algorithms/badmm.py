@@ -56,8 +56,11 @@ class BADMMAlgorithm:
 
     Args:
         task: the task.
-        policy: the network to train (a :class:`~memgps.policies.GaussianMLPPolicy`
-            or anything with ``mean``, ``variance`` and ``fit``).
+        policy: the network to train: any :class:`~memgps.policies.base.GaussianPolicy`
+            (the MLP, or a sequence policy such as the LSTM). BADMM calls
+            ``mean`` on ``(M, N, T, dO)`` arrays (time on the second-to-last
+            axis), reads ``variance`` and calls ``fit`` on per-trajectory
+            arrays ``(M N, T, ...)``; it never asks which kind it has.
         initial_controllers: ``(M, ...)`` teachers on the augmented system.
         memory_action_cost: weight of ``0.5 |a|^2`` on memory writes.
         config, trajopt, dynamics: settings.
@@ -245,8 +248,8 @@ class BADMMAlgorithm:
     def policy_targets(
         self, samples: SampleBatch, teachers: LinearGaussianController
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Training rows for the policy: ``obs (R, dO)``, ``mean (R, dU)``,
-        ``precision (R, dU, dU)``, ``weight (R,)`` with ``R = M N T``."""
+        """Training targets for the policy, per sample trajectory: ``obs (M, N, T, dO)``,
+        ``mean (M, N, T, dU)``, ``precision (M, N, T, dU, dU)``, ``weight (M, N, T)``."""
         M, N, T, _ = samples.states.shape
         mu_p = teachers.mean_actions(samples.states)
         if self.config.target_mean_correction == "exact":
@@ -258,16 +261,10 @@ class BADMMAlgorithm:
         precision = np.broadcast_to(teachers.precision[:, None], (M, N, T, dU, dU))
         nu = self.nu if self.config.policy_row_weights == "nu" else np.ones_like(self.nu)
         weight = np.broadcast_to(nu[:, None], (M, N, T))
-        obs = samples.observations
-        return (
-            obs.reshape(-1, obs.shape[-1]),
-            target.reshape(-1, dU),
-            precision.reshape(-1, dU, dU),
-            weight.reshape(-1),
-        )
+        return samples.observations, target, precision, weight
 
     def train_policy(self, samples: SampleBatch, teachers: LinearGaussianController, ent_reg: float):
-        return self.policy.fit(*self.policy_targets(samples, teachers), ent_reg=ent_reg)
+        return self.policy.fit(*trajectories(self.policy_targets(samples, teachers)), ent_reg=ent_reg)
 
     def dual_step(self, samples: SampleBatch, teachers: LinearGaussianController, update_nu: bool) -> np.ndarray:
         """Update ``lambda`` (and ``nu`` if asked); returns the policy KL ``(M, T)``."""
@@ -321,6 +318,11 @@ class BADMMAlgorithm:
             reference_term=sampled_term,
         )
         return new, reports
+
+
+def trajectories(targets: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """Targets ``(M, N, T, ...)`` as ``(M N, T, ...)``: one row per sample trajectory."""
+    return tuple(np.reshape(a, (-1,) + np.shape(a)[2:]) for a in targets)
 
 
 def policy_kl(
