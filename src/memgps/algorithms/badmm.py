@@ -188,6 +188,24 @@ class BADMMAlgorithm:
         }
 
     # ------------------------------------------------------------- steps
+    def tracked_policy(self):
+        """The policy the teachers are tied to: the trained network, or with
+        ``teachers_track = "delivered"`` the average as it would be if the
+        iteration ended now."""
+        if self.config.teachers_track == "trained" or self.delivered_policy is self.policy:
+            return self.policy
+        beta = self.config.policy_averaging
+        mass = beta * self._average_mass + 1.0
+        keep = beta * self._average_mass / mass
+        if not hasattr(self, "_provisional"):
+            self._provisional = self.policy.clone()
+        self._provisional.copy_from(self.policy)
+        self._provisional.set_parameters(
+            [keep * a + (1.0 - keep) * p
+             for a, p in zip(self.delivered_policy.get_parameters(), self.policy.get_parameters())]
+        )
+        return self._provisional
+
     def update_delivered_policy(self) -> None:
         """Fold this iteration's network into the delivered policy, a
         bias-corrected exponential moving average of the weights with decay
@@ -224,10 +242,11 @@ class BADMMAlgorithm:
 
     def linearize_policy(self, samples: SampleBatch) -> LinearGaussianController:
         """Fit each condition's linearized policy ``(M, ...)`` at the current samples."""
-        means = self.policy.mean(samples.observations)  # (M, N, T, dU)
+        pol = self.tracked_policy()
+        means = pol.mean(samples.observations)  # (M, N, T, dU)
         return LinearGaussianController.stack(
             [
-                lin.fit(samples.states[m], self.policy.mean, self.policy.variance, means[m])
+                lin.fit(samples.states[m], pol.mean, pol.variance, means[m])
                 for m, lin in enumerate(self.linearizations)
             ]
         )
@@ -269,12 +288,13 @@ class BADMMAlgorithm:
     def dual_step(self, samples: SampleBatch, teachers: LinearGaussianController, update_nu: bool) -> np.ndarray:
         """Update ``lambda`` (and ``nu`` if asked); returns the policy KL ``(M, T)``."""
         mu_p = teachers.mean_actions(samples.states)
-        mu_pi = self.policy.mean(samples.observations)
+        pol = self.tracked_policy()
+        mu_pi = pol.mean(samples.observations)
         diff = (mu_p - mu_pi).mean(axis=1)  # (M, T, dU)
         self.lam -= self.config.policy_dual_rate * self.nu[..., None] * np.einsum(
             "mtuv,mtv->mtu", teachers.precision, diff
         )
-        kl = policy_kl(mu_p, teachers, mu_pi, self.policy.variance)
+        kl = policy_kl(mu_p, teachers, mu_pi, pol.variance)
         if update_nu:
             self.nu = self._updated_nu(kl)
         return kl
