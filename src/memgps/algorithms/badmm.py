@@ -188,24 +188,6 @@ class BADMMAlgorithm:
         }
 
     # ------------------------------------------------------------- steps
-    def tracked_policy(self):
-        """The policy the teachers are tied to: the trained network, or with
-        ``teachers_track = "delivered"`` the average as it would be if the
-        iteration ended now."""
-        if self.config.teachers_track == "trained" or self.delivered_policy is self.policy:
-            return self.policy
-        beta = self.config.policy_averaging
-        mass = beta * self._average_mass + 1.0
-        keep = beta * self._average_mass / mass
-        if not hasattr(self, "_provisional"):
-            self._provisional = self.policy.clone()
-        self._provisional.copy_from(self.policy)
-        self._provisional.set_parameters(
-            [keep * a + (1.0 - keep) * p
-             for a, p in zip(self.delivered_policy.get_parameters(), self.policy.get_parameters())]
-        )
-        return self._provisional
-
     def update_delivered_policy(self) -> None:
         """Fold this iteration's network into the delivered policy, a
         bias-corrected exponential moving average of the weights with decay
@@ -242,11 +224,10 @@ class BADMMAlgorithm:
 
     def linearize_policy(self, samples: SampleBatch) -> LinearGaussianController:
         """Fit each condition's linearized policy ``(M, ...)`` at the current samples."""
-        pol = self.tracked_policy()
-        means = pol.mean(samples.observations)  # (M, N, T, dU)
+        means = self.policy.mean(samples.observations)  # (M, N, T, dU)
         return LinearGaussianController.stack(
             [
-                lin.fit(samples.states[m], pol.mean, pol.variance, means[m])
+                lin.fit(samples.states[m], self.policy.mean, self.policy.variance, means[m])
                 for m, lin in enumerate(self.linearizations)
             ]
         )
@@ -288,13 +269,12 @@ class BADMMAlgorithm:
     def dual_step(self, samples: SampleBatch, teachers: LinearGaussianController, update_nu: bool) -> np.ndarray:
         """Update ``lambda`` (and ``nu`` if asked); returns the policy KL ``(M, T)``."""
         mu_p = teachers.mean_actions(samples.states)
-        pol = self.tracked_policy()
-        mu_pi = pol.mean(samples.observations)
+        mu_pi = self.policy.mean(samples.observations)
         diff = (mu_p - mu_pi).mean(axis=1)  # (M, T, dU)
         self.lam -= self.config.policy_dual_rate * self.nu[..., None] * np.einsum(
             "mtuv,mtv->mtu", teachers.precision, diff
         )
-        kl = policy_kl(mu_p, teachers, mu_pi, pol.variance)
+        kl = policy_kl(mu_p, teachers, mu_pi, self.policy.variance)
         if update_nu:
             self.nu = self._updated_nu(kl)
         return kl

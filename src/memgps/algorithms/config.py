@@ -233,7 +233,6 @@ class BADMMConfig:
     ent_reg_schedule: tuple[float, ...] = (1e-3, 1e-3, 1e-2, 1e-1)
     target_mean_correction: Literal["exact", "reference"] = "exact"
     policy_averaging: float = 0.0
-    teachers_track: Literal["trained", "delivered"] = "trained"
     policy_row_weights: Literal["nu", "uniform"] = "nu"
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
