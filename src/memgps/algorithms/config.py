@@ -217,6 +217,18 @@ class BADMMConfig:
             ``nu KL(pi || p) + lambda^T mu_pi``; ``"reference"``: the reference
             code's ``mu_p - nu Sigma_p lambda``, which is nearly no correction
             for small ``nu``.
+        policy_averaging: ``beta``: the policy a run delivers (evaluates,
+            saves, reports) is the bias-corrected exponential moving average
+            of the trained network's weights at the end of each iteration,
+            ``sum_j beta^(k-j) theta_j / sum_j beta^(k-j)``; the teachers keep
+            tracking the trained network. Each iteration's network is fitted
+            to only 5 samples per condition and carries their noise; averaging
+            over about ``1 / (1 - beta)`` iterations removes much of it (see
+            docs/robustness.md). 0 delivers the last trained weights (the
+            reference's behaviour).
+        policy_row_weights: the policy's per-step training weights: ``"nu"``
+            (BADMM's ``nu_t``, normalized and clipped by the policy) or
+            ``"uniform"``.
         policy_prior: the linearization's GMM prior.
     """
 
@@ -232,7 +244,7 @@ class BADMMConfig:
     max_policy_weight: float = 1e6
     ent_reg_schedule: tuple[float, ...] = (1e-3, 1e-3, 1e-2, 1e-1)
     target_mean_correction: Literal["exact", "reference"] = "exact"
-    policy_averaging: float = 0.0
+    policy_averaging: float = 0.7
     policy_row_weights: Literal["nu", "uniform"] = "nu"
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
@@ -241,6 +253,12 @@ class BADMMConfig:
         _positive(self, "inner_iterations", "init_policy_weight", "exp_step_increase", "exp_step_decrease",
                   "max_policy_weight")
         _non_negative(self, "policy_dual_rate", "policy_weight_step", "exp_step_upper", "exp_step_lower")
+        if not 0.0 <= self.policy_averaging < 1.0:
+            raise ValueError(f"BADMMConfig.policy_averaging must be in [0, 1); got {self.policy_averaging}")
+        if self.policy_row_weights not in ("nu", "uniform"):
+            raise ValueError(
+                f"BADMMConfig.policy_row_weights must be 'nu' or 'uniform'; got {self.policy_row_weights!r}"
+            )
         if self.policy_weight_update not in ("exp_step", "dual_gradient"):
             raise ValueError(
                 f"BADMMConfig.policy_weight_update must be 'exp_step' or 'dual_gradient'; "

@@ -298,6 +298,10 @@ ADDED_SETTINGS: dict[str, Any] = {
     "policy.sequence_batch_size": 0,
     "policy.max_grad_norm": 0.0,
     "rwr": to_dict(RWRConfig()),
+    "memory.noise_var": 1e-6,
+    "policy.weight_clip": 2.0,
+    "badmm.policy_averaging": 0.0,
+    "badmm.policy_row_weights": "nu",
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only

@@ -19,7 +19,11 @@ ask which kind they have:
   per-trajectory arrays ``(S, T, ...)``: the weighted Gaussian likelihood of
   the targets, summed over every step of each trajectory;
 * ``state_dict()`` / ``load_state_dict()`` for checkpoints and ``save(path)``
-  for ``policy.pt``.
+  for ``policy.pt``;
+* for the policies BADMM trains: ``get_parameters()`` /
+  ``set_parameters(list)``, ``clone()`` and ``copy_from(other)``, with which
+  it keeps the delivered policy, an average of the trained network over
+  iterations (``badmm.policy_averaging``).
 
 This module imports neither torch nor anything above the policies layer.
 """
@@ -59,6 +63,14 @@ class GaussianPolicy(Protocol):
     def load_state_dict(self, state: dict) -> None: ...
 
     def save(self, path: str | Path) -> None: ...
+
+    def get_parameters(self) -> list[np.ndarray]: ...
+
+    def set_parameters(self, params: list[np.ndarray]) -> None: ...
+
+    def clone(self) -> GaussianPolicy: ...
+
+    def copy_from(self, other: GaussianPolicy) -> None: ...
 
 
 def is_sequence_policy(policy: Any) -> bool:

@@ -325,6 +325,31 @@ class GaussianRecurrentPolicy:
         self.obs_scale = 1.0 / np.maximum(rows.std(axis=0), self.config.obs_std_floor)
         self.normalization_frozen = True
 
+    # -------------------------------------------------------- parameters
+    def get_parameters(self) -> list[np.ndarray]:
+        """Copies of the network's parameters (for averaging)."""
+        return [p.detach().numpy().astype(np.float64) for p in self.net.parameters()]
+
+    def set_parameters(self, params) -> None:
+        """Replace the network's parameters (shapes must match)."""
+        self._set_params(params)
+
+    def clone(self) -> GaussianRecurrentPolicy:
+        """An independent copy (weights, variance, normalization; a fresh optimizer)."""
+        other = GaussianRecurrentPolicy(
+            self.obs_dim, self.action_dim, self.config, self.seed, self.architecture, self.dtype
+        )
+        other.copy_from(self)
+        return other
+
+    def copy_from(self, other: GaussianRecurrentPolicy) -> None:
+        """Take ``other``'s parameters, variance and input normalization."""
+        self._set_params(other.get_parameters())
+        self._set_arrays(
+            {"variance": other.variance, "obs_shift": other.obs_shift, "obs_scale": other.obs_scale,
+             "normalization_frozen": other.normalization_frozen, "updates": other.updates}
+        )
+
     # ------------------------------------------------------------- state
     def state_dict(self) -> dict:
         """Everything training changes, as a state tree (see
