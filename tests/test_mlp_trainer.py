@@ -57,3 +57,12 @@ def test_adam_training_equals_torch():
     np.testing.assert_allclose(net.params[0], layers[0].weight.detach().numpy().T, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(net.params[3], layers[2].bias.detach().numpy(), rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(net(x), tnet(tx).detach().numpy(), rtol=1e-8, atol=1e-10)
+
+
+def test_weight_clip_zero_only_rescales():
+    from memgps.policies.gaussian import normalize_weights
+
+    w = np.array([0.1, 1.0, 1.0, 50.0])
+    np.testing.assert_allclose(normalize_weights(w, 0), w * 4 / w.sum())
+    clipped = normalize_weights(w, 2.0)
+    assert clipped.max() == pytest.approx(2.0) and clipped[1] == pytest.approx(1.0)

@@ -1,0 +1,100 @@
+"""The robustness protocol of issue 7: success rates on seeds and condition
+sets that were never used for tuning.
+
+A *case* is a task, a method, task options and a list of seeds, one for
+tuning (below 100) and one for evaluation (100 and up); with random
+condition sets, run ``k`` trains on the set drawn from seed ``k``
+(:func:`memgps.tasks.registry.random_task_options`) with run seed ``k``.
+``benchmarks/robustness.py`` is the command line; the slow tests assert the
+issue's thresholds through :func:`run_cases`.
+
+A run is *stable* when every condition succeeds at each of its last 3
+iterations; ``stable_rate`` and ``all_success_rate`` (the last iteration
+only) are taken over a case's runs.
+"""
+
+from __future__ import annotations
+
+import statistics
+from pathlib import Path
+
+from memgps.experiments.config import resolve
+from memgps.experiments.sweep import run_jobs
+from memgps.tasks.registry import merge, random_task_options
+
+CASES = {
+    # name: (task, method, task_options, random condition sets?, evaluation seeds, tuning seeds)
+    "nav2d_memory": ("nav2d", "memory", {}, False, range(100, 120), range(0, 20)),
+    "nav2d_memory_random": ("nav2d", "memory", {}, True, range(100, 110), range(0, 10)),
+    "nav2d_memory_nophase": ("nav2d", "memory", {"observe_phase": False}, False, range(100, 120), range(0, 20)),
+    "nav2d_memory_phase": ("nav2d", "memory", {"observe_phase": True}, False, range(100, 120), range(0, 20)),
+    "nav2d_feedforward": ("nav2d", "feedforward", {}, False, range(100, 120), range(0, 20)),
+    "peg_memory": ("peg_sort", "memory", {}, False, range(100, 110), range(0, 10)),
+    "peg_memory_random": ("peg_sort", "memory", {}, True, range(100, 105), range(0, 5)),
+    "peg_feedforward": ("peg_sort", "feedforward", {}, False, range(100, 110), range(0, 10)),
+}
+DEFAULT_CASES = [
+    "nav2d_memory", "nav2d_memory_random", "nav2d_memory_nophase", "nav2d_feedforward",
+    "peg_memory", "peg_memory_random", "peg_feedforward",
+]
+
+
+def case_jobs(name: str, split: str, runs_dir: Path, overrides: dict, seeds=None) -> list:
+    """``(run_dir, RunConfig)`` of every run of case ``name`` (``split``:
+    ``"eval"`` or ``"tune"``; ``seeds`` overrides the case's)."""
+    if name not in CASES:
+        raise ValueError(f"unknown robustness case {name!r}; cases: {', '.join(CASES)}")
+    if split not in ("eval", "tune"):
+        raise ValueError(f"split must be 'eval' or 'tune'; got {split!r}")
+    task, method, options, random_sets, eval_seeds, tune_seeds = CASES[name]
+    seeds = list(seeds if seeds is not None else (eval_seeds if split == "eval" else tune_seeds))
+    jobs = []
+    for seed in seeds:
+        layer = merge(overrides, {"task": task, "method": method, "seed": seed})
+        task_options = {**dict(overrides.get("task_options", {})), **options}
+        if random_sets:
+            task_options.update(random_task_options(task, seed))
+        if task_options:
+            layer["task_options"] = task_options
+        jobs.append((runs_dir / name / f"seed{seed}", resolve(layer)))
+    return jobs
+
+
+def case_summary(rows: list[dict]) -> dict:
+    """Rates over a case's runs, and per run the success count at every iteration."""
+    n = len(rows)
+    walls = [r["wall_s"] for r in rows if r.get("wall_s")]
+    return {
+        "runs": n,
+        "all_success_rate": sum(bool(r["all_success"]) for r in rows) / n,
+        "stable_rate": sum(bool(r["stable"]) for r in rows) / n,
+        "wall_s_median": statistics.median(walls) if walls else None,
+        "wall_s_max": max(walls) if walls else None,
+        "per_run": [
+            {
+                "seed": r["seed"],
+                "success_per_iteration": r["success_per_iteration"],
+                "final_distance": [round(d, 4) for d in r["distance"]],
+                "all_success": r["all_success"],
+                "stable": r["stable"],
+                "wall_s": r["wall_s"],
+            }
+            for r in rows
+        ],
+    }
+
+
+
+def run_cases(
+    names, split: str, runs_dir: str | Path, overrides: dict | None = None, seeds=None,
+    workers: int = 2, backend: str = "local", progress: bool = True,
+) -> dict[str, dict]:
+    """Run the cases ``names`` (resuming complete runs) and summarize each
+    (:func:`case_summary`)."""
+    overrides = dict(overrides or {})
+    runs_dir = Path(runs_dir) / split
+    jobs_by_case = {name: case_jobs(name, split, runs_dir, overrides, seeds) for name in names}
+    rows = run_jobs([job for jobs in jobs_by_case.values() for job in jobs], workers=workers, backend=backend,
+                    progress=progress)
+    by_dir = {r["run_dir"]: r for r in rows}
+    return {name: case_summary([by_dir[str(d)] for d, _ in jobs]) for name, jobs in jobs_by_case.items()}

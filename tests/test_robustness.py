@@ -1,0 +1,105 @@
+"""The robustness protocol of issue 7: random condition sets, the stable flag,
+the paper's nav2d observation, and (slow) the issue's bar on the evaluation
+seeds."""
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from memgps.experiments.robustness import CASES, case_jobs, run_cases
+from memgps.experiments.sweep import summary_row
+from memgps.tasks.nav2d import Nav2DTask
+from memgps.tasks.registry import random_task_options
+
+
+def test_random_nav2d_conditions_follow_the_protocol():
+    for seed in range(20):
+        opts = random_task_options("nav2d", seed)
+        starts, target = np.array(opts["starts"]), np.array(opts["target"])
+        assert starts.shape == (4, 2) and np.all(np.abs(target) <= 1.0)
+        radius = np.linalg.norm(starts - target, axis=1)
+        assert np.all((radius >= 0.5 - 1e-3) & (radius <= 1.5 + 1e-3))
+        Nav2DTask(**opts)  # a valid task
+    assert random_task_options("nav2d", 3) == random_task_options("nav2d", 3)
+    assert random_task_options("nav2d", 3) != random_task_options("nav2d", 4)
+
+
+def test_random_peg_holes_move_by_at_most_5_cm():
+    default = np.array([(0.75, 0.25, -0.52), (0.75, -0.25, -0.52)])
+    shifts = []
+    for seed in range(20):
+        holes = np.array(random_task_options("peg_sort", seed)["hole_positions"])
+        shift = holes - default
+        assert np.all(shift[:, 2] == 0) and np.all(np.linalg.norm(shift[:, :2], axis=1) <= 0.05 + 1e-4)
+        shifts.append(np.linalg.norm(shift[:, :2], axis=1))
+    assert np.max(shifts) > 0.03  # they do move
+
+
+def test_evaluation_and_tuning_seeds_never_overlap(tmp_path):
+    for name in CASES:
+        tune = {cfg.seed for _, cfg in case_jobs(name, "tune", tmp_path, {})}
+        evaluation = {cfg.seed for _, cfg in case_jobs(name, "eval", tmp_path, {})}
+        assert max(tune) < 100 <= min(evaluation)
+    jobs = case_jobs("nav2d_memory_random", "eval", tmp_path, {})
+    assert [cfg.task_options["starts"] for _, cfg in jobs] == [
+        random_task_options("nav2d", seed)["starts"] for seed in range(100, 110)
+    ]
+
+
+def test_stable_means_every_condition_at_each_of_the_last_three_iterations():
+    def results(counts, M=2):
+        its = [{"success": [i < c for i in range(M)], "samples": 10 * (k + 1)} for k, c in enumerate(counts)]
+        final = {"distance": [0.0] * M, "success": its[-1]["success"], "all_success": counts[-1] == M}
+        return {"method": "memory", "seed": 0, "iterations": its, "final": final}
+
+    assert summary_row(results([0, 2, 2, 2]), "x")["stable"]
+    assert not summary_row(results([2, 1, 2, 2]), "x")["stable"]
+    assert summary_row(results([2, 1, 2, 2]), "x")["all_success"]
+    assert summary_row(results([0, 2, 2, 2]), "x")["success_per_iteration"] == [0, 2, 2, 2]
+
+
+def test_paper_observation_drops_the_phase_flag():
+    env = gym.make("memgps/Nav2D-v0", observe_phase=False)
+    obs, info = env.reset(seed=0, options={"condition": 1})
+    assert obs.shape == (2,) and env.observation_space.shape == (2,)
+    np.testing.assert_allclose(obs, info["state"][:2])
+    with_flag = gym.make("memgps/Nav2D-v0").reset(seed=0, options={"condition": 1})[0]
+    assert with_flag.shape == (3,) and with_flag[2] == 0.0
+    with pytest.raises(ValueError, match="observe_phase"):
+        Nav2DTask(observe_phase="no")
+
+
+# --------------------------------------------------------------------------- #
+# The issue's bar, on the evaluation seeds (about 45 minutes on 2 cores).
+# MEMGPS_ROBUSTNESS_RUNS keeps the run folders (and resumes them).
+# --------------------------------------------------------------------------- #
+BAR = {
+    "nav2d_memory": 0.95,
+    "nav2d_memory_random": 0.9,
+    "peg_memory": 0.9,
+    "peg_memory_random": 0.9,
+    "nav2d_memory_nophase": 0.9,
+}
+
+
+@pytest.fixture(scope="module")
+def evaluation(tmp_path_factory):
+    runs = os.environ.get("MEMGPS_ROBUSTNESS_RUNS") or tmp_path_factory.mktemp("robustness")
+    return run_cases([*BAR, "nav2d_feedforward", "peg_feedforward"], "eval", runs, progress=False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(BAR))
+def test_memory_is_stable_on_the_evaluation_seeds(evaluation, case):
+    summary = evaluation[case]
+    failing = [(r["seed"], r["success_per_iteration"][-3:]) for r in summary["per_run"] if not r["stable"]]
+    assert summary["stable_rate"] >= BAR[case], failing
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["nav2d_feedforward", "peg_feedforward"])
+def test_feedforward_fails_a_condition_on_every_evaluation_seed(evaluation, case):
+    runs = evaluation[case]["per_run"]
+    assert not any(r["all_success"] for r in runs), [r["seed"] for r in runs if r["all_success"]]
