@@ -30,7 +30,11 @@ Usage::
 
     python benchmarks/robustness.py --json OUT.json [--cases nav2d_memory peg_memory]
         [--split eval|tune] [--workers 2] [--backend local|ray] [--runs DIR]
-        [--set policy.train_iterations=1000 ...]
+        [--set policy.train_iterations=1000 ...] [--markdown docs/results.md]
+    python benchmarks/robustness.py --json OUT.json --from-json --markdown docs/results.md
+
+``--markdown`` rewrites the generated block of docs/results.md (between its
+``robustness:begin`` and ``robustness:end`` markers) from the report.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ import platform
 import time
 import tomllib
 
-from memgps.experiments.robustness import CASES, DEFAULT_CASES, run_cases
+from memgps.experiments.robustness import CASES, DEFAULT_CASES, render_markdown, run_cases, write_results_section
 from memgps.tasks.registry import merge
 
 
@@ -65,7 +69,9 @@ def parse_set(items: list[str]) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--json", required=True, help="output file")
+    parser.add_argument("--json", required=True, help="output file (input with --from-json)")
+    parser.add_argument("--from-json", action="store_true", help="do not run: read --json and only print/render it")
+    parser.add_argument("--markdown", help="write the report into the generated block of this file (docs/results.md)")
     parser.add_argument("--cases", nargs="+", choices=sorted(CASES), default=DEFAULT_CASES)
     parser.add_argument("--split", choices=["eval", "tune"], default="eval")
     parser.add_argument("--seeds", help="override the cases' seeds, e.g. 100-104 (memgps sweep syntax)")
@@ -77,22 +83,29 @@ def main() -> None:
 
     from memgps.experiments.sweep import parse_seeds
 
-    overrides = parse_set(args.set)
-    seeds = parse_seeds(args.seeds) if args.seeds else None
-    start = time.perf_counter()
-    cases = run_cases(args.cases, args.split, args.runs, overrides, seeds, workers=args.workers, backend=args.backend)
-    report = {
-        "split": args.split,
-        "settings": overrides,
-        "workers": args.workers,
-        "backend": args.backend,
-        "machine": platform.platform(),
-        "wall_s": round(time.perf_counter() - start, 1),
-        "cases": cases,
-    }
-    with open(args.json, "w") as f:
-        json.dump(report, f, indent=1)
-    for name, case in cases.items():
+    if args.from_json:
+        with open(args.json) as f:
+            report = json.load(f)
+    else:
+        overrides = parse_set(args.set)
+        seeds = parse_seeds(args.seeds) if args.seeds else None
+        start = time.perf_counter()
+        cases = run_cases(args.cases, args.split, args.runs, overrides, seeds, workers=args.workers,
+                          backend=args.backend)
+        report = {
+            "split": args.split,
+            "settings": overrides,
+            "workers": args.workers,
+            "backend": args.backend,
+            "machine": platform.platform(),
+            "wall_s": round(time.perf_counter() - start, 1),
+            "cases": cases,
+        }
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+    if args.markdown:
+        write_results_section(args.markdown, render_markdown(report))
+    for name, case in report["cases"].items():
         print(
             f"{name:24s} runs {case['runs']:3d}  all_success {case['all_success_rate']:.2f}  "
             f"stable {case['stable_rate']:.2f}  wall median {case['wall_s_median'] or 0:.1f} s"

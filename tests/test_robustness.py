@@ -8,7 +8,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from memgps.experiments.robustness import CASES, case_jobs, run_cases
+from memgps.experiments.robustness import (
+    CASES, RESULTS_BEGIN, RESULTS_END, case_jobs, case_summary, render_markdown, run_cases, write_results_section,
+)
 from memgps.experiments.sweep import summary_row
 from memgps.tasks.nav2d import Nav2DTask
 from memgps.tasks.registry import random_task_options
@@ -58,6 +60,34 @@ def test_stable_means_every_condition_at_each_of_the_last_three_iterations():
     assert not summary_row(results([2, 1, 2, 2]), "x")["stable"]
     assert summary_row(results([2, 1, 2, 2]), "x")["all_success"]
     assert summary_row(results([0, 2, 2, 2]), "x")["success_per_iteration"] == [0, 2, 2, 2]
+
+
+def test_results_block_is_rewritten_from_a_report_and_the_rest_kept(tmp_path):
+    def row(seed, counts, M=2):
+        return {"seed": seed, "success_per_iteration": counts, "distance": [0.01] * M,
+                "all_success": counts[-1] == M, "stable": all(c == M for c in counts[-3:]), "wall_s": 5.0}
+
+    memory = case_summary([row(100, [0, 2, 2, 2]), row(101, [0, 1, 2, 1])])
+    control = case_summary([row(100, [0, 1, 1, 1]), row(101, [0, 0, 1, 2])])
+    report = {"split": "eval", "settings": {}, "workers": 2, "backend": "local",
+              "cases": {"nav2d_memory": memory, "nav2d_feedforward": control}}
+    page = tmp_path / "results.md"
+    page.write_text(f"# Head\n{RESULTS_BEGIN}\nold table\n{RESULTS_END}\n## Tail\n")
+    write_results_section(page, render_markdown(report))
+    text = page.read_text()
+    assert text.startswith("# Head\n") and text.endswith(f"{RESULTS_END}\n## Tail\n") and "old table" not in text
+    # 1 of 2 memory runs stable (< 0.95), and the control succeeded once: both bars unmet.
+    assert "| `nav2d_memory` | 2 | 0.50 | 0.50 | stable >= 0.95 | **not met** |" in text
+    assert "| `nav2d_feedforward` | 2 | 0.50 | 0.00 | fails on every run | **not met** |" in text
+    assert "| 100 | `0 2 2 2` | 0.010 0.010 | stable |" in text
+    with pytest.raises(ValueError, match="no generated robustness block"):
+        write_results_section(_plain(tmp_path), "x")
+
+
+def _plain(tmp_path):
+    path = tmp_path / "plain.md"
+    path.write_text("# no markers\n")
+    return path
 
 
 def test_paper_observation_drops_the_phase_flag():
