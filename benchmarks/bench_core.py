@@ -69,7 +69,7 @@ class RandomTanhPolicy:
         return np.tanh(obs @ self.W1) @ self.W2
 
     def fit(self, *args, **kwargs):
-        return SimpleNamespace(loss_end=0.0)  # no training: this benchmark is the non-neural part
+        return SimpleNamespace(loss_start=0.0, loss_end=0.0)  # no training: this benchmark is the non-neural part
 
 
 @dataclass

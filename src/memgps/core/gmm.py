@@ -118,12 +118,19 @@ class GaussianMixture:
 
 def _log_joint(Z: np.ndarray, weights: np.ndarray, means: np.ndarray, chol: np.ndarray) -> np.ndarray:
     K, D = means.shape
+    N = Z.shape[0]
     Z32 = Z.astype(np.float32)
-    maha = np.empty((Z.shape[0], K))
+    means32 = means.astype(np.float32)
+    # One buffer each for the centred points and their projection, reused
+    # across clusters.
+    centered = np.empty((N, D), dtype=np.float32)
+    proj = np.empty((N, D), dtype=np.float32)
+    maha = np.empty((N, K), dtype=np.float32)
     for k in range(K):
         Linv = lapack.dtrtri(chol[k], lower=1)[0].astype(np.float32)
-        proj = (Z32 - means[k].astype(np.float32)) @ Linv.T
-        maha[:, k] = np.einsum("nd,nd->n", proj, proj)
+        np.subtract(Z32, means32[k], out=centered)
+        np.matmul(centered, Linv.T, out=proj)
+        np.einsum("nd,nd->n", proj, proj, out=maha[:, k])
     logdet = 2.0 * np.sum(np.log(np.diagonal(chol, axis1=1, axis2=2)), axis=1)
     with np.errstate(divide="ignore"):
         logw = np.log(weights)
@@ -165,14 +172,15 @@ def _m_step(
     means = np.empty((K, D))
     covars = np.empty((K, D, D))
     eye = np.eye(D)
+    RT = np.ascontiguousarray(R.T)  # a cluster's responsibilities contiguous
     for k in range(K):
         if dead[k]:
             # Re-seed a collapsed cluster at a random point with the data covariance.
             means[k] = Z[rng.integers(N)]
             covars[k] = data_covar
             continue
-        idx = np.flatnonzero(R[:, k] > RESPONSIBILITY_FLOOR)
-        r = R[idx, k]
+        idx = np.flatnonzero(RT[k] > RESPONSIBILITY_FLOOR)
+        r = RT[k, idx]
         Zk = Z[idx]
         mu = r @ Zk / r.sum()
         centered = Zk - mu

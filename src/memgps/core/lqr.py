@@ -46,6 +46,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import lapack
 
 from memgps.core.dynamics import LinearGaussianDynamics, check_finite
 from memgps.core.lingauss import LinearGaussianController
@@ -127,6 +128,45 @@ class QuadraticTerm:
 # --------------------------------------------------------------------------- #
 # Building blocks
 # --------------------------------------------------------------------------- #
+def _state_marginals(
+    controller: LinearGaussianController, dynamics: LinearGaussianDynamics
+) -> tuple[np.ndarray, np.ndarray]:
+    """State marginals ``x_t ~ N(mean_t, covar_t)``: ``(..., T, dX)``, ``(..., T, dX, dX)``.
+
+    The closed loop ``x_{t+1} = A_t x_t + a_t + noise`` with ``A_t = F_x + F_u K_t``,
+    ``a_t = F_u k_t + f_t`` and noise covariance ``N_t = F_u Sigma_t F_u^T + W_t``
+    is formed for all steps at once, so the recursion itself is a
+    ``dX x dX`` congruence and a product per step.
+    """
+    K, k, Sig = controller.K, controller.k, controller.covar
+    Fm, fv, W = dynamics.Fm, dynamics.fv, dynamics.covar
+    T, dU, dX = K.shape[-3:]
+    Fx, Fu = Fm[..., :dX], Fm[..., dX:]
+    A = Fx + Fu @ K
+    a = Fu @ k[..., None] + fv[..., None]
+    noise = Fu @ Sig @ Fu.swapaxes(-1, -2) + W
+    lead = A.shape[:-3]
+    mean = np.empty(lead + (T, dX, 1))
+    covar = np.empty(lead + (T, dX, dX))
+    mean[..., 0, :, :] = np.asarray(dynamics.x0_mean, dtype=float)[..., None]
+    covar[..., 0, :, :] = dynamics.x0_covar
+    # Steps along the first axis: iterating yields the per-step views.
+    A_t = np.moveaxis(A, -3, 0)
+    a_t = np.moveaxis(a, -3, 0)
+    N_t = np.moveaxis(noise, -3, 0)
+    m_t = np.moveaxis(mean, -3, 0)
+    S_t = np.moveaxis(covar, -3, 0)
+    for t in range(T - 1):
+        At, S = A_t[t], S_t[t + 1]
+        np.matmul(At, m_t[t], out=m_t[t + 1])
+        m_t[t + 1] += a_t[t]
+        np.matmul(At @ S_t[t], At.swapaxes(-1, -2), out=S)
+        S += N_t[t]
+        S += S.swapaxes(-1, -2)  # overlapping operands: NumPy buffers them
+        S *= 0.5
+    return mean[..., 0], covar
+
+
 def forward_pass(controller: LinearGaussianController, dynamics: LinearGaussianDynamics) -> Marginals:
     """Propagate ``x_0 ~ N(x0_mean, x0_covar)`` through controller and dynamics.
 
@@ -134,26 +174,18 @@ def forward_pass(controller: LinearGaussianController, dynamics: LinearGaussianD
     Leading batch dimensions of controller and dynamics must agree.
     """
     K, k, Sig = controller.K, controller.k, controller.covar
-    Fm, fv, W = dynamics.Fm, dynamics.fv, dynamics.covar
+    mx, Sx = _state_marginals(controller, dynamics)
     T, dU, dX = K.shape[-3:]
-    lead = K.shape[:-3]
+    lead = Sx.shape[:-3]
+    KS = K @ Sx  # (..., T, dU, dX): the u-x block
     mean = np.empty(lead + (T, dX + dU))
     covar = np.empty(lead + (T, dX + dU, dX + dU))
-    mx = np.array(dynamics.x0_mean, dtype=float)
-    Sx = np.array(dynamics.x0_covar, dtype=float)
-    for t in range(T):
-        Kt = K[..., t, :, :]
-        SKt = Sx @ np.swapaxes(Kt, -1, -2)
-        mean[..., t, :dX] = mx
-        mean[..., t, dX:] = np.einsum("...ux,...x->...u", Kt, mx) + k[..., t, :]
-        covar[..., t, :dX, :dX] = Sx
-        covar[..., t, :dX, dX:] = SKt
-        covar[..., t, dX:, :dX] = np.swapaxes(SKt, -1, -2)
-        covar[..., t, dX:, dX:] = Kt @ SKt + Sig[..., t, :, :]
-        if t + 1 < T:
-            Ft = Fm[..., t, :, :]
-            mx = np.einsum("...xy,...y->...x", Ft, mean[..., t, :]) + fv[..., t, :]
-            Sx = _sym(Ft @ covar[..., t, :, :] @ np.swapaxes(Ft, -1, -2) + W[..., t, :, :])
+    mean[..., :dX] = mx
+    mean[..., dX:] = (K @ mx[..., None])[..., 0] + k
+    covar[..., :dX, :dX] = Sx
+    covar[..., dX:, :dX] = KS
+    covar[..., :dX, dX:] = KS.swapaxes(-1, -2)
+    covar[..., dX:, dX:] = KS @ K.swapaxes(-1, -2) + Sig
     return Marginals(mean, covar)
 
 
@@ -192,8 +224,13 @@ def controller_kl(
         ``(..., T)``, clipped at 0 against round-off.
     """
     dX = new.dX
-    mu_x = marginals.mean[..., :dX]
-    S = marginals.covar[..., :dX, :dX]
+    return _expected_kl(new, reference, marginals.mean[..., :dX], marginals.covar[..., :dX, :dX])
+
+
+def _expected_kl(
+    new: LinearGaussianController, reference: LinearGaussianController, mu_x: np.ndarray, S: np.ndarray
+) -> np.ndarray:
+    """:func:`controller_kl` from the state marginals ``N(mu_x, S)`` alone."""
     Pr = reference.precision
     dK = new.K - reference.K
     dk = (dK @ mu_x[..., None])[..., 0] + new.k - reference.k
@@ -247,14 +284,13 @@ def backward_pass(
     ``K = -Q_uu^{-1} Q_ux``, ``k = -Q_uu^{-1} q_u``, covariance ``Q_uu^{-1}``,
     ``V = Q_xx + Q_xu K``, ``v = q_x + Q_xu k``.
 
-    The sweep works on homogeneous coordinates ``[1; x; u]``: ``(q, Q)`` is one
-    matrix ``[[0, q^T], [q, Q]]`` and ``(v, V)`` one matrix ``[[., v^T], [v, V]]``,
-    so that each step is one congruence, one inverse and two products.
+    The sweep works on homogeneous coordinates ``[1; x; u]`` (see
+    :func:`_backward_homogeneous`).
 
     Args:
         dynamics: batched ``(B, ...)``.
         C: ``(B, T, D, D)``; c: ``(B, T, D)``.
-        value_scale: ``(B, T)`` the factor ``s_t`` (1 if ``None``).
+        value_scale: ``(B, T)`` the factor ``s_t`` (1 if ``None``), finite and ``> 0``.
 
     Returns:
         The controller ``(B, ...)`` and a ``(B,)`` bool mask of conditions whose
@@ -262,24 +298,16 @@ def backward_pass(
         non-finite result); failed conditions hold placeholder values.
     """
     F = _homogeneous_dynamics(dynamics)
-    return _backward_homogeneous(F, np.swapaxes(F, -1, -2), homogeneous_cost(C, c), value_scale)
-
-
-def _per_condition(fn, a: np.ndarray, failed: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """``fn`` (an inverse or a Cholesky factor) of the stacked ``a (B, ...)``;
-    if it fails for the stack, condition by condition, marking the failures in
-    ``failed`` and putting ``fallback`` in their place so the others carry on."""
-    try:
-        return fn(a)
-    except np.linalg.LinAlgError:
-        out = np.empty_like(a)
-        for b in range(a.shape[0]):
-            try:
-                out[b] = fn(a[b])
-            except np.linalg.LinAlgError:
-                failed[b] = True
-                out[b] = fallback
-        return out
+    Ch = homogeneous_cost(C, c)
+    scale = None
+    if value_scale is not None:
+        # Step t's Q-function times a_t = s_0 ... s_{t-1} needs no rescaling
+        # between steps (see _backward_homogeneous).
+        s = np.asarray(value_scale, dtype=float)
+        scale = np.ones_like(s)
+        scale[:, 1:] = np.cumprod(s[:, :-1], axis=1)
+        Ch = Ch * scale[..., None, None]
+    return _backward_homogeneous(F, np.swapaxes(F, -1, -2), Ch, scale)
 
 
 def homogeneous_cost(C: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -293,39 +321,67 @@ def homogeneous_cost(C: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def _backward_homogeneous(
-    F: np.ndarray, Ft: np.ndarray, Ch: np.ndarray, value_scale: np.ndarray | None
+    F: np.ndarray, Ft: np.ndarray, Cu: np.ndarray, scale: np.ndarray | None
 ) -> tuple[LinearGaussianController, np.ndarray]:
-    """:func:`backward_pass` on homogeneous dynamics ``F (B, T, dX+1, D+1)`` and
-    cost ``Ch (B, T, D+1, D+1)``."""
+    r"""The backward sweep on homogeneous dynamics ``F (B, T, dX+1, D+1)``
+    (``Ft`` its transpose) and homogeneous costs ``Cu (B, T, D+1, D+1)``,
+    each step's cost multiplied by ``scale (B, T)`` (``a_t``; 1 if ``None``).
+
+    The Q-function of the problem whose step ``t`` is divided by ``a_t`` (the
+    KL-constrained problem with ``a_t = eta + nu_t``) is ``Q_t = Q~_t / a_t``,
+    where ``Q~`` runs the plain recursion ``Q~_t = Cu_t + F_t^T V~_{t+1} F_t``,
+    ``V~ = Q~_xx - Q~_xu Q~_uu^{-1} Q~_ux``: the gains are those of ``Q~``, the
+    covariance is ``a_t Q~_uu^{-1}`` and the precision ``Q~_uu / a_t``.
+
+    Per step and condition ``Q~_uu`` is factored by LAPACK directly (one
+    Cholesky factorization and one triangular inverse; NumPy's batched
+    inverse costs several times more at this size). Factoring the reversed
+    matrix ``J Q~_uu J = L L^T`` (``J`` reverses the order) gives the lower
+    Cholesky factor of the inverse itself, ``Q~_uu^{-1} = R R^T`` with
+    ``R = J L^{-T} J``; then ``W = R^T Q~_ux``, the gains are ``R W`` and the
+    value ``V~ = Q~_xx - W^T W``. A factorization that fails marks the
+    condition as failed (``Q_uu`` not positive definite).
+    """
     B, T, n, D1 = F.shape
     dU = D1 - n
+    Q = np.empty((B, T, D1, D1))
     gains = np.empty((B, T, dU, n))  # Q_uu^{-1} [q_u, Q_ux]
-    covar = np.empty((B, T, dU, dU))
-    precision = np.empty((B, T, dU, dU))
+    chol = np.empty((B, T, dU, dU))  # lower factor of Q~_uu^{-1}
     failed = np.zeros(B, dtype=bool)
     eye = np.eye(dU)
-    V = np.zeros((B, n, n))
+    potrf, trtri = lapack.dpotrf, lapack.dtrtri
+    V = None
     for t in range(T - 1, -1, -1):
-        Q = Ch[:, t]
-        if t + 1 < T:
-            FVF = Ft[:, t] @ V @ F[:, t]
-            Q = Q + (FVF if value_scale is None else value_scale[:, t, None, None] * FVF)
-        Quu = Q[:, n:, n:]
-        Quu_inv = _per_condition(np.linalg.inv, Quu, failed, eye)
-        G = Quu_inv @ Q[:, n:, :n]
-        V = Q[:, :n, :n] - Q[:, :n, n:] @ G
-        V = 0.5 * (V + np.swapaxes(V, 1, 2))
-        gains[:, t], covar[:, t], precision[:, t] = G, Quu_inv, Quu
-    covar = _sym(covar)
-    precision = _sym(precision)
+        Qt, Rt = Q[:, t], chol[:, t]
+        if V is None:
+            Qt[...] = Cu[:, t]
+        else:
+            np.matmul(Ft[:, t], V @ F[:, t], out=Qt)
+            Qt += Cu[:, t]
+        Quu = Qt[:, n:, n:]
+        for b in range(B):
+            L, info = potrf(Quu[b, ::-1, ::-1], lower=1)
+            if info == 0:
+                L, info = trtri(L, lower=1)
+            if info == 0:
+                Rt[b] = L.T[::-1, ::-1]
+            else:
+                failed[b] = True
+                Rt[b] = eye
+        W = Rt.swapaxes(-1, -2) @ Qt[:, n:, :n]
+        np.matmul(Rt, W, out=gains[:, t])
+        V = Qt[:, :n, :n] - W.swapaxes(-1, -2) @ W
+        V += V.swapaxes(-1, -2)  # overlapping operands: NumPy buffers them
+        V *= 0.5
+    precision = _sym(Q[..., n:, n:])
+    if scale is not None:
+        chol *= np.sqrt(scale)[..., None, None]
+        precision /= scale[..., None, None]
+    covar = _sym(chol @ chol.swapaxes(-1, -2))
     K = -gains[..., 1:]
     k = -gains[..., 0]
-    finite = np.isfinite(gains).all(axis=(1, 2, 3)) & np.isfinite(covar).all(axis=(1, 2, 3))
-    failed |= ~finite
-    # Positive definiteness of every Q_uu (hence of its inverse), checked once
-    # for the whole sweep; a failed condition's later steps are meaningless.
-    covar[failed] = eye
-    chol = _per_condition(np.linalg.cholesky, covar, failed, eye)
+    failed |= ~(np.isfinite(gains).all(axis=(1, 2, 3)) & np.isfinite(covar).all(axis=(1, 2, 3)))
+    # A failed condition's later steps are meaningless: placeholders.
     covar[failed] = eye
     precision[failed] = eye
     chol[failed] = eye
@@ -373,8 +429,9 @@ class _Search:
 
 
 class _AugmentedCost:
-    """``(C + eta Ckl + nu Cpol) / (eta + nu)`` in homogeneous form, with the
-    parts that do not depend on ``eta`` computed once per solve."""
+    """``C + eta Ckl + nu Cpol`` in homogeneous form, the Lagrangian of each
+    step times ``a_t = eta + nu_t`` (see :func:`_backward_homogeneous`), with
+    the parts that do not depend on ``eta`` computed once per solve."""
 
     def __init__(self, cost: QuadraticTerm, kl_term: QuadraticTerm, policy_terms):
         self.kl = homogeneous_cost(kl_term.C, kl_term.c)
@@ -388,16 +445,13 @@ class _AugmentedCost:
                 cost.C + nu[..., None, None] * pol.C, cost.c + nu[..., None] * pol.c
             )
 
-    def __call__(self, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """The cost ``(B, T, D+1, D+1)`` and the value scale ``(B, T)`` (or ``None``)."""
-        e = eta[:, None, None, None]
+    def __call__(self, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cost ``(B, T, D+1, D+1)`` and the step multipliers ``a_t (B, T)``."""
+        Cu = self.kl * eta[:, None, None, None]
+        Cu += self.base
         if self.nu is None:
-            return self.base / e + self.kl, None
-        denom = eta[:, None] + self.nu  # (B, T)
-        Ch = (self.base + e * self.kl) / denom[..., None, None]
-        scale = np.ones_like(denom)
-        scale[:, :-1] = denom[:, 1:] / denom[:, :-1]
-        return Ch, scale
+            return Cu, np.broadcast_to(eta[:, None], self.base.shape[:2])
+        return Cu, eta[:, None] + self.nu
 
 
 def solve_kl_constrained(
@@ -487,8 +541,8 @@ def solve_kl_constrained(
         ctrl = None
         hopeless = np.zeros(B, dtype=bool)
         while True:
-            Ch, scale = augmented(eta_eff)
-            new, failed = _backward_homogeneous(F, Ft, Ch, scale)
+            Cu, scale = augmented(eta_eff)
+            new, failed = _backward_homogeneous(F, Ft, Cu, scale)
             passes[pending] += 1
             ctrl = new if ctrl is None else _merge(ctrl, new, pending)
             failed &= pending
@@ -500,7 +554,7 @@ def solve_kl_constrained(
             eta_eff[retry] = raise_to[retry]
             delta[retry] *= 2.0
             pending = retry
-        kl = controller_kl(ctrl, reference, forward_pass(ctrl, dynamics)).sum(axis=-1)
+        kl = _expected_kl(ctrl, reference, *_state_marginals(ctrl, dynamics)).sum(axis=-1)
         kl[hopeless | ~np.isfinite(kl)] = np.inf
         return ctrl, eta_eff, kl, hopeless
 
@@ -651,9 +705,29 @@ def _check_search_settings(eta_min, eta_max, tol, max_iterations, pd_initial_inc
 
 
 def _check_covariance(name: str, covar: np.ndarray) -> None:
-    """Symmetric positive semi-definite up to round-off, else ``ValueError``."""
-    if not np.allclose(covar, np.swapaxes(covar, -1, -2), rtol=1e-8, atol=1e-12):
+    """Symmetric positive semi-definite up to round-off, else ``ValueError``
+    (``covar`` finite).
+
+    The test is ``lambda_min >= -1e-8 max |lambda|`` per matrix. It is run
+    first as a Cholesky factorization of ``covar + 1e-8 d I``, ``d`` the largest
+    diagonal entry: ``d`` is at most the largest eigenvalue, so a factorization
+    that succeeds proves the test passes (both read the lower triangle);
+    only when it fails are the eigenvalues computed, which is several times
+    slower.
+    """
+    covar = np.asarray(covar, dtype=float)
+    transposed = covar.swapaxes(-1, -2)
+    # np.allclose(covar, transposed, rtol=1e-8, atol=1e-12) for finite input
+    if not (np.abs(covar - transposed) <= 1e-12 + 1e-8 * np.abs(transposed)).all():
         raise ValueError(f"{name} must be symmetric")
+    n = covar.shape[-1]
+    largest = np.diagonal(covar, axis1=-2, axis2=-1).max(axis=-1)
+    jitter = 1e-8 * np.maximum(largest, 1e-290)  # a normal float for all-zero matrices
+    try:
+        np.linalg.cholesky(covar + jitter[..., None, None] * np.eye(n))
+        return
+    except np.linalg.LinAlgError:
+        pass
     eig = np.linalg.eigvalsh(covar)
     scale = np.maximum(np.abs(eig).max(axis=-1, keepdims=True), 1e-300)
     bad = eig < -1e-8 * scale
