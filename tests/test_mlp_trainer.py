@@ -66,3 +66,65 @@ def test_weight_clip_zero_only_rescales():
     np.testing.assert_allclose(normalize_weights(w, 0), w * 4 / w.sum())
     clipped = normalize_weights(w, 2.0)
     assert clipped.max() == pytest.approx(2.0) and clipped[1] == pytest.approx(1.0)
+
+
+# --------------------------------------------------------------------------- #
+# The fused training loop of GaussianMLPPolicy.fit against the plain one
+# --------------------------------------------------------------------------- #
+def plain_fit_steps(policy, x, target, W, B, iterations):
+    """What ``fit`` did step by step: one gather per minibatch, then
+    :meth:`MLP.forward_backward` and :meth:`Adam.step`."""
+    K = x.shape[0]
+    perm = policy._rng.permutation(K)
+    pos = 0
+    for _ in range(iterations):
+        if B == K:
+            xb, tb, Wb = x, target, W
+        else:
+            if pos + B > K:
+                perm = policy._rng.permutation(K)
+                pos = 0
+            idx = perm[pos : pos + B]
+            pos += B
+            xb, tb, Wb = x[idx], target[idx], W[idx]
+        _, grads = policy.net.forward_backward(xb, lambda out: _loss_and_grad(out, tb, Wb))
+        policy.optimizer.step(policy.net.params, grads)
+
+
+@pytest.mark.parametrize(
+    "hidden, batch_size, weight_decay", [((10,), 0, 5e-3), ((40, 40), 128, 5e-3), ((8, 6, 5), 50, 0.0)]
+)
+def test_fit_is_bit_identical_to_the_plain_adam_loop(hidden, batch_size, weight_decay, monkeypatch):
+    """Two training calls (warm-started network and optimizer), once by ``fit``
+    and once by the plain loop in its place: equal weights, moments, losses
+    and generator state, bit for bit."""
+    import memgps.policies.gaussian as gaussian
+    from memgps.policies import GaussianMLPPolicy, PolicyConfig
+
+    rng = np.random.default_rng(3)
+    K, dO, dU = 300, 6, 4
+    obs = rng.normal(size=(K, dO))
+    tm = rng.normal(size=(K, dU))
+    A = rng.normal(size=(K, dU, dU))
+    prec = A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(dU)
+    w = rng.uniform(0.1, 2.0, size=K)
+    cfg = PolicyConfig(hidden_sizes=hidden, batch_size=batch_size, train_iterations=23, weight_decay=weight_decay)
+    fast, plain = GaussianMLPPolicy(dO, dU, 2, cfg, seed=5), GaussianMLPPolicy(dO, dU, 2, cfg, seed=5)
+    reports = [fast.fit(obs, tm, prec, w), fast.fit(obs + 0.1, tm, prec, w)]
+
+    class Plain:
+        def __init__(self, net, optimizer):
+            self.net, self.optimizer = net, optimizer
+
+        def run(self, x, target, W, B, iterations, rng):
+            assert rng is plain._rng
+            plain_fit_steps(plain, x, target, W, B, iterations)
+
+    monkeypatch.setattr(gaussian, "_FusedTraining", Plain)
+    want = [plain.fit(obs, tm, prec, w), plain.fit(obs + 0.1, tm, prec, w)]
+    assert reports == want
+    for a, b in zip(fast.net.params + fast.optimizer.m + fast.optimizer.v,
+                    plain.net.params + plain.optimizer.m + plain.optimizer.v, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert fast.optimizer.steps == plain.optimizer.steps == 46
+    assert fast._rng.integers(1 << 62) == plain._rng.integers(1 << 62)

@@ -142,6 +142,110 @@ class Adam:
             p -= step_size * m / (np.sqrt(v) / root_bc2 + self.eps)
 
 
+class _FusedTraining:
+    """The Adam steps of :meth:`GaussianMLPPolicy.fit` with less per-step
+    overhead, the same arithmetic as :meth:`MLP.forward_backward`,
+    :func:`_loss_and_grad` and :meth:`Adam.step` (bit for bit: the same
+    matrix products on the same operands, and elementwise updates, which
+    round each entry the same way whether done per parameter or on one
+    concatenated vector).
+
+    The weights, their gradients and Adam's moments live in one flat vector
+    each for the duration of the call (the parameters as views into it), so
+    each Adam step is a few operations on one vector instead of a few per
+    parameter; products write into preallocated buffers; the training loss,
+    which the steps do not use, is not computed; and a minibatch epoch's rows
+    are gathered once per epoch in the permuted order, each step then taking
+    a contiguous slice (the rows and their order are those of one gather per
+    step). At the end the network's parameters and the optimizer's moments
+    are written back in place.
+    """
+
+    def __init__(self, net: MLP, optimizer: Adam):
+        self.net, self.optimizer = net, optimizer
+        shapes = [p.shape for p in net.params]
+        sizes = [int(np.prod(s)) for s in shapes]
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        n = int(offsets[-1])
+
+        def views(flat):
+            return [flat[a:b].reshape(s) for a, b, s in zip(offsets[:-1], offsets[1:], shapes)]
+
+        self.flat_p, self.flat_g = np.empty(n), np.empty(n)
+        self.flat_m, self.flat_v = np.empty(n), np.empty(n)
+        self.p, self.g = views(self.flat_p), views(self.flat_g)
+        self.m, self.v = views(self.flat_m), views(self.flat_v)
+        for mine, src in ((self.p, net.params), (self.m, optimizer.m), (self.v, optimizer.v)):
+            for a, b in zip(mine, src):
+                a[...] = b
+
+    def run(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
+        K = x.shape[0]
+        full = B == K
+        perm = rng.permutation(K)  # drawn for full batches too, as every version has
+        pos = 0
+        if not full:
+            xs, ts, Ws = x[perm], target[perm], W[perm]
+        for _ in range(iterations):
+            if full:
+                xb, tb, Wb = x, target, W
+            else:
+                if pos + B > K:
+                    perm = rng.permutation(K)
+                    pos = 0
+                    xs, ts, Ws = x[perm], target[perm], W[perm]
+                xb, tb, Wb = xs[pos : pos + B], ts[pos : pos + B], Ws[pos : pos + B]
+                pos += B
+            self._gradient(xb, tb, Wb)
+            self._adam_step()
+        for dst, src in ((self.net.params, self.p), (self.optimizer.m, self.m), (self.optimizer.v, self.v)):
+            for a, b in zip(dst, src):
+                a[...] = b
+
+    def _gradient(self, x, target, W) -> None:
+        """The gradient of the weighted loss into ``flat_g``."""
+        p, grads = self.p, self.g
+        L = len(p) // 2
+        last = L - 1
+        activations = [x]
+        for i in range(L):
+            x = x @ p[2 * i]
+            x += p[2 * i + 1]
+            if i < last:
+                np.maximum(x, 0.0, out=x)
+            activations.append(x)
+        d = x - target
+        g = (W @ d[:, :, None])[:, :, 0]
+        g /= len(d)
+        for i in range(last, -1, -1):
+            if i < last:
+                g *= activations[i + 1] > 0.0
+            np.matmul(activations[i].T, g, out=grads[2 * i])
+            np.sum(g, axis=0, out=grads[2 * i + 1])
+            if i > 0:
+                g = g @ p[2 * i].T
+
+    def _adam_step(self) -> None:
+        opt = self.optimizer
+        b1, b2 = opt.betas
+        opt.steps += 1
+        step_size = opt.lr / (1.0 - b1**opt.steps)
+        root_bc2 = np.sqrt(1.0 - b2**opt.steps)
+        g, m, v, p = self.flat_g, self.flat_m, self.flat_v, self.flat_p
+        if opt.weight_decay:
+            g += opt.weight_decay * p
+        m *= b1
+        m += (1.0 - b1) * g
+        v *= b2
+        v += (1.0 - b2) * (g * g)
+        denom = np.sqrt(v)
+        denom /= root_bc2
+        denom += opt.eps
+        upd = step_size * m
+        upd /= denom
+        p -= upd
+
+
 class GaussianMLPPolicy:
     """See the module docstring.
 
@@ -248,20 +352,7 @@ class GaussianMLPPolicy:
         W = np.asarray(target_precision, dtype=np.float64) * w[:, None, None]
         loss_start = weighted_loss(self.net(x), target, W)
         B = K if self.config.batch_size in (0, None) or self.config.batch_size >= K else self.config.batch_size
-        perm = self._rng.permutation(K)
-        pos = 0
-        for _ in range(self.config.train_iterations):
-            if B == K:
-                xb, tb, Wb = x, target, W
-            else:
-                if pos + B > K:
-                    perm = self._rng.permutation(K)
-                    pos = 0
-                idx = perm[pos : pos + B]
-                pos += B
-                xb, tb, Wb = x[idx], target[idx], W[idx]
-            _, grads = self.net.forward_backward(xb, lambda out: _loss_and_grad(out, tb, Wb))
-            self.optimizer.step(self.net.params, grads)
+        _FusedTraining(self.net, self.optimizer).run(x, target, W, B, self.config.train_iterations, self._rng)
         loss_end = weighted_loss(self.net(x), target, W)
 
         diag = np.einsum("kii->ki", np.asarray(target_precision, dtype=np.float64))
