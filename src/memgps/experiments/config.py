@@ -302,6 +302,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "policy.weight_clip": 2.0,
     "badmm.policy_averaging": 0.0,
     "badmm.policy_row_weights": "nu",
+    "policy.fast_gradient": False,
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only

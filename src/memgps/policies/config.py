@@ -41,6 +41,14 @@ class PolicyConfig:
         weight_clip: row weights (BADMM's ``nu_t``) are scaled to mean 1 and
             clipped at this multiple of their median, so that a few large
             ``nu_t`` cannot dominate (the reference's rule, 2); 0 keeps them unclipped.
+        fast_gradient: feedforward MLP training: compute each Adam step's
+            gradient with the sums reassociated (off by default; the same
+            gradient up to round-off, not bit for bit, so a run's result
+            differs from the default's as a different seed's would): the bias
+            gradients as one matrix-vector product, and, in full-batch steps,
+            the weighted residuals ``w_i P_i d_i`` of the rows that share a
+            precision matrix and weight (BADMM's samples of one condition at
+            one time step) as one matrix product per group.
     """
 
     hidden_sizes: tuple[int, ...] = (40, 40)
@@ -56,6 +64,7 @@ class PolicyConfig:
     lstm_size: int = 0
     sequence_batch_size: int = 0
     max_grad_norm: float = 0.0
+    fast_gradient: bool = False
 
     def __post_init__(self) -> None:
         for name in ("init_var", "learning_rate", "weight_decay", "obs_std_floor", "memory_input_scale",

@@ -159,10 +159,18 @@ class _FusedTraining:
     a contiguous slice (the rows and their order are those of one gather per
     step). At the end the network's parameters and the optimizer's moments
     are written back in place.
+
+    With ``fast`` (``PolicyConfig.fast_gradient``) the gradient's sums are
+    reassociated (same gradient up to round-off): bias gradients are a
+    matrix-vector product with ones, and a full batch whose rows fall into
+    groups of equal size sharing a weighted precision ``W_i`` is reordered
+    group by group, each group's ``W d`` one matrix product.
     """
 
-    def __init__(self, net: MLP, optimizer: Adam):
-        self.net, self.optimizer = net, optimizer
+    def __init__(self, net: MLP, optimizer: Adam, fast: bool = False):
+        self.net, self.optimizer, self.fast = net, optimizer, fast
+        self.groups = None  # (unique W (U, A, A), rows per group) in fast full-batch mode
+        self._ones = None
         shapes = [p.shape for p in net.params]
         sizes = [int(np.prod(s)) for s in shapes]
         offsets = np.concatenate([[0], np.cumsum(sizes)])
@@ -184,6 +192,9 @@ class _FusedTraining:
         full = B == K
         perm = rng.permutation(K)  # drawn for full batches too, as every version has
         pos = 0
+        if self.fast:
+            if full:
+                x, target, W = self._group_rows(x, target, W)
         if not full:
             xs, ts, Ws = x[perm], target[perm], W[perm]
         for _ in range(iterations):
@@ -202,6 +213,18 @@ class _FusedTraining:
             for a, b in zip(dst, src):
                 a[...] = b
 
+    def _group_rows(self, x, target, W):
+        """In fast full-batch mode: the rows reordered by groups of equal
+        ``W_i`` if all groups have the same size (else unchanged), setting
+        :attr:`groups`."""
+        K, A = target.shape
+        unique, inverse, counts = np.unique(W.reshape(K, A * A), axis=0, return_inverse=True, return_counts=True)
+        if len(unique) == K or not np.all(counts == counts[0]):
+            return x, target, W
+        order = np.argsort(inverse.ravel(), kind="stable")
+        self.groups = (np.ascontiguousarray(unique.reshape(-1, A, A).swapaxes(1, 2)), int(counts[0]))
+        return x[order], target[order], W[order]
+
     def _gradient(self, x, target, W) -> None:
         """The gradient of the weighted loss into ``flat_g``."""
         p, grads = self.p, self.g
@@ -215,13 +238,24 @@ class _FusedTraining:
                 np.maximum(x, 0.0, out=x)
             activations.append(x)
         d = x - target
-        g = (W @ d[:, :, None])[:, :, 0]
+        if self.groups is not None:
+            WT, n = self.groups  # (W d)^T = d^T W^T, group by group
+            K, A = d.shape
+            g = np.matmul(d.reshape(-1, n, A), WT).reshape(K, A)
+        else:
+            g = (W @ d[:, :, None])[:, :, 0]
         g /= len(d)
+        fast = self.fast
+        if fast and (self._ones is None or len(self._ones) != len(d)):
+            self._ones = np.ones(len(d))
         for i in range(last, -1, -1):
             if i < last:
                 g *= activations[i + 1] > 0.0
             np.matmul(activations[i].T, g, out=grads[2 * i])
-            np.sum(g, axis=0, out=grads[2 * i + 1])
+            if fast:
+                np.matmul(self._ones, g, out=grads[2 * i + 1])
+            else:
+                np.sum(g, axis=0, out=grads[2 * i + 1])
             if i > 0:
                 g = g @ p[2 * i].T
 
@@ -352,7 +386,9 @@ class GaussianMLPPolicy:
         W = np.asarray(target_precision, dtype=np.float64) * w[:, None, None]
         loss_start = weighted_loss(self.net(x), target, W)
         B = K if self.config.batch_size in (0, None) or self.config.batch_size >= K else self.config.batch_size
-        _FusedTraining(self.net, self.optimizer).run(x, target, W, B, self.config.train_iterations, self._rng)
+        _FusedTraining(self.net, self.optimizer, self.config.fast_gradient).run(
+            x, target, W, B, self.config.train_iterations, self._rng
+        )
         loss_end = weighted_loss(self.net(x), target, W)
 
         diag = np.einsum("kii->ki", np.asarray(target_precision, dtype=np.float64))
