@@ -162,7 +162,8 @@ def bench(M: int, repeats: int, seed: int) -> dict:
     policy = RandomTanhPolicy(layout.aug_obs_dim, layout.aug_action_dim, seed)
     badmm = BADMMAlgorithm(
         mtask, policy, prob.teachers, memory_action_cost=1e-3,
-        config=BADMMConfig(policy_prior=PolicyPriorConfig(mode="replace")),
+        # No averaged copy of the network: there is no network here (and bd0abdd had none).
+        config=BADMMConfig(policy_prior=PolicyPriorConfig(mode="replace"), policy_averaging=0.0),
         trajopt=traj_cfg, dynamics=dyn_cfg, iterations=20, seed=seed,
     )
     it = iter(prob.batches)
