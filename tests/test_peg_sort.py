@@ -183,12 +183,6 @@ def test_only_the_peg_collides(task):
     assert "table_top" in others and "hole_left_floor" in others and "hole_right_wall_py" in others
 
 
-def test_divergence_warnings_are_contiguous():
-    w = mujoco.mjtWarning
-    ids = (w.mjWARN_BADQPOS.value, w.mjWARN_BADQVEL.value, w.mjWARN_BADQACC.value)
-    assert list(range(64)[ps._DIVERGENCE_WARNINGS]) == sorted(ids)
-
-
 # --------------------------------------------------------------------------- #
 # Physics
 # --------------------------------------------------------------------------- #
@@ -585,21 +579,6 @@ def project(model: mujoco.MjModel, data: mujoco.MjData, camera: str, points: np.
     pc = (np.asarray(points) - cam.xpos) @ cam.xmat.reshape(3, 3)  # camera frame; it looks along -z
     f = 0.5 * H / np.tan(np.deg2rad(model.camera(camera).fovy[0]) / 2)
     return np.stack([W / 2 + f * pc[:, 0] / -pc[:, 2], H / 2 - f * pc[:, 1] / -pc[:, 2]], axis=1)
-
-
-def test_default_gl_backend(monkeypatch):
-    libs = {"EGL": "libEGL.so.1", "OpenGL": "libOpenGL.so.0", "GL": "libGL.so.1"}
-    monkeypatch.setattr(ps.sys, "platform", "linux")
-    monkeypatch.setattr(ps.ctypes.util, "find_library", lambda name: libs.get(name))
-    monkeypatch.delenv("MUJOCO_GL", raising=False)
-    assert ps._default_gl_backend() == "egl" and os.environ["MUJOCO_GL"] == "egl"
-    monkeypatch.setenv("MUJOCO_GL", "osmesa")  # a user's choice is kept
-    assert ps._default_gl_backend() is None and os.environ["MUJOCO_GL"] == "osmesa"
-    monkeypatch.delenv("MUJOCO_GL")
-    libs.pop("OpenGL"), libs.pop("GL")  # EGL without any GL library: leave it unset
-    assert ps._default_gl_backend() is None and "MUJOCO_GL" not in os.environ
-    monkeypatch.setattr(ps.sys, "platform", "darwin")
-    assert ps._default_gl_backend() is None
 
 
 def test_rgb_array_rendering_and_check_env():

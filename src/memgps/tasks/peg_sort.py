@@ -1,18 +1,18 @@
 r"""Peg sorting: a 7-DOF arm puts a peg into one of two holes (Zhang et al. 2016).
 
-The model (``assets/peg_sort.xml``)
-    A 7-DOF arm with PR2-like kinematics -- shoulder pan (z), shoulder lift
-    (y), upper-arm roll (x), elbow flex (y), forearm roll (x), wrist flex (y),
-    wrist roll (x); upper arm 0.4 m, forearm 0.321 m -- driven by torque motors
-    (gear 1, torques in N m). The gripper rigidly holds a 0.30 m peg (a capsule
-    of radius 0.025) whose tips carry the sites ``peg_bottom`` and ``peg_top``,
-    at -0.15 / +0.15 along the peg axis. On a table stand two sockets, left
-    (+y, condition 0) and right (-y, condition 1): square holes of half-width
-    0.055 and depth 0.12 whose walls reach out to a half-width of 0.14. As in the
-    reference peg model: **zero gravity**, RK4, a 0.01 s physics step, joint
-    armature 0.04 and damping (10 for the shoulder pan and lift, 1 for the
-    elbow, 0.1 for the rolls and the wrist flex). Only the peg collides, with the
-    table and the sockets; the arm links never collide.
+The model (the shared arm, ``assets/arm.xml``, with the scene ``assets/peg_sort.xml``)
+    The 7-DOF arm of :mod:`memgps.tasks.arm` (PR2-like kinematics: shoulder
+    pan (z), shoulder lift (y), upper-arm roll (x), elbow flex (y), forearm
+    roll (x), wrist flex (y), wrist roll (x); upper arm 0.4 m, forearm 0.321 m;
+    torque motors, gear 1, torques in N m) rigidly holds a 0.30 m peg (a
+    capsule of radius 0.025) whose tips carry the sites ``peg_bottom`` and
+    ``peg_top``, at -0.15 / +0.15 along the peg axis. On a table stand two
+    sockets, left (+y, condition 0) and right (-y, condition 1): square holes of
+    half-width 0.055 and depth 0.12 whose walls reach out to a half-width of
+    0.14. As in the reference peg model: **zero gravity**, RK4, a 0.01 s physics
+    step, joint armature 0.04 and damping (10 for the shoulder pan and lift, 1
+    for the elbow, 0.1 for the rolls and the wrist flex). Only the peg collides,
+    with the table and the sockets; the arm links never collide.
 
     Torque limits are the reference's +-100 N m scaled per joint by
     ``PR2_GAINS / PR2_GAINS[0]``, but at least +-10 N m (the PR2's wrist limit):
@@ -60,57 +60,31 @@ Initial teachers
     The reference's ``init_lqr`` around ``x0`` with gains ``1 / PR2_GAINS``
     (:meth:`PegSortTask.initial_controller`).
 
-Speed
-    All ``B`` copies step in one :class:`mujoco.batch.Batch` call per control
-    step, bit-identical to one plain ``MjData`` per copy; see
-    ``docs/tasks/peg_sort.md`` and ``benchmarks/bench_peg_rollouts.py``.
-
-Rendering
-    ``render_mode="rgb_array"`` uses MuJoCo's offscreen renderer and the fixed
-    camera ``overview``. On Linux this module sets ``MUJOCO_GL=egl`` when the
-    variable is unset and libEGL and libOpenGL are installed (headless, no GPU
-    needed, through Mesa); that only takes effect if :mod:`mujoco` has not been
-    imported before, since mujoco picks its GL backend at import.
+Physics, speed, rendering
+    :class:`~memgps.tasks.arm.PointsArmSystem`: all ``B`` copies step in one
+    :class:`mujoco.batch.Batch` call per control step, bit-identical to one
+    plain ``MjData`` per copy; ``render_mode="rgb_array"`` renders offscreen
+    from the fixed camera ``overview`` (headless through EGL, see
+    :mod:`memgps.tasks.arm`). See ``docs/tasks/peg_sort.md`` and
+    ``benchmarks/bench_peg_rollouts.py``.
 """
 
 from __future__ import annotations
 
-import ctypes.util
-import os
-import sys
-
-
-def _default_gl_backend() -> str | None:
-    """Set ``MUJOCO_GL=egl`` on Linux if it is unset and libEGL and libOpenGL
-    (or libGL) are installed; return the value set, or None.
-
-    Only then: with ``egl`` selected but no GL library, PyOpenGL fails in a way
-    that breaks ``import mujoco`` itself, not just rendering.
-    """
-    if not sys.platform.startswith("linux") or "MUJOCO_GL" in os.environ:
-        return None
-    find = ctypes.util.find_library
-    if find("EGL") and (find("OpenGL") or find("GL")):
-        os.environ["MUJOCO_GL"] = "egl"
-        return "egl"
-    return None
-
-
-_default_gl_backend()  # before mujoco is imported, which picks its backend then
+from memgps.tasks import arm  # first: it picks MUJOCO_GL before mujoco is imported
 
 from collections.abc import Sequence  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
-from importlib import resources  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
-import mujoco.batch  # noqa: E402
 import numpy as np  # noqa: E402
 
 from memgps.core.costs import ActionCost, Cost, CostSum, Penalty, PointCost, Ramp  # noqa: E402
 from memgps.core.initialization import init_lqr  # noqa: E402
 from memgps.core.lingauss import LinearGaussianController  # noqa: E402
-from memgps.tasks.base import BatchedSystem, Task  # noqa: E402
+from memgps.tasks.arm import JOINT_NAMES, PR2_GAINS, PointsArmSystem, default_nthread  # noqa: E402, F401
+from memgps.tasks.base import Task  # noqa: E402
 from memgps.tasks.env import TaskEnv  # noqa: E402
 
 __all__ = [
@@ -130,18 +104,6 @@ __all__ = [
 
 ENV_ID = "memgps/PegSort-v0"
 
-PR2_GAINS = np.array([3.09, 1.08, 0.393, 0.674, 0.111, 0.152, 0.098])
-"""Per-joint torque scale of the reference (PR2 controller gains)."""
-
-JOINT_NAMES = (
-    "shoulder_pan",
-    "shoulder_lift",
-    "upper_arm_roll",
-    "elbow_flex",
-    "forearm_roll",
-    "wrist_flex",
-    "wrist_roll",
-)
 PEG_SITES = ("peg_bottom", "peg_top")
 HOLE_BODIES = ("hole_left", "hole_right")
 CAMERA = "overview"
@@ -171,30 +133,11 @@ POINT_VELOCITIES = slice(20, 26)
 BOTTOM = slice(14, 17)
 CUE = slice(26, 29)
 
-# mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQACC (contiguous ids): MuJoCo
-# resets a copy that raises one of them.
-_DIVERGENCE_WARNINGS = slice(mujoco.mjtWarning.mjWARN_BADQPOS.value, mujoco.mjtWarning.mjWARN_BADQACC.value + 1)
-
-# Default threads per batch: one per 5 copies, at most the usable CPUs. Below
-# ~8 copies a second thread costs more than it saves; at B = 10 two threads are
-# ~1.3-1.6x faster on 2 free cores (see benchmarks/bench_peg_rollouts.py).
-_COPIES_PER_THREAD = 5
-
-
-def default_nthread(batch_size: int) -> int:
-    """Threads for a batch of ``batch_size`` copies: ``B // 5``, within [1, CPUs]."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
-    return max(1, min(cpus, batch_size // _COPIES_PER_THREAD))
-
-
 # --------------------------------------------------------------------------- #
 # Model
 # --------------------------------------------------------------------------- #
-def _model_path() -> str:
-    return str(resources.files("memgps.tasks").joinpath("assets", "peg_sort.xml"))
+SCENE_XML = arm.asset_path("peg_sort.xml")
+"""The peg, table and sockets; :func:`load_model` adds them to the shared arm."""
 
 
 def _as_hole_positions(hole_positions: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
@@ -227,7 +170,7 @@ def load_model(hole_positions: Sequence[Sequence[float]] | np.ndarray | None = N
     Returns:
         A fresh model (each call loads its own copy).
     """
-    model = mujoco.MjModel.from_xml_path(_model_path())
+    model = mujoco.MjModel.from_xml_string(arm.build_mjcf(SCENE_XML, mounts={"peg": arm.GRIPPER_BODY}))
     if hole_positions is None:
         return model
     h = _as_hole_positions(hole_positions)
@@ -242,14 +185,8 @@ def load_model(hole_positions: Sequence[Sequence[float]] | np.ndarray | None = N
 
 
 def _check_model(model: mujoco.MjModel) -> None:
-    """The layout this module relies on: 7 hinges in a chain carrying the peg."""
-    if model.nq != NUM_JOINTS or model.nv != NUM_JOINTS or model.nu != NUM_JOINTS:
-        raise ValueError(f"expected nq = nv = nu = 7; got {model.nq}, {model.nv}, {model.nu}")
-    names = tuple(model.joint(j).name for j in range(model.njnt))
-    if names != JOINT_NAMES:
-        raise ValueError(f"expected joints {JOINT_NAMES}; got {names}")
-    if not np.all(model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE):
-        raise ValueError("every joint must be a hinge")
+    """The layout this module relies on: the arm's 7 hinges, all moving the peg."""
+    arm.check_arm_model(model, JOINT_NAMES)
     body = model.site(PEG_SITES[0]).bodyid[0]
     ancestors = set()
     while body > 0:
@@ -262,13 +199,12 @@ def _check_model(model: mujoco.MjModel) -> None:
 # --------------------------------------------------------------------------- #
 # Physics
 # --------------------------------------------------------------------------- #
-class PegSortSystem(BatchedSystem):
-    """``B`` copies of the peg-sort arm on one :class:`mujoco.batch.Batch`.
+class PegSortSystem(PointsArmSystem):
+    """``B`` copies of the peg-sort arm (:class:`~memgps.tasks.arm.PointsArmSystem`).
 
-    Each control step holds the actions for ``substeps`` physics steps in one
-    batch call, then reads the peg sites and the joint axes and anchors (whose
-    cross products give the site Jacobians exactly, all joints being hinges that
-    move the peg), with no per-copy Python work.
+    State ``[q, qdot, p_bottom, p_top, v_bottom, v_top]`` (26); observation the
+    state and, at ``t == 0``, the chosen hole's bottom (29); extras
+    ``peg_points`` ``(B, 6)`` and ``peg_points_jacobian`` ``(B, 6, 26)``.
 
     Args:
         model: the model (from :func:`load_model`); the batch copies it.
@@ -276,7 +212,7 @@ class PegSortSystem(BatchedSystem):
         initial_qpos: ``(7,)`` joint angles at reset (zero velocity).
         hole_positions: ``(M, 3)`` hole bottoms, the cue of each condition.
         substeps: physics steps per control step; ``dt = substeps * timestep``.
-        nthread: batch threads (None: :func:`default_nthread`).
+        nthread: batch threads (None: :func:`~memgps.tasks.arm.default_nthread`).
     """
 
     def __init__(
@@ -288,151 +224,19 @@ class PegSortSystem(BatchedSystem):
         substeps: int = SUBSTEPS,
         nthread: int | None = None,
     ):
-        super().__init__(batch_size)
         _check_model(model)
-        if nthread is None:
-            nthread = default_nthread(batch_size)
-        self.model = model
-        self.substeps = int(substeps)
-        self.dt = self.substeps * float(model.opt.timestep)
-        self.initial_qpos = np.array(initial_qpos, dtype=float)
-        self.hole_positions = np.array(hole_positions, dtype=float)
-        self.action_low = model.actuator_ctrlrange[:, 0].copy()
-        self.action_high = model.actuator_ctrlrange[:, 1].copy()
-        self.render_size = (480, 640)
-
-        B = batch_size
-        self._batch = mujoco.batch.Batch(model, B, nthread=nthread)
-        self.nthread = self._batch.nthread
-        self._qpos = self._batch.bind("qpos")
-        self._qvel = self._batch.bind("qvel")
-        self._ctrl = self._batch.bind("ctrl")
-        self._site_xpos = self._batch.bind("site_xpos")
-        self._xanchor = self._batch.bind("xanchor")
-        self._xaxis = self._batch.bind("xaxis")
-        self._sites = np.array([model.site(s).id for s in PEG_SITES])
-
-        self._conditions = np.zeros(B, dtype=int)
-        self._x = np.zeros((B, STATE_DIM))
-        self._jac = np.zeros((B, 6, STATE_DIM))
-        self._renderer: mujoco.Renderer | None = None
-        self._render_data: mujoco.MjData | None = None
-        self._ready = False
-
-    # ---------------------------------------------------------------- API
-    def reset(self, conditions: np.ndarray) -> None:
-        conditions = np.asarray(conditions, dtype=int)
-        if conditions.shape != (self.batch_size,):
-            raise ValueError(f"conditions must have shape ({self.batch_size},); got {conditions.shape}")
-        M = len(self.hole_positions)
-        if np.any((conditions < 0) | (conditions >= M)):
-            raise ValueError(f"conditions must be in [0, {M}); got {conditions.tolist()}")
-        self._conditions = conditions.copy()
-        batch = self._batch
-        batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
-        self._qpos[:] = self.initial_qpos
-        self._qvel[:] = 0.0
-        self._ctrl[:] = 0.0
-        batch.forward(stage=mujoco.mjtStage.mjSTAGE_POS)
-        self._x[:] = 0.0
-        self._x[:, Q] = self._qpos
-        self._read_points()
-        self._ready = True
-
-    def state(self) -> np.ndarray:
-        self._require_reset()
-        return self._x.copy()
-
-    def observation(self, t: int) -> np.ndarray:
-        """``(B, 29)``: the state and, at ``t == 0`` only, the chosen hole's bottom."""
-        self._require_reset()
-        o = np.zeros((self.batch_size, OBS_DIM))
-        o[:, :STATE_DIM] = self._x
-        if t == 0:
-            o[:, CUE] = self.hole_positions[self._conditions]
-        return o
-
-    def step(self, t: int, actions: np.ndarray) -> None:
-        """Hold the torques ``actions`` (``(B, 7)``, clipped to the limits) for
-        ``substeps`` physics steps; at ``t == 0`` apply zero torque instead."""
-        self._require_reset()
-        u = np.asarray(actions, dtype=float)
-        if u.shape != (self.batch_size, NUM_JOINTS):
-            raise ValueError(f"actions must have shape ({self.batch_size}, 7); got {u.shape}")
-        if not np.all(np.isfinite(u)):
-            raise ValueError("actions must be finite")
-        if t == 0:
-            self._ctrl[:] = 0.0
-        else:
-            np.clip(u, self.action_low, self.action_high, out=self._ctrl)
-        points_before = self._x[:, POINTS].copy()
-        self._batch.step(nstep=self.substeps, stage=mujoco.mjtStage.mjSTAGE_POS)
-        self._check_divergence()
-        self._x[:, Q] = self._qpos
-        self._x[:, QDOT] = self._qvel
-        self._read_points()
-        self._x[:, POINT_VELOCITIES] = (self._x[:, POINTS] - points_before) / self.dt
-
-    def extras(self) -> dict[str, np.ndarray]:
-        """``peg_points`` ``(B, 6)`` and ``peg_points_jacobian`` ``(B, 6, 26)``."""
-        self._require_reset()
-        return {
-            "peg_points": self._x[:, POINTS].copy(),
-            "peg_points_jacobian": self._jac.copy(),
-        }
-
-    # ---------------------------------------------------------- rendering
-    def render(self, b: int = 0) -> np.ndarray:
-        """An ``(H, W, 3)`` uint8 image of copy ``b`` from the ``overview`` camera."""
-        self._require_reset()
-        if self._renderer is None:
-            height, width = self.render_size
-            try:
-                self._renderer = mujoco.Renderer(self.model, height=height, width=width)
-            except Exception as err:  # the GL backend is missing or broken
-                raise RuntimeError(
-                    f"cannot create a MuJoCo renderer (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): "
-                    f"{err}. Headless Linux needs MUJOCO_GL=egl (libegl1 + libegl-mesa0) "
-                    "or MUJOCO_GL=osmesa, set before mujoco is first imported."
-                ) from err
-        self._render_data = self._batch.get_data(b, self._render_data)
-        mujoco.mj_forward(self.model, self._render_data)
-        self._renderer.update_scene(self._render_data, camera=CAMERA)
-        return self._renderer.render()
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    # ------------------------------------------------------------ helpers
-    def _require_reset(self) -> None:
-        if not self._ready:
-            raise RuntimeError("call reset(conditions) first")
-
-    def _read_points(self) -> None:
-        """Peg points into ``x`` and their Jacobians (w.r.t. ``q``) into ``_jac``."""
-        B = self.batch_size
-        p = self._site_xpos[:, self._sites]  # (B, 2, 3)
-        self._x[:, POINTS] = p.reshape(B, 6)
-        # dp/dq_j = axis_j x (p - anchor_j) for hinge j, written out by component
-        # (np.cross costs more than the rest of a step's bookkeeping).
-        r = p[:, :, None, :] - self._xanchor[:, None, :, :]  # (B, 2, 7, 3)
-        a = self._xaxis[:, None, :, :]  # (B, 1, 7, 3)
-        jq = np.empty((B, 2, 3, NUM_JOINTS))
-        jq[:, :, 0] = a[..., 1] * r[..., 2] - a[..., 2] * r[..., 1]
-        jq[:, :, 1] = a[..., 2] * r[..., 0] - a[..., 0] * r[..., 2]
-        jq[:, :, 2] = a[..., 0] * r[..., 1] - a[..., 1] * r[..., 0]
-        self._jac[:, :, Q] = jq.reshape(B, 6, NUM_JOINTS)
-
-    def _check_divergence(self) -> None:
-        counts = self._batch.warning[:, _DIVERGENCE_WARNINGS, 1]
-        if counts.any():
-            bad = np.flatnonzero(counts.any(axis=1))
-            raise RuntimeError(
-                f"the simulation diverged in copies {bad.tolist()} (MuJoCo reset them to qpos0), "
-                "most likely from torques too large for the step size; reset() to go on"
-            )
+        super().__init__(
+            model,
+            batch_size,
+            sites=PEG_SITES,
+            initial_qpos=initial_qpos,
+            cues=hole_positions,
+            points_key="peg_points",
+            camera=CAMERA,
+            substeps=substeps,
+            nthread=nthread,
+        )
+        self.hole_positions = self.cues
 
 
 # --------------------------------------------------------------------------- #
