@@ -217,6 +217,18 @@ class BADMMConfig:
             ``nu KL(pi || p) + lambda^T mu_pi``; ``"reference"``: the reference
             code's ``mu_p - nu Sigma_p lambda``, which is nearly no correction
             for small ``nu``.
+        policy_averaging: ``beta``: the policy a run delivers (evaluates,
+            saves, reports) is the bias-corrected exponential moving average
+            of the trained network's weights at the end of each iteration,
+            ``sum_j beta^(k-j) theta_j / sum_j beta^(k-j)``; the teachers keep
+            tracking the trained network. Each iteration's network is fitted
+            to only 5 samples per condition and carries their noise; averaging
+            over about ``1 / (1 - beta)`` iterations removes much of it (see
+            docs/robustness.md). 0 delivers the last trained weights (the
+            reference's behaviour).
+        policy_row_weights: the policy's per-step training weights: ``"nu"``
+            (BADMM's ``nu_t``, normalized and clipped by the policy) or
+            ``"uniform"``.
         policy_prior: the linearization's GMM prior.
     """
 
@@ -232,9 +244,8 @@ class BADMMConfig:
     max_policy_weight: float = 1e6
     ent_reg_schedule: tuple[float, ...] = (1e-3, 1e-3, 1e-2, 1e-1)
     target_mean_correction: Literal["exact", "reference"] = "exact"
-    memory_replay: bool = False
-    policy_sample_buffer: int = 1
-    buffer_targets: Literal["current", "original"] = "current"
+    policy_averaging: float = 0.7
+    policy_row_weights: Literal["nu", "uniform"] = "nu"
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
     def __post_init__(self) -> None:
@@ -242,6 +253,12 @@ class BADMMConfig:
         _positive(self, "inner_iterations", "init_policy_weight", "exp_step_increase", "exp_step_decrease",
                   "max_policy_weight")
         _non_negative(self, "policy_dual_rate", "policy_weight_step", "exp_step_upper", "exp_step_lower")
+        if not 0.0 <= self.policy_averaging < 1.0:
+            raise ValueError(f"BADMMConfig.policy_averaging must be in [0, 1); got {self.policy_averaging}")
+        if self.policy_row_weights not in ("nu", "uniform"):
+            raise ValueError(
+                f"BADMMConfig.policy_row_weights must be 'nu' or 'uniform'; got {self.policy_row_weights!r}"
+            )
         if self.policy_weight_update not in ("exp_step", "dual_gradient"):
             raise ValueError(
                 f"BADMMConfig.policy_weight_update must be 'exp_step' or 'dual_gradient'; "
@@ -254,3 +271,40 @@ class BADMMConfig:
             )
         if not self.ent_reg_schedule or any(v < 0 for v in self.ent_reg_schedule):
             raise ValueError(f"BADMMConfig.ent_reg_schedule must be non-empty and >= 0; got {self.ent_reg_schedule}")
+
+
+@dataclass(frozen=True)
+class RWRConfig:
+    """Reward-weighted regression (Peters and Schaal 2007; Kober and Peters
+    2009), the paper's direct policy search baseline, with memory states.
+
+    Attributes:
+        policy: ``"linear"`` (a linear-Gaussian policy on ``[o; h]``, fitted in
+            closed form; the paper's reported variant) or ``"mlp"`` (the
+            method's Gaussian MLP, fitted by Adam on the weighted samples).
+        ess_fraction: how sharply episodes are weighted. Each condition's
+            ``beta`` in ``w_i = exp(-beta (J_i - min J))`` is set, every
+            iteration, so that the weights' effective sample size
+            ``(sum w)^2 / sum w^2`` is ``ess_fraction * N`` (``N`` samples per
+            condition); 1 would weight all samples equally, small values keep
+            only the best one.
+        ridge: ridge on the linear policy's (standardized) input weights.
+        variance_floor: the policy's variance (refitted each iteration as the
+            weighted variance of the actions about the new mean) is kept at
+            least this fraction of its initial value, so that exploration
+            never stops entirely.
+    """
+
+    policy: Literal["linear", "mlp"] = "linear"
+    ess_fraction: float = 0.5
+    ridge: float = 1e-4
+    variance_floor: float = 1e-3
+
+    def __post_init__(self) -> None:
+        _finite(self)
+        if self.policy not in ("linear", "mlp"):
+            raise ValueError(f"RWRConfig.policy must be 'linear' or 'mlp'; got {self.policy!r}")
+        if not 0.0 < self.ess_fraction < 1.0:
+            raise ValueError(f"RWRConfig.ess_fraction must be in (0, 1); got {self.ess_fraction}")
+        _non_negative(self, "ridge")
+        _positive(self, "variance_floor")
