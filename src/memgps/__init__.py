@@ -6,7 +6,8 @@ with Continuous Memory States", ICRA 2016.
 * :mod:`memgps.core` -- the numeric core (NumPy/SciPy only);
 * :mod:`memgps.policies` -- neural-network policies (the only PyTorch code);
 * :mod:`memgps.algorithms` -- trajectory optimization alone and BADMM GPS;
-* :mod:`memgps.tasks` -- Gymnasium environments (``memgps/Nav2D-v0``, ``memgps/PegSort-v0``);
+* :mod:`memgps.tasks` -- Gymnasium environments (``memgps/Nav2D-v0``, ``memgps/PegSort-v0``,
+  ``memgps/Cubby-v0``);
 * :mod:`memgps.experiments` -- configs, the runner, plots and the ``memgps`` CLI.
 
 Heavy modules load on first use, so ``import memgps.core`` stays light.
@@ -58,6 +59,7 @@ def _register_envs() -> None:
         "memgps/Nav2D-v0": "memgps.tasks.nav2d:Nav2DEnv",
         "memgps/PegSort-v0": "memgps.tasks.peg_sort:PegSortEnv",
         "memgps/PointMass-v0": "memgps.tasks.pointmass:PointMassEnv",
+        "memgps/Cubby-v0": "memgps.tasks.cubby:CubbyEnv",
     }
     for env_id, entry_point in specs.items():
         if env_id not in gymnasium.registry:

@@ -169,3 +169,17 @@ register_task(
         },
     )
 )
+
+register_task(
+    TaskSpec(
+        name="cubby",
+        factory="memgps.tasks.cubby:CubbyTask",
+        description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
+        "object and slot cued at the first step only (MuJoCo)",
+        defaults={
+            "iterations": 20,
+            "memory": {"dim": 7},
+            "policy": {"hidden_sizes": [40, 40]},
+        },
+    )
+)

@@ -1,0 +1,515 @@
+"""Tests of the cubby task: model, physics, task logic, Gymnasium env, a training smoke run."""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+from memgps.tasks import cubby as cb  # first: it picks MUJOCO_GL before mujoco loads
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+from memgps.core.costs import ActionCost, CostSum, PointCost  # noqa: E402
+from memgps.tasks.arm import PR2_GAINS  # noqa: E402
+from memgps.tasks.base import rollout  # noqa: E402
+from memgps.tasks.cubby import CONDITIONS, CubbyEnv, CubbyTask  # noqa: E402
+
+M = len(CONDITIONS)
+
+
+@pytest.fixture(scope="module")
+def task() -> CubbyTask:
+    return CubbyTask()
+
+
+def gaussian_torques(seed: int, B: int, scale: float = 1.0):
+    rng = np.random.default_rng(seed)
+    return lambda t, x, o: scale * PR2_GAINS * rng.standard_normal((B, 7))
+
+
+def roll_angle(states: np.ndarray) -> np.ndarray:
+    """The object's roll (degrees) about +x from the points: 0 axis up, 90 axis along -y."""
+    a = states[..., cb.TOP] - states[..., cb.BOTTOM]
+    return np.degrees(np.arctan2(-a[..., 1], a[..., 2]))
+
+
+# --------------------------------------------------------------------------- #
+# Helpers: inverse kinematics and a scripted push through the slot
+# --------------------------------------------------------------------------- #
+def object_points(model: mujoco.MjModel, q: np.ndarray) -> np.ndarray:
+    d = mujoco.MjData(model)
+    d.qpos[:] = q
+    mujoco.mj_kinematics(model, d)
+    return np.concatenate([d.site(s).xpos for s in cb.POINT_SITES])
+
+
+def solve_ik(model: mujoco.MjModel, target: np.ndarray, q: np.ndarray, iters: int = 200) -> tuple[np.ndarray, float]:
+    """Damped least squares on the 6 point coordinates, within joint limits."""
+    d = mujoco.MjData(model)
+    ids = [model.site(s).id for s in cb.POINT_SITES]
+    lo, hi = model.jnt_range.T.copy()
+    free = ~model.jnt_limited.astype(bool)
+    lo[free], hi[free] = -np.inf, np.inf
+    jp = np.zeros((3, model.nv))
+    J = np.zeros((6, model.nv))
+    q = np.array(q, dtype=float)
+    e = np.zeros(6)
+    for _ in range(iters):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_comPos(model, d)
+        e = target - np.concatenate([d.site_xpos[i] for i in ids])
+        if np.linalg.norm(e) < 1e-10:
+            break
+        for k, i in enumerate(ids):
+            mujoco.mj_jacSite(model, d, jp, None, i)
+            J[3 * k : 3 * k + 3] = jp
+        q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), e), lo, hi)
+    return q, float(np.linalg.norm(e))
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+def joint_reference(task: CubbyTask, final_roll: float, T: int | None = None) -> np.ndarray:
+    """(T, 7) joint angles rolling the object from its start roll to
+    ``final_roll`` (radians about +x) in the first 25 steps while pushing its
+    centre from the start to the target centre along x (steps 20 to 70)."""
+    T = T or task.horizon
+    g = task.geometry
+    x0 = task.initial_state(0)
+    start = 0.5 * (x0[cb.BOTTOM] + x0[cb.TOP])
+    a0 = x0[cb.TOP] - x0[cb.BOTTOM]
+    roll0 = np.arctan2(-a0[1], a0[2])
+    goal = g.target_center()
+    t = np.arange(T)
+    a = min_jerk((t - 1) / 25.0)
+    b = min_jerk((t - 20) / 50.0)
+    qs = np.empty((T, 7))
+    q = task.initial_qpos.copy()
+    for k in range(T):
+        theta = roll0 + a[k] * (final_roll - roll0)
+        axis = np.array([0.0, -np.sin(theta), np.cos(theta)])
+        centre = start + b[k] * (goal - start)
+        q, err = solve_ik(task.model, np.concatenate([centre - g.point_offset * axis, centre + g.point_offset * axis]), q)
+        assert err < 1e-6, f"the path is out of reach at step {k} (IK error {err:.2e})"
+        qs[k] = q
+    return qs
+
+
+def track(task: CubbyTask, qref: np.ndarray, conditions: np.ndarray, kp: float = 30.0, kd: float = 6.0) -> np.ndarray:
+    """Joint PD (gains scaled by PR2_GAINS) tracking ``qref`` (B, T, 7); the states (B, T, 26)."""
+    B, T = qref.shape[:2]
+    system = task.make_system(B)
+    system.reset(conditions)
+    X = np.empty((B, T, task.state_dim))
+    for t in range(T):
+        X[:, t] = system.state()
+        nxt = min(t + 1, T - 1)
+        qd_ref = (qref[:, nxt] - qref[:, t]) / task.dt
+        u = PR2_GAINS * (kp * (qref[:, nxt] - X[:, t, :7]) + kd * (qd_ref - X[:, t, 7:14]))
+        if t + 1 < T:
+            system.step(t, u)
+    return X
+
+
+@pytest.fixture(scope="module")
+def scripted(task):
+    """Every condition pushed with the right roll (copies 0-3) and with the
+    wrong one (copies 4-7): the states and the conditions."""
+    references = {r: joint_reference(task, np.pi / 2 * r) for r in (0, 1)}
+    need = [cb.needs_roll(o, s) for o, s in CONDITIONS]
+    qref = np.stack([references[int(n)] for n in need] + [references[int(not n)] for n in need])
+    conditions = np.concatenate([np.arange(M), np.arange(M)])
+    return track(task, qref, conditions), conditions
+
+
+# --------------------------------------------------------------------------- #
+# Model
+# --------------------------------------------------------------------------- #
+def test_conditions_share_one_layout_and_differ_where_they_should(task):
+    assert (task.state_dim, task.action_dim, task.obs_dim, task.num_conditions) == (26, 7, 28, 4)
+    assert task.dt == pytest.approx(0.05) and task.horizon == 100
+    models = task.models
+    assert len(models) == 4
+    for m in models[1:]:
+        for size in ("nq", "nv", "nu", "nbody", "ngeom", "nsite"):
+            assert getattr(m, size) == getattr(models[0], size)
+    obj = [m.geom("object") for m in models]
+    # the object: a plate (box) or a bottle (capsule), of different masses
+    kinds = [int(g.type[0]) for g in obj]
+    assert kinds == [mujoco.mjtGeom.mjGEOM_BOX] * 2 + [mujoco.mjtGeom.mjGEOM_CAPSULE] * 2
+    mass = [m.body("object").mass[0] for m in models]
+    assert mass[0] == pytest.approx(task.geometry.plate_mass) and mass[2] == pytest.approx(task.geometry.bottle_mass)
+    assert mass[2] > 2 * mass[0]
+    # the vertical cubby is the horizontal one turned 90 degrees about x
+    q_h, q_v = models[0].body("cubby").quat, models[1].body("cubby").quat
+    np.testing.assert_allclose(q_h, [1, 0, 0, 0])
+    np.testing.assert_allclose(q_v, [np.sqrt(0.5), np.sqrt(0.5), 0, 0])
+    # the points sit at the same place in the gripper's frame for both objects
+    for name in cb.POINT_SITES:
+        np.testing.assert_array_equal(models[0].site(name).pos, models[2].site(name).pos)
+    np.testing.assert_array_equal(models[0].body("object").pos, models[2].body("object").pos)
+
+
+def test_only_the_object_collides_with_the_cubby(task):
+    for m in task.models:
+        obj = m.geom("object").id
+        ct, ca = m.geom_contype, m.geom_conaffinity
+        can = (ct[:, None] & ca[None, :]) | (ca[:, None] & ct[None, :])
+        i, j = np.nonzero(np.triu(can, 1))
+        assert np.all((i == obj) | (j == obj)), "only pairs with the object may collide"
+        others = {m.geom(g).name for g in np.concatenate([i, j]) if g != obj}
+        assert others == {m.geom(g).name for g in range(m.ngeom) if m.geom(g).name.startswith("cubby_")}
+
+
+def test_what_fits_through_the_slot(task):
+    """Cross-sections: the flat plate and the lying bottle fit the horizontal
+    slot only, the plate on edge and the upright bottle the vertical one."""
+    g = task.geometry
+    plate = (g.plate_size[1], g.plate_size[2])  # (across the tool axis, along the object axis)
+    bottle = (2 * g.bottle_radius, g.bottle_length)
+    slot = {"horizontal": (g.slot_length, g.slot_width), "vertical": (g.slot_width, g.slot_length)}  # (y, z)
+
+    def fits(section, roll, slot_name):
+        y, z = (section[0], section[1]) if not roll else (section[1], section[0])
+        return y < slot[slot_name][0] and z < slot[slot_name][1]
+
+    for obj, section in (("plate", plate), ("bottle", bottle)):
+        for slot_name in slot:
+            roll = cb.needs_roll(obj, slot_name)
+            assert fits(section, roll, slot_name) and not fits(section, not roll, slot_name), (obj, slot_name)
+    assert cb.needs_roll("plate", "vertical") and cb.needs_roll("bottle", "horizontal")
+    assert not cb.needs_roll("plate", "horizontal") and not cb.needs_roll("bottle", "vertical")
+
+
+# --------------------------------------------------------------------------- #
+# Physics and observation
+# --------------------------------------------------------------------------- #
+def test_initial_states_are_identical_and_the_first_action_has_no_effect(task):
+    conds = np.arange(M)
+    big = rollout(task, conds, lambda t, x, o: np.broadcast_to(task.action_high if t == 0 else 0.3 * PR2_GAINS, (M, 7)))
+    zero = rollout(task, conds, lambda t, x, o: np.broadcast_to(0.0 if t == 0 else 0.3 * PR2_GAINS, (M, 7)))
+    X = big.states
+    # every condition starts in the same state, and stays there during step 0
+    np.testing.assert_array_equal(X[:, 0], np.broadcast_to(task.initial_state(0), (M, 26)))
+    np.testing.assert_array_equal(X[:, 1], X[:, 0])
+    np.testing.assert_array_equal(big.states, zero.states)
+    # the same torques move the plate and the heavier bottle differently
+    assert np.abs(X[0, 5] - X[2, 5]).max() > 1e-3
+    np.testing.assert_array_equal(X[0, :5], X[1, :5])  # same object, no contact yet: same motion
+
+
+def test_cue_only_at_the_first_step(task):
+    conds = np.array([0, 1, 2, 3, 2])
+    r = rollout(task, conds, gaussian_torques(1, 5))
+    O = r.observations
+    np.testing.assert_array_equal(O[:, :, :26], r.states)
+    np.testing.assert_array_equal(O[:, 0, 26:], [[-1, -1], [-1, 1], [1, -1], [1, 1], [1, -1]])
+    np.testing.assert_array_equal(O[:, 1:, 26:], 0.0)
+    # the cue tells the conditions apart; the rest of the first observation does not
+    assert len({tuple(o) for o in O[:4, 0, 26:]}) == 4
+    assert len({tuple(o) for o in O[:4, 0, :26]}) == 1
+
+
+def test_state_layout_and_point_velocities(task):
+    r = rollout(task, np.arange(M), gaussian_torques(0, M))
+    X = r.states
+    np.testing.assert_array_equal(X[:, :, 14:20], r.extras["object_points"])
+    np.testing.assert_allclose(X[:, 1:, 20:26], np.diff(X[:, :, 14:20], axis=1) / task.dt, atol=1e-12)
+    np.testing.assert_array_equal(X[:, 0, 20:26], 0.0)
+    assert r.extras["object_points_jacobian"].shape == (M, 100, 6, 26)
+    spacing = np.linalg.norm(X[:, :, cb.TOP] - X[:, :, cb.BOTTOM], axis=-1)
+    np.testing.assert_allclose(spacing, 2 * task.geometry.point_offset, atol=1e-9)  # rigidly held
+
+
+def test_determinism_and_mixed_batches(task):
+    conds = np.array([3, 0, 2, 1, 0, 3])
+    a = rollout(task, conds, gaussian_torques(7, 6))
+    b = rollout(task, conds, gaussian_torques(7, 6))
+    c = rollout(task, conds, gaussian_torques(8, 6))
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.extras["object_points_jacobian"], b.extras["object_points_jacobian"])
+    assert not np.array_equal(a.states, c.states)
+    # a copy in a mixed batch steps exactly as alone, on its condition's model
+    rng = np.random.default_rng(7)
+    U = np.stack([PR2_GAINS * rng.standard_normal((6, 7)) for _ in range(100)])
+    for k in (0, 2):
+        alone = rollout(task, conds[k : k + 1], lambda t, x, o: U[t, k : k + 1])
+        np.testing.assert_array_equal(alone.states[0], a.states[k])
+
+
+@pytest.mark.parametrize("nthread", [1, 2])
+def test_batched_equals_one_mjdata_per_copy(task, nthread):
+    B, T = 4, 40
+    rng = np.random.default_rng(11)
+    U = 2.0 * PR2_GAINS * rng.standard_normal((B, T, 7))
+    system = cb.CubbySystem(task.models, B, task.initial_qpos, nthread=nthread)
+    conds = np.array([2, 0, 3, 1])
+    system.reset(conds)
+    X = np.empty((B, T, 26))
+    for t in range(T):
+        X[:, t] = system.state()
+        system.step(t, U[:, t])
+    for b in range(B):
+        m = task.models[conds[b]]
+        d = mujoco.MjData(m)
+        d.qpos[:] = task.initial_qpos
+        mujoco.mj_kinematics(m, d)
+        for t in range(T):
+            np.testing.assert_array_equal(X[b, t, :7], d.qpos)
+            np.testing.assert_array_equal(X[b, t, 7:14], d.qvel)
+            np.testing.assert_allclose(X[b, t, 14:20], np.concatenate([d.site(s).xpos for s in cb.POINT_SITES]), atol=1e-15)
+            d.ctrl[:] = 0.0 if t == 0 else np.clip(U[b, t], task.action_low, task.action_high)
+            mujoco.mj_step(m, d, nstep=cb.SUBSTEPS)
+            mujoco.mj_kinematics(m, d)
+
+
+def test_jacobian_matches_mujoco(task):
+    rng = np.random.default_rng(3)
+    for c in range(M):
+        q = task.initial_qpos + 0.3 * rng.standard_normal(7)
+        t = CubbyTask(initial_qpos=q)
+        system = t.make_system(M)
+        system.reset(np.arange(M))
+        J = system.extras()["object_points_jacobian"][c]
+        assert np.all(J[:, 7:] == 0.0)
+        m = t.models[c]
+        d = mujoco.MjData(m)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        jp = np.zeros((3, 7))
+        for k, site in enumerate(cb.POINT_SITES):
+            mujoco.mj_jacSite(m, d, jp, None, m.site(site).id)
+            np.testing.assert_allclose(J[3 * k : 3 * k + 3, :7], jp, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- #
+# The slot, the metric and physical solvability
+# --------------------------------------------------------------------------- #
+def test_upright_bottle_pushed_into_the_horizontal_slot_is_stopped(task, scripted):
+    """The scripted push without the roll: the bottle (condition 2, the paper's
+    hard case) stays in front of the cubby, upright, and the metric says failure."""
+    X, conds = scripted
+    k = M + CONDITIONS.index(("bottle", "horizontal"))  # the wrong-roll copy
+    assert conds[k] == 2
+    g = task.geometry
+    centre = task.trace_points(X[k : k + 1])[0]
+    face = g.slot_center[0]
+    assert centre[:, 0].max() < face - g.bottle_radius + 0.005, "the upright bottle went through the horizontal slot"
+    assert centre[-1, 0] > face - g.bottle_radius - 0.02  # it was pushed all the way to the face
+    assert abs(roll_angle(X[k, -1])) < 15.0
+    assert task.distance(X[k : k + 1], conds[k : k + 1])[0] > 0.1
+    assert not task.success(X[k : k + 1], conds[k : k + 1])[0]
+
+
+def test_scripted_push_with_the_right_roll_succeeds_and_the_wrong_roll_fails(task, scripted):
+    X, conds = scripted
+    ok = task.success(X, conds)
+    assert np.all(ok[:M]), task.distance(X[:M], conds[:M])
+    assert not np.any(ok[M:]), task.distance(X[M:], conds[M:])
+    d = task.distance(X, conds)
+    assert np.all(d[:M] < 0.02) and np.all(d[M:] > 0.1)
+    # jammed in front of the face, not passed through the cubby's walls
+    centre = task.trace_points(X)[:, -1]
+    assert np.all(centre[M:, 0] < task.geometry.slot_center[0])
+
+
+def test_metric_at_the_targets_and_off_them(task):
+    for c in range(M):
+        X = np.zeros((1, 100, 26))
+        X[0, -1, 14:20] = task.point_target(c)
+        X[0, :-1, 14:20] = 5.0  # only the last step counts
+        assert task.distance(X, np.array([c]))[0] == pytest.approx(0.0, abs=1e-12)
+        assert task.success(X, np.array([c]))[0]
+        # the same pose judged against a condition that needs the other roll: both points 0.14 m off
+        other = next(k for k in range(M) if cb.needs_roll(*CONDITIONS[k]) != cb.needs_roll(*CONDITIONS[c]))
+        assert task.distance(X, np.array([other]))[0] == pytest.approx(np.sqrt(2) * task.geometry.point_offset)
+        assert not task.success(X, np.array([other]))[0]
+    assert task.success_threshold == cb.SUCCESS_TOLERANCE
+    # both points must be within the tolerance: one far point fails
+    X = np.zeros((1, 100, 26))
+    X[0, -1, 14:20] = task.point_target(0) + np.array([0, 0, 0, 0.0, 0.06, 0.0])
+    assert task.distance(X, np.array([0]))[0] == pytest.approx(0.06)
+
+
+def test_initial_controller_holds_the_start(task):
+    c = task.initial_controller(0)
+    assert (c.T, c.dU, c.dX) == (100, 7, 26)
+    x0 = task.initial_state(0)
+    np.testing.assert_allclose(c.act(0, x0[None]), 0.0, atol=1e-9)
+    rng = np.random.default_rng(0)
+    r = rollout(task, np.arange(8) % M, lambda t, x, o: c.act(t, x, rng.standard_normal((8, 7))))
+    start = task.trace_points(x0[None, None])
+    drift = np.linalg.norm(task.trace_points(r.states) - start, axis=-1)
+    assert drift.max() < 0.3
+    assert np.mean(np.abs(r.actions) > task.action_high) < 1e-3  # hardly ever clipped
+    # without feedback the same noise lets the arm wander much farther
+    loose = rollout(task, np.arange(8) % M, lambda t, x, o: rng.standard_normal((8, 7)))
+    assert np.linalg.norm(task.trace_points(loose.states)[:, -1] - start[:, -1], axis=-1).mean() > 2 * drift[:, -1].mean()
+
+
+# --------------------------------------------------------------------------- #
+# Cost
+# --------------------------------------------------------------------------- #
+def test_cost_structure(task):
+    for c in range(M):
+        cost = task.cost(c)
+        assert isinstance(cost, CostSum) and len(cost.terms) == 3
+        running, final, action = cost.terms
+        assert isinstance(running, PointCost) and isinstance(final, PointCost) and isinstance(action, ActionCost)
+        np.testing.assert_array_equal(running.target, task.point_target(c))
+        assert running.points_key == "object_points" and running.jacobian_key == "object_points_jacobian"
+        assert (final.ramp.kind, running.ramp.kind) == ("final_only", "constant")
+        np.testing.assert_allclose(action.weights, task.cost_config.action_weights)
+    # the target centre is behind the front wall, inside the cubby
+    g = task.geometry
+    centre = g.target_center()
+    assert centre[0] > g.slot_center[0] + g.front_thickness + 0.5 * g.plate_size[0]
+
+
+def test_cost_gradient_matches_finite_differences(task):
+    r = rollout(task, np.arange(M), gaussian_torques(2, M))
+    for b in range(M):
+        cost = task.cost(b)
+        X, U = r.states[b : b + 1], r.actions[b : b + 1]
+        extras = {k: v[b : b + 1] for k, v in r.extras.items()}
+        e = cost.evaluate(X, U, extras)
+        assert all(np.all(np.isfinite(a)) for a in (e.l, e.lx, e.lu, e.lxx, e.luu))
+        rng = np.random.default_rng(b)
+        for t in (30, task.horizon - 1):
+            dq = rng.standard_normal(7)
+            eps = 1e-6
+            values = []
+            for sgn in (1.0, -1.0):
+                pts = extras["object_points"].copy()
+                pts[0, t] = object_points(task.models[b], X[0, t, :7] + sgn * eps * dq)
+                values.append(cost.evaluate(X, U, {**extras, "object_points": pts}).l[0, t])
+            fd = (values[0] - values[1]) / (2 * eps)
+            np.testing.assert_allclose(e.lx[0, t, :7] @ dq, fd, rtol=1e-5, atol=1e-7)
+
+
+def test_bad_inputs(task):
+    with pytest.raises(ValueError, match="initial_qpos"):
+        CubbyTask(initial_qpos=np.zeros(6))
+    with pytest.raises(ValueError, match="initial_action_var"):
+        CubbyTask(initial_action_var=0.0)
+    with pytest.raises(ValueError, match="no field 'slot_hight'"):
+        CubbyTask(geometry={"slot_hight": 0.1})
+    with pytest.raises(ValueError, match="geometry.slot_center"):
+        CubbyTask(geometry={"slot_center": [0.8, 0.0]})
+    with pytest.raises(ValueError):
+        task.initial_state(4)
+    system = task.make_system(2)
+    with pytest.raises(RuntimeError, match="reset"):
+        system.state()
+    with pytest.raises(ValueError):
+        system.reset(np.array([0, 4]))
+    system.reset(np.array([0, 3]))
+    with pytest.raises(ValueError):
+        system.step(1, np.zeros((2, 6)))
+    with pytest.raises(ValueError, match="offscreen"):
+        CubbyEnv(render_mode="rgb_array", width=1920, height=1080)
+
+
+# --------------------------------------------------------------------------- #
+# Gymnasium
+# --------------------------------------------------------------------------- #
+_EXPECTED_WARNINGS = (
+    "For Box action spaces, we recommend using a symmetric and normalized space",
+    "A Box observation space minimum value is -infinity",
+    "A Box observation space maximum value is infinity",
+    "Not able to test alternative render modes due to the environment not having a spec",
+)
+
+
+def _strict_check_env(env) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for message in _EXPECTED_WARNINGS:
+            warnings.filterwarnings("ignore", message=f".*{message}")
+        check_env(env, skip_render_check=env.render_mode is None)
+
+
+def test_env_passes_check_env():
+    env = CubbyEnv()
+    _strict_check_env(env.unwrapped)
+    env.close()
+
+
+def test_env_episode():
+    env = CubbyEnv()
+    obs, info = env.reset(seed=0, options={"condition": 2})
+    assert obs.shape == (28,) and obs.dtype == np.float64
+    np.testing.assert_array_equal(obs[26:], [1.0, -1.0])
+    rng = np.random.default_rng(0)
+    steps, truncated = 0, False
+    while not truncated:
+        obs, reward, terminated, truncated, info = env.step(0.1 * PR2_GAINS * rng.standard_normal(7))
+        assert not terminated and np.isfinite(reward)
+        np.testing.assert_array_equal(obs[26:], 0.0)
+        steps += 1
+    assert steps == 100 and info["success"] == (info["distance"] < cb.SUCCESS_TOLERANCE)
+
+
+def test_gym_make_after_register():
+    import memgps  # noqa: F401  (registers the envs)
+
+    cb.register_envs()
+    env = gym.make("memgps/Cubby-v0")
+    obs, _ = env.reset(seed=1, options={"condition": 1})
+    np.testing.assert_array_equal(obs[26:], [-1.0, 1.0])
+    env.close()
+
+
+def _renderer_or_skip() -> None:
+    try:
+        model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
+        mujoco.Renderer(model, 8, 8).close()
+    except Exception as err:  # no usable GL backend here
+        pytest.skip(f"no offscreen renderer (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {err}")
+
+
+def test_rgb_array_rendering_shows_each_conditions_model():
+    _renderer_or_skip()
+    H, W = 120, 160
+    env = CubbyEnv(render_mode="rgb_array", width=W, height=H)
+    images = []
+    for c in range(M):
+        env.reset(seed=0, options={"condition": c})
+        img = env.render()
+        assert img.shape == (H, W, 3) and img.dtype == np.uint8
+        images.append(img.astype(int))
+    # plate vs bottle, horizontal vs vertical slot: every condition looks different
+    for i in range(M):
+        for j in range(i + 1, M):
+            assert np.abs(images[i] - images[j]).sum(axis=-1).astype(bool).mean() > 0.002, (i, j)
+    _strict_check_env(env.unwrapped)
+    env.close()
+    assert CubbyEnv().render() is None
+
+
+# --------------------------------------------------------------------------- #
+# Training smoke run
+# --------------------------------------------------------------------------- #
+def test_short_memory_training_run(tmp_path):
+    from memgps.experiments import runner
+    from memgps.experiments.config import resolve
+
+    cfg = resolve({"task": "cubby", "method": "memory", "iterations": 2, "policy": {"train_iterations": 20}})
+    assert cfg.memory_dim == 7 and cfg.policy.hidden_sizes == (40, 40)
+    results = runner.train(cfg, tmp_path, progress=False, plots=False)
+    rows = results["iterations"]
+    assert [r["samples"] for r in rows] == [20, 40]  # 4 conditions x 5 samples
+    assert results["conditions"] == [f"{o}, {s} slot" for o, s in CONDITIONS]
+    assert results["thresholds"] == pytest.approx([cb.SUCCESS_TOLERANCE] * 4)
+    first, last = rows[0]["sample_cost"], rows[-1]["sample_cost"]
+    assert all(b < a for a, b in zip(first, last)), (first, last)  # the teachers improve in every condition
+    assert all(r["policy_loss"] < r["policy_loss_start"] for r in rows[1:])
