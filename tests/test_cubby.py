@@ -123,9 +123,12 @@ def track(task: CubbyTask, qref: np.ndarray, conditions: np.ndarray, kp: float =
 def scripted(task):
     """Every condition pushed with the right roll (copies 0-3) and with the
     wrong one (copies 4-7): the states and the conditions."""
-    references = {r: joint_reference(task, np.pi / 2 * r) for r in (0, 1)}
-    need = [cb.needs_roll(o, s) for o, s in CONDITIONS]
-    qref = np.stack([references[int(n)] for n in need] + [references[int(not n)] for n in need])
+    g = task.geometry
+    right = [g.target_roll(o, s) for o, s in CONDITIONS]
+    # the wrong roll: the one the same object needs in the other slot
+    wrong = [g.target_roll(o, "vertical" if s == "horizontal" else "horizontal") for o, s in CONDITIONS]
+    references = {r: joint_reference(task, np.radians(r)) for r in set(right + wrong)}
+    qref = np.stack([references[r] for r in right] + [references[r] for r in wrong])
     conditions = np.concatenate([np.arange(M), np.arange(M)])
     return track(task, qref, conditions), conditions
 

@@ -186,6 +186,9 @@ class CubbyGeometry:
         target_depth: the target centre's distance behind the front face.
         cubby_friction: sliding friction of the cubby's walls (a contact takes
             the larger of its two geoms' values; the object's is the arm's 0.5).
+        plate_roll, bottle_roll: the target roll (degrees about +x, the tool
+            axis) of each object where it must roll to pass the slot (+90
+            or -90; +90 lays the object's axis along -y).
     """
 
     slot_center: tuple[float, float, float] = (0.85, 0.0, -0.10)
@@ -204,15 +207,25 @@ class CubbyGeometry:
     bottle_mass: float = 1.0
     target_depth: float = 0.10
     cubby_friction: float = 0.5
+    plate_roll: float = 90.0
+    bottle_roll: float = 90.0
 
     def target_center(self) -> np.ndarray:
         """``O*``, the object centre's target (world)."""
         return np.array(self.slot_center) + [self.target_depth, 0.0, 0.0]
 
-    def target_points(self, roll: bool) -> np.ndarray:
-        """``(6,)``: the two points' targets, the object's axis vertical or,
-        rolled +90 degrees about +x, along -y."""
-        axis = np.array([0.0, -1.0, 0.0]) if roll else np.array([0.0, 0.0, 1.0])
+    def target_roll(self, obj: str, slot: str) -> float:
+        """The roll (degrees about +x) of the object's target pose: 0 where it
+        fits unrolled, else ``plate_roll`` or ``bottle_roll``."""
+        if not needs_roll(obj, slot):
+            return 0.0
+        return self.plate_roll if obj == "plate" else self.bottle_roll
+
+    def target_points(self, roll: float) -> np.ndarray:
+        """``(6,)``: the two points' targets, the object's axis rolled ``roll``
+        degrees about +x from vertical (+90: along -y)."""
+        theta = np.radians(roll)
+        axis = np.array([0.0, -np.sin(theta), np.cos(theta)])
         c = self.target_center()
         return np.concatenate([c - self.point_offset * axis, c + self.point_offset * axis])
 
@@ -335,7 +348,7 @@ def scene_mjcf(obj: str, slot: str, geometry: CubbyGeometry = GEOMETRY) -> ET.El
                   pos=_fmt(g.slot_center[0] + 0.5 * (ft + D + wt), 0, 0.5 * (top - 1.1)),
                   size=_fmt(0.06, 0.06, 0.5 * (top + 1.1)))
     # The targets of this condition's two points (markers only).
-    target = g.target_points(needs_roll(obj, slot))
+    target = g.target_points(g.target_roll(obj, slot))
     for k, name in enumerate(("target_bottom", "target_top")):
         ET.SubElement(world, "site", name=name, pos=_fmt(*target[3 * k : 3 * k + 3]), size="0.015", material="target")
     return root
@@ -484,7 +497,7 @@ class CubbyTask(Task):
         self.action_low = self.model.actuator_ctrlrange[:, 0].copy()
         self.action_high = self.model.actuator_ctrlrange[:, 1].copy()
         self.cues = cues(self.conditions)
-        self._targets = np.array([self.geometry.target_points(needs_roll(o, s)) for o, s in self.conditions])
+        self._targets = np.array([self.geometry.target_points(self.geometry.target_roll(o, s)) for o, s in self.conditions])
         self._targets.flags.writeable = False
         self._x0 = self._initial_state()
         self._costs = [self._make_cost(m) for m in range(self.num_conditions)]
