@@ -516,3 +516,18 @@ def test_short_memory_training_run(tmp_path):
     first, last = rows[0]["sample_cost"], rows[-1]["sample_cost"]
     assert all(b < a for a, b in zip(first, last)), (first, last)  # the teachers improve in every condition
     assert all(r["policy_loss"] < r["policy_loss_start"] for r in rows[1:])
+
+
+def test_random_condition_sets_move_the_cubby_across_the_approach():
+    from memgps.tasks.registry import random_task_options
+
+    centres = []
+    for seed in range(10):
+        options = random_task_options("cubby", seed)
+        centre = np.array(options["geometry"]["slot_center"])
+        assert centre[0] == cb.GEOMETRY.slot_center[0]
+        assert np.linalg.norm(centre[1:] - np.array(cb.GEOMETRY.slot_center[1:])) <= 0.03 + 1e-4
+        centres.append(centre)
+    assert np.ptp(np.array(centres)[:, 1:], axis=0).min() > 0.01  # they do move
+    task = CubbyTask(**random_task_options("cubby", 0))
+    assert np.allclose(task.geometry.target_center(), np.array(task.geometry.slot_center) + [0.10, 0, 0])

@@ -277,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument(
         "--random-conditions", type=int, default=0, metavar="K",
         help="run on K random condition sets instead of the task's (nav2d: 4 starts 0.5-1.5 from a random target; "
-        "peg_sort: both holes moved by up to 5 cm), every method and seed on each",
+        "peg_sort: both holes moved by up to 5 cm; cubby: the cubby moved across the approach by up to 3 cm), every method and seed on each",
     )
     sweep.add_argument(
         "--condition-seed", type=int, default=100,

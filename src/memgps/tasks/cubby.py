@@ -118,6 +118,7 @@ __all__ = [
     "CubbySystem",
     "CubbyTask",
     "needs_roll",
+    "random_conditions",
     "register_envs",
     "scene_mjcf",
 ]
@@ -384,6 +385,7 @@ class CubbySystem(PointsArmSystem):
         initial_qpos: ``(7,)`` joint angles at reset (at rest), every condition.
         substeps: physics steps per control step.
         nthread: batch threads (None: :func:`~memgps.tasks.arm.default_nthread`).
+        conditions: the ``(object, slot)`` of each model, which sets its cue.
     """
 
     def __init__(
@@ -458,6 +460,9 @@ class CubbyTask(Task):
             (:meth:`initial_controller`), in N^2 m^2.
         geometry: a :class:`CubbyGeometry`, or a mapping of some of its fields
             (a table in TOML), the others at their defaults; None for the defaults.
+        conditions: a subset of the ``[object, slot]`` pairs, in the order
+            wanted (e.g. ``[["bottle", "horizontal"]]``); None for all four
+            (:data:`CONDITIONS`).
     """
 
     name = "cubby"
@@ -613,7 +618,7 @@ class CubbyEnv(TaskEnv):
     """Gymnasium view of :class:`CubbyTask` (``B = 1``); see :mod:`memgps.tasks.env`.
 
     Args:
-        initial_qpos, cost_config: as :class:`CubbyTask`.
+        initial_qpos, cost_config, geometry: as :class:`CubbyTask`.
         render_mode: None or ``"rgb_array"`` (offscreen, ``overview`` camera).
         width, height: image size for ``rgb_array`` (at most 640 x 480, the
             model's offscreen buffer).
@@ -623,11 +628,12 @@ class CubbyEnv(TaskEnv):
         self,
         initial_qpos: Sequence[float] | np.ndarray | None = None,
         render_mode: str | None = None,
-        cost_config: CubbyCostConfig | None = None,
+        cost_config: CubbyCostConfig | Mapping[str, Any] | None = None,
         width: int = 640,
         height: int = 480,
+        geometry: CubbyGeometry | Mapping[str, Any] | None = None,
     ):
-        task = CubbyTask(initial_qpos=initial_qpos, cost_config=cost_config)
+        task = CubbyTask(initial_qpos=initial_qpos, cost_config=cost_config, geometry=geometry)
         vis = task.model.vis.global_
         if not (0 < width <= vis.offwidth and 0 < height <= vis.offheight):
             raise ValueError(
@@ -636,6 +642,18 @@ class CubbyEnv(TaskEnv):
             )
         super().__init__(task, render_mode=render_mode)
         self._system.render_size = (int(height), int(width))
+
+
+def random_conditions(rng: np.random.Generator, max_shift: float = 0.03) -> dict:
+    """A random cubby condition set: the cubby (its slot, and the targets with
+    it) moved across the approach by up to ``max_shift`` m (a uniform point of
+    the disc of that radius in the y-z plane), the start unchanged;
+    ``task_options`` for :class:`CubbyTask`."""
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    radius = max_shift * np.sqrt(rng.uniform(0.0, 1.0))
+    x, y, z = GEOMETRY.slot_center
+    centre = [x, y + radius * np.cos(angle), z + radius * np.sin(angle)]
+    return {"geometry": {"slot_center": [round(float(c), 4) for c in centre]}}
 
 
 def register_envs() -> None:

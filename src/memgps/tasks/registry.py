@@ -174,6 +174,7 @@ register_task(
     TaskSpec(
         name="cubby",
         factory="memgps.tasks.cubby:CubbyTask",
+        random_conditions="memgps.tasks.cubby:random_conditions",
         description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
         "object and slot cued at the first step only (MuJoCo)",
         defaults={
