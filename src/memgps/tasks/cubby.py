@@ -19,7 +19,7 @@ The model (the shared arm, ``assets/arm.xml``, with a scene built here)
       the state does not say which object is held; only the dynamics do (the
       bottle is 2.9 times heavier) and the contacts with the cubby.
     * **Cubby**: a closed box whose front wall (0.03 m thick, its front face at
-      x = 0.85) has a 0.34 x 0.11 m slot centred at (0.85, 0, -0.10). It is
+      x = 0.85) has a 0.34 x 0.13 m slot centred at (0.85, 0, -0.10). It is
       open nowhere else, so the only way to the target is through the slot.
       The interior is 0.30 deep and 0.40 x 0.40 across. The horizontal slot's
       long side is along y; the vertical cubby is the same body turned 90
@@ -27,10 +27,10 @@ The model (the shared arm, ``assets/arm.xml``, with a scene built here)
     * **What fits**: the object's cross-section (in the y-z plane) must pass
       the slot. The flat plate (0.20 x 0.015) and the lying bottle (0.24 x
       0.06) fit only the horizontal slot, the plate on edge and the upright
-      bottle only the vertical one: the 0.11 m short side is narrower than the
-      plate's width and the bottle's length, and leaves 4.75 cm (plate) and
-      2.5 cm (bottle) on each side when the object is aligned. A roll error of
-      about 27 degrees (plate) or 12 degrees (bottle) jams it.
+      bottle only the vertical one: the 0.13 m short side is narrower than the
+      plate's width and the bottle's length, and leaves 5.75 cm (plate) and
+      3.5 cm (bottle) on each side when the object is aligned. A roll error of
+      about 36 degrees (plate) or 18 degrees (bottle) jams it.
     * **So the roll required depends on both** the object and the slot: the
       plate needs a 90 degree roll (about the tool axis, which the wrist roll
       provides) for the vertical slot, the bottle for the horizontal slot,
@@ -194,7 +194,7 @@ class CubbyGeometry:
 
     slot_center: tuple[float, float, float] = (0.85, 0.0, -0.10)
     slot_length: float = 0.34
-    slot_width: float = 0.11
+    slot_width: float = 0.13
     front_thickness: float = 0.03
     cubby_half_size: float = 0.22
     interior_depth: float = 0.30

@@ -177,10 +177,16 @@ register_task(
         random_conditions="memgps.tasks.cubby:random_conditions",
         description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
         "object and slot cued at the first step only (MuJoCo)",
+        # Tuned on seeds 0-4 only (docs/tasks/cubby.md): memory writes cost
+        # 0.03 (nav2d's), and the delivered policy averages over ~7 iterations.
         defaults={
             "iterations": 20,
-            "memory": {"dim": 7},
+            "memory": {"dim": 7, "action_cost": 0.03},
+            "badmm": {"policy_averaging": 0.85},
             "policy": {"hidden_sizes": [40, 40]},
+        },
+        method_defaults={
+            "rwr": RWR_DEFAULTS,
         },
     )
 )
