@@ -408,6 +408,10 @@ def test_bad_inputs(task):
         CubbyTask(geometry={"slot_hight": 0.1})
     with pytest.raises(ValueError, match="geometry.slot_center"):
         CubbyTask(geometry={"slot_center": [0.8, 0.0]})
+    with pytest.raises(ValueError, match="bottle_roll must be"):
+        CubbyTask(geometry={"bottle_roll": 45.0})
+    with pytest.raises(ValueError, match="conditions must be"):
+        CubbyTask(conditions=[["cup", "horizontal"]])
     with pytest.raises(ValueError):
         task.initial_state(4)
     system = task.make_system(2)

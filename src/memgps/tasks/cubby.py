@@ -211,6 +211,11 @@ class CubbyGeometry:
     plate_roll: float = 90.0
     bottle_roll: float = 90.0
 
+    def __post_init__(self) -> None:
+        for name in ("plate_roll", "bottle_roll"):
+            if getattr(self, name) not in (90.0, -90.0):
+                raise ValueError(f"geometry.{name} must be +90 or -90 (degrees); got {getattr(self, name)!r}")
+
     def target_center(self) -> np.ndarray:
         """``O*``, the object centre's target (world)."""
         return np.array(self.slot_center) + [self.target_depth, 0.0, 0.0]
