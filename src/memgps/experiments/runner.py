@@ -61,7 +61,7 @@ from memgps.experiments.run_folder import (  # noqa: F401  (the file names are p
     ROLLOUTS_FILE,
     RunFolder,
 )
-from memgps.experiments.signals import signals_interrupt
+from memgps.experiments.signals import deferred_stop, signals_interrupt
 from memgps.sampling import SampleBatch, run_augmented, run_policy, sample_policy, sample_teachers
 from memgps.tasks.base import Task
 from memgps.tasks.registry import build_task
@@ -330,25 +330,27 @@ class Run:
             )
         )
         t3 = time.perf_counter()
-        self.timing["sampling"] += t1 - t0
-        self.timing["evaluation"] += t3 - t2
-        self.results["iterations"].append(
-            {
-                "iteration": iteration,
-                "samples": (iteration + 1) * M * config.sampling.samples_per_condition,
-                "distance": distance.tolist(),
-                "success": success.tolist(),
-                "sample_cost": np.asarray(info["sample_cost"]).tolist(),
-                **_trajopt_fields(info),
-                **_badmm_fields(info),
-                **_rwr_fields(info),
-                **({"diagnostics": diagnostics} if diagnostics else {}),
-                "iteration_s": round(t3 - t0, 4),
-            }
-        )
-        self.results["final"] = _final(distance, success)
-        self._update_timing()
-        self._write_iteration_files(states)
+        # A stop signal waits until the iteration is recorded and checkpointed.
+        with deferred_stop():
+            self.timing["sampling"] += t1 - t0
+            self.timing["evaluation"] += t3 - t2
+            self.results["iterations"].append(
+                {
+                    "iteration": iteration,
+                    "samples": (iteration + 1) * M * config.sampling.samples_per_condition,
+                    "distance": distance.tolist(),
+                    "success": success.tolist(),
+                    "sample_cost": np.asarray(info["sample_cost"]).tolist(),
+                    **_trajopt_fields(info),
+                    **_badmm_fields(info),
+                    **_rwr_fields(info),
+                    **({"diagnostics": diagnostics} if diagnostics else {}),
+                    "iteration_s": round(t3 - t0, 4),
+                }
+            )
+            self.results["final"] = _final(distance, success)
+            self._update_timing()
+            self._write_iteration_files(states)
         if self._bar is not None:
             self._bar.update(1)
             self._bar.set_postfix_str("d=[" + " ".join(f"{d:.3f}" for d in distance) + f"] ok={int(success.sum())}/{M}")

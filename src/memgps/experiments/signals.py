@@ -56,3 +56,37 @@ def signals_interrupt() -> Iterator[None]:
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+@contextmanager
+def deferred_stop() -> Iterator[None]:
+    """Within the block, Ctrl-C, SIGTERM and SIGHUP are held back and take
+    effect (with whatever handler was installed before) when it ends.
+
+    Used around the writing of an iteration's files, so that a stop lands
+    either before the iteration is recorded or after its checkpoint is on
+    disk, never between ``results.json`` and ``checkpoint.npz``. Outside the
+    main thread this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+
+    def hold(signum, frame):
+        if not pending:
+            pending.append(signum)
+
+    held = (signal.SIGINT, *STOP_SIGNALS)
+    previous = {sig: signal.signal(sig, hold) for sig in held}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+    if pending:
+        signum = pending[0]
+        old = previous[signum]
+        if callable(old):
+            old(signum, None)
+        elif old == signal.SIG_DFL:
+            signal.raise_signal(signum)
