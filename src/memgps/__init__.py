@@ -58,6 +58,7 @@ def _register_envs() -> None:
         "memgps/Nav2D-v0": "memgps.tasks.nav2d:Nav2DEnv",
         "memgps/PegSort-v0": "memgps.tasks.peg_sort:PegSortEnv",
         "memgps/PointMass-v0": "memgps.tasks.pointmass:PointMassEnv",
+        "memgps/MujocoTask-v0": "memgps.tasks.mujoco_task:MujocoTaskEnv",  # gym.make(..., task_file=FILE)
     }
     for env_id, entry_point in specs.items():
         if env_id not in gymnasium.registry:

@@ -186,6 +186,14 @@ class Penalty:
         if self.alpha <= 0 and self.kind != "l2":
             raise ValueError(f"Penalty.alpha must be > 0 for kind {self.kind!r}; got {self.alpha}")
 
+    def value(self, d: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """The value alone, ``(N, T)`` (what :meth:`evaluate` returns first)."""
+        value = 0.5 * self.l2 * np.sum(W * d**2, axis=-1)
+        if self.kind == "l2" or self.l1 == 0.0:
+            return value
+        r = self.alpha + np.sum(W**2 * d**2, axis=-1)
+        return value + (self.l1 * np.sqrt(r) if self.kind == "l1l2" else 0.5 * self.l1 * np.log(r))
+
     def evaluate(self, d: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Value, gradient and Hessian with respect to the residual.
 
@@ -240,6 +248,11 @@ class Cost:
     ) -> CostExpansion:
         raise NotImplementedError
 
+    def value(self, X: np.ndarray, U: np.ndarray, extras: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+        """The per-step cost alone, ``(N, T)``: ``evaluate(...).l`` without the
+        derivatives (an env's reward needs only this, at every step)."""
+        return self.evaluate(X, U, extras).l
+
     def __add__(self, other: Cost) -> CostSum:
         return CostSum(terms=(self, other))
 
@@ -269,6 +282,10 @@ class ActionCost(Cost):
 
     weights: Sequence[float] | np.ndarray | float
     ramp: Ramp = field(default_factory=Ramp)
+
+    def value(self, X, U, extras=None):
+        w = _as_weights(self.weights, U.shape[-1], "ActionCost.weights")
+        return 0.5 * np.sum(self.ramp.weights(U.shape[1])[:, None] * w * U**2, axis=-1)
 
     def evaluate(self, X, U, extras=None):
         N, T, dU = U.shape
@@ -321,6 +338,12 @@ class StateCost(Cost):
             J[np.arange(len(idx)), rel] -= 1.0
         return J
 
+    def value(self, X, U, extras=None):
+        T, J = X.shape[1], self.selection(X.shape[-1])
+        wp = _as_weights(self.weights, J.shape[0], "StateCost.weights")
+        d = X @ J.T - np.broadcast_to(np.asarray(self.target, dtype=float), (T, J.shape[0]))
+        return self.penalty.value(d, self.ramp.weights(T)[:, None] * wp)
+
     def evaluate(self, X, U, extras=None):
         N, T, dX = X.shape
         J = self.selection(dX)
@@ -353,6 +376,15 @@ class PointCost(Cost):
     ramp: Ramp = field(default_factory=Ramp)
     points_key: str = "points"
     jacobian_key: str = "points_jacobian"
+
+    def value(self, X, U, extras=None):
+        if extras is None or self.points_key not in extras:
+            raise KeyError(f"PointCost needs extras[{self.points_key!r}]; got {sorted(extras or {})}")
+        P = np.asarray(extras[self.points_key], dtype=float)
+        T, D = X.shape[1], P.shape[-1]
+        wp = _as_weights(self.weights, D, "PointCost.weights")
+        d = P - np.broadcast_to(np.asarray(self.target, dtype=float), (T, D))
+        return self.penalty.value(d, self.ramp.weights(T)[:, None] * wp)
 
     def evaluate(self, X, U, extras=None):
         if extras is None or self.points_key not in extras or self.jacobian_key not in extras:
@@ -396,6 +428,13 @@ class CostSum(Cost):
             raise ValueError(
                 f"CostSum has {len(self.terms)} terms but {len(self.weights)} weights"
             )
+
+    def value(self, X, U, extras=None):
+        weights = self.weights or (1.0,) * len(self.terms)
+        total = np.zeros(X.shape[:2])
+        for term, w in zip(self.terms, weights):
+            total = total + w * term.value(X, U, extras)
+        return total
 
     def evaluate(self, X, U, extras=None):
         weights = self.weights or (1.0,) * len(self.terms)

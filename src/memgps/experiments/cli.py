@@ -8,6 +8,7 @@
     memgps plot runs/nav2d-memory-seed0                          # redraw plots
     memgps config --task peg_sort --method memory                # the settings a run would use
     memgps tasks                                                 # what can be trained
+    memgps train --task-file examples/reacher_cue.toml           # a task declared in a TOML file
 """
 
 from __future__ import annotations
@@ -25,9 +26,22 @@ from memgps.experiments.run_folder import RESULTS_FILE
 from memgps.experiments.signals import exit_code, signals_interrupt
 
 
+FILE_TASK = "mujoco"
+"""The registered task that runs a task file (``--task-file``)."""
+
+
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    if getattr(args, "task", None) is not None:
+    task_file = getattr(args, "task_file", None)
+    if task_file is not None:
+        if getattr(args, "task", None) not in (None, FILE_TASK):
+            raise ConfigError(f"give --task or --task-file, not both (--task {args.task} --task-file {task_file})")
+        path = Path(task_file).expanduser()
+        if not path.is_file():
+            raise ConfigError(f"--task-file {task_file!r}: no such file")
+        out["task"] = FILE_TASK
+        out["task_options"] = {"file": str(path.resolve())}
+    elif getattr(args, "task", None) is not None:
         out["task"] = args.task
     if getattr(args, "method", None) is not None:
         out["method"] = args.method
@@ -48,6 +62,12 @@ def _check_policy_flag(args: argparse.Namespace, config) -> None:
         raise ConfigError(f"--policy applies to --method rwr only (its linear or mlp policy); the method is {config.method!r}")
 
 
+def _task_label(config) -> str:
+    """The task's name in folder names: a task file's stem, else the task."""
+    file = config.task_options.get("file") if config.task == FILE_TASK else None
+    return Path(file).stem if file else config.task
+
+
 def _default_out(task: str, method: str, seed: int) -> Path:
     from memgps.experiments.run_folder import RunFolder
 
@@ -61,7 +81,7 @@ def _default_out(task: str, method: str, seed: int) -> Path:
 
 def _resume_conflicts(args: argparse.Namespace) -> list[str]:
     """Flags that make no sense with ``--resume`` (the run keeps its own config)."""
-    flags = {"--task": args.task, "--method": args.method, "--seed": args.seed, "--iterations": args.iterations,
+    flags = {"--task": args.task, "--task-file": args.task_file, "--method": args.method, "--seed": args.seed, "--iterations": args.iterations,
              "--samples": args.samples, "--config": args.config, "--out": args.out, "--overwrite": args.overwrite,
              "--policy": args.policy}
     return [flag for flag, value in flags.items() if value not in (None, False)]
@@ -84,7 +104,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         config = resolve(_overrides(args), args.config)
         _check_policy_flag(args, config)
-        out = Path(args.out) if args.out else _default_out(config.task, config.method, config.seed)
+        out = Path(args.out) if args.out else _default_out(_task_label(config), config.method, config.seed)
         mode = "overwrite" if args.overwrite else "new"
     verb = "resuming" if mode == "resume" else "training"
     run = None
@@ -170,8 +190,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"error: --seeds: {exc}", file=sys.stderr)
         return 2
     overrides = _overrides(args)
-    task = sweep_task(args.task, overrides, args.config)
-    out = Path(args.out or f"runs/sweep-{task}")
+    task = sweep_task(overrides.get("task", args.task), overrides, args.config)
+    label = Path(overrides["task_options"]["file"]).stem if args.task_file else task
+    out = Path(args.out or f"runs/sweep-{label}")
     summary = run_sweep(
         task=task,
         methods=args.methods,
@@ -249,8 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
         )
 
     task_help = "task name (memgps tasks lists them; default: the --config file's task, else nav2d)"
+    file_help = "a task declared in a TOML file (see memgps.tasks.mujoco_task, examples/*.toml); instead of --task"
     train = sub.add_parser("train", help="train one method on one task")
     train.add_argument("--task", default=None, help=task_help)
+    train.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
     train.add_argument("--method", choices=METHODS, default=None, help="default: memory")
     train.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     train.add_argument("--out", help="run folder (default runs/TASK-METHOD-seedN)")
@@ -269,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sweep = sub.add_parser("sweep", help="train several methods and seeds, in parallel, and compare")
     sweep.add_argument("--task", default=None, help=task_help)
+    sweep.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
     sweep.add_argument("--methods", nargs="+", choices=METHODS, default=["memory", "feedforward"])
     sweep.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
     sweep.add_argument("--workers", type=int, default=2, help="parallel runs (local backend)")
@@ -310,6 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     config = sub.add_parser("config", help="print the resolved configuration of a run as TOML")
     config.add_argument("--task", default=None, help=task_help)
+    config.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
     config.add_argument("--method", choices=METHODS, default=None)
     config.add_argument("--seed", type=int, default=None)
     config.add_argument("--describe", action="store_true", help="print the reference of every setting (markdown)")

@@ -233,7 +233,7 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
         user = merge(user, layer)
     task = user.get("task", RunConfig.task)
     method = user.get("method", RunConfig.method)
-    data = merge(task_defaults(task, method), user)
+    data = merge(task_defaults(task, method, user.get("task_options")), user)
     data.setdefault("task", task)
     data.setdefault("method", method)
     config = from_dict(RunConfig, data)

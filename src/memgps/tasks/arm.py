@@ -41,8 +41,13 @@ Rendering
 
 Nothing here is specific to the 7-DOF arm but :data:`PR2_GAINS`,
 :data:`JOINT_NAMES` and ``assets/arm.xml``: :class:`ArmPhysics` and
-:class:`PointsArmSystem` take any model whose joints are hinges (a chain or a
-tree) and any named sites.
+:class:`PointsArmSystem` take any model whose joints are hinges or slides (a
+chain or a tree; a slide's Jacobian column is its world axis) and any named
+sites; :class:`PointsArmSystem` can keep a subset of the joints in the state
+(Gymnasium's Reacher: its two arm hinges, not the target's slides), start from
+non-zero velocities, show the policy a part of the state, show the cue at
+every step, and apply the first action (see its arguments).
+:mod:`memgps.tasks.mujoco_task` builds tasks from TOML files on these.
 """
 
 from __future__ import annotations
@@ -307,9 +312,10 @@ class ArmPhysics:
             for tree in ("body_parentid", "jnt_bodyid", "site_bodyid"):
                 if not np.array_equal(getattr(m, tree), getattr(base, tree)):
                     raise ValueError(f"models[{k}] has another kinematic tree ({tree}) than models[0]")
-        if base.nq != base.njnt or base.nv != base.njnt or not np.all(base.jnt_type == mujoco.mjtJoint.mjJNT_HINGE):
-            bad = [base.joint(j).name for j in range(base.njnt) if base.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE]
-            raise ValueError(f"every joint must be a hinge (one qpos and one dof each); not hinges: {bad}")
+        one_dof = np.isin(base.jnt_type, (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE))
+        if base.nq != base.njnt or base.nv != base.njnt or not np.all(one_dof):
+            bad = [base.joint(j).name for j in range(base.njnt) if not one_dof[j]]
+            raise ValueError(f"every joint must be a hinge or a slide (one qpos and one dof each); not: {bad}")
         site_ids = []
         for name in sites:
             try:
@@ -337,15 +343,17 @@ class ArmPhysics:
         self._sites = np.array(site_ids)
         self._mask = _ancestor_mask(base, self._sites)
         self._all_move = bool(np.all(self._mask == 1.0))
+        self._slides = np.flatnonzero(base.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE)
         self.variants = np.zeros(self.batch_size, dtype=int)
         self._models_set = False  # the batch runs on its own model until the first reset
         self._renderers: dict[tuple[int, int, int], mujoco.Renderer] = {}
         self._render_data: mujoco.MjData | None = None
 
     # ---------------------------------------------------------------- stepping
-    def reset(self, qpos: np.ndarray, variants: np.ndarray | None = None) -> None:
+    def reset(self, qpos: np.ndarray, variants: np.ndarray | None = None, qvel: np.ndarray | None = None) -> None:
         """Every copy at joint angles ``qpos`` (``(nq,)`` or ``(B, nq)``), at
-        rest, zero controls; copy ``b`` on variant ``variants[b]`` (None: 0)."""
+        rest (or at velocities ``qvel``, ``(nv,)`` or ``(B, nv)``), zero
+        controls; copy ``b`` on variant ``variants[b]`` (None: 0)."""
         B = self.batch_size
         v = np.zeros(B, dtype=int) if variants is None else np.asarray(variants, dtype=int)
         if v.shape != (B,) or np.any((v < 0) | (v >= len(self.models))):
@@ -356,7 +364,7 @@ class ArmPhysics:
         self.variants = v.copy()
         self._batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
         self.qpos[:] = qpos
-        self.qvel[:] = 0.0
+        self.qvel[:] = 0.0 if qvel is None else qvel
         self.ctrl[:] = 0.0
         self._batch.forward(stage=mujoco.mjtStage.mjSTAGE_POS)
 
@@ -373,8 +381,9 @@ class ArmPhysics:
         return self._site_xpos[:, self._sites]
 
     def site_jacobians(self, points: np.ndarray | None = None) -> np.ndarray:
-        """``(B, S, 3, njnt)``: ``d p_s / d q``, exact for hinges: column ``j``
-        is ``axis_j x (p_s - anchor_j)`` where joint ``j`` moves site ``s``, else 0.
+        """``(B, S, 3, njnt)``: ``d p_s / d q``, exact: column ``j`` is
+        ``axis_j x (p_s - anchor_j)`` for a hinge, ``axis_j`` for a slide, where
+        joint ``j`` moves site ``s``, else 0.
 
         Args:
             points: the site positions if already read, ``(B, S, 3)``.
@@ -389,6 +398,8 @@ class ArmPhysics:
         jq[:, :, 0] = a[..., 1] * r[..., 2] - a[..., 2] * r[..., 1]
         jq[:, :, 1] = a[..., 2] * r[..., 0] - a[..., 0] * r[..., 2]
         jq[:, :, 2] = a[..., 0] * r[..., 1] - a[..., 1] * r[..., 0]
+        if len(self._slides):
+            jq[..., self._slides] = np.swapaxes(self._xaxis[:, None, self._slides, :], -1, -2)
         if not self._all_move:
             jq *= self._mask[None, :, None, :]
         return jq
@@ -430,6 +441,14 @@ class ArmPhysics:
             )
 
 
+def _joint_id(model: mujoco.MjModel, name: str) -> int:
+    try:
+        return int(model.joint(name).id)
+    except KeyError:
+        names = [model.joint(j).name for j in range(model.njnt)]
+        raise ValueError(f"joints: the model has no joint {name!r}; its joints: {names}") from None
+
+
 # --------------------------------------------------------------------------- #
 # The state of the arm tasks
 # --------------------------------------------------------------------------- #
@@ -454,10 +473,21 @@ class PointsArmSystem(BatchedSystem):
         cues: ``(M, C)``, what the policy sees at ``t == 0`` in each condition
             (give every condition a non-zero cue: zeros are what ``t >= 1`` shows).
         points_key: name of the points in the extras (``"peg_points"``, ...).
-        camera: the camera :meth:`render` uses.
+        camera: the camera :meth:`render` uses (a name, or a
+            :class:`mujoco.MjvCamera`).
         substeps: physics steps per control step (actions held);
             ``dt = substeps * timestep``.
         nthread: batch threads (None: :func:`default_nthread`).
+        joints: the joints in the state, by name (None: every joint, ``n``
+            is then ``njnt``); the others still move (e.g. a target on slides).
+        initial_qvel: joint velocities at reset, ``(njnt,)`` or ``(M, njnt)``
+            (None: at rest).
+        observed: indices of ``x`` the policy sees, in order (None: all of it);
+            the observation is ``[x[observed], cue]``.
+        cue_always: show the cue at every step, not only at ``t == 0``.
+        freeze_first_step: apply zero torque during step 0 (the arm tasks'
+            choice, so that the cue cannot be kept in the arm's motion);
+            False applies the action chosen at ``t = 0`` like any other.
     """
 
     def __init__(
@@ -472,6 +502,11 @@ class PointsArmSystem(BatchedSystem):
         camera: str,
         substeps: int,
         nthread: int | None = None,
+        joints: Sequence[str] | None = None,
+        initial_qvel: np.ndarray | None = None,
+        observed: Sequence[int] | None = None,
+        cue_always: bool = False,
+        freeze_first_step: bool = True,
     ):
         super().__init__(batch_size)
         cues = np.array(cues, dtype=float)
@@ -483,19 +518,33 @@ class PointsArmSystem(BatchedSystem):
             raise ValueError(f"models must be one MjModel or one per condition ({M}); got {len(models)}")
         self.physics = ArmPhysics(models, batch_size, sites, nthread=nthread)
         model = self.physics.model
-        n = model.njnt
+        J = model.njnt
         q0 = np.array(initial_qpos, dtype=float)
-        if q0.shape not in ((n,), (M, n)) or not np.all(np.isfinite(q0)):
-            raise ValueError(f"initial_qpos must be finite, shape ({n},) or ({M}, {n}); got shape {q0.shape}")
+        if q0.shape not in ((J,), (M, J)) or not np.all(np.isfinite(q0)):
+            raise ValueError(f"initial_qpos must be finite, shape ({J},) or ({M}, {J}); got shape {q0.shape}")
+        v0 = None if initial_qvel is None else np.array(initial_qvel, dtype=float)
+        if v0 is not None and (v0.shape not in ((J,), (M, J)) or not np.all(np.isfinite(v0))):
+            raise ValueError(f"initial_qvel must be finite, shape ({J},) or ({M}, {J}); got shape {v0.shape}")
         if int(substeps) < 1:
             raise ValueError(f"substeps must be >= 1; got {substeps}")
+        self._joints = np.arange(J) if joints is None else np.array([_joint_id(model, j) for j in joints], dtype=int)
+        n = len(self._joints)
         self.model = model
         self.num_joints = n
         self.num_points = len(sites)
         self.state_dim = 2 * n + 6 * self.num_points
+        self._observed = None if observed is None else np.array(observed, dtype=int)
+        if self._observed is not None and (
+            self._observed.ndim != 1 or np.any((self._observed < 0) | (self._observed >= self.state_dim))
+        ):
+            raise ValueError(f"observed must be indices in [0, {self.state_dim}); got {list(observed)}")
         self.cue_dim = cues.shape[1]
-        self.obs_dim = self.state_dim + self.cue_dim
+        seen = self.state_dim if self._observed is None else len(self._observed)
+        self.obs_dim = seen + self.cue_dim
         self.cues = cues
+        self.cue_always = bool(cue_always)
+        self.freeze_first_step = bool(freeze_first_step)
+        self.initial_qvel = v0
         self.initial_qpos = q0
         self.substeps = int(substeps)
         self.dt = self.substeps * float(model.opt.timestep)
@@ -530,9 +579,14 @@ class PointsArmSystem(BatchedSystem):
             raise ValueError(f"conditions must be in [0, {M}); got {conditions.tolist()}")
         self._conditions = conditions.copy()
         q0 = self.initial_qpos if self.initial_qpos.ndim == 1 else self.initial_qpos[conditions]
-        self.physics.reset(q0, conditions if self._per_condition else None)
+        v0 = self.initial_qvel
+        if v0 is not None and v0.ndim == 2:
+            v0 = v0[conditions]
+        self.physics.reset(q0, conditions if self._per_condition else None, qvel=v0)
         self._x[:] = 0.0
-        self._x[:, self._q] = self.physics.qpos
+        self._x[:, self._q] = self.physics.qpos[:, self._joints]
+        if v0 is not None:
+            self._x[:, self._qdot] = self.physics.qvel[:, self._joints]
         self._read_points()
         self._ready = True
 
@@ -541,17 +595,20 @@ class PointsArmSystem(BatchedSystem):
         return self._x.copy()
 
     def observation(self, t: int) -> np.ndarray:
-        """``(B, dX + C)``: the state and, at ``t == 0`` only, the condition's cue."""
+        """``(B, dO)``: the state (``x[observed]``) and, at ``t == 0`` only
+        (or always, ``cue_always``), the condition's cue."""
         self._require_reset()
         o = np.zeros((self.batch_size, self.obs_dim))
-        o[:, : self.state_dim] = self._x
-        if t == 0:
-            o[:, self.state_dim :] = self.cues[self._conditions]
+        seen = self.obs_dim - self.cue_dim
+        o[:, :seen] = self._x if self._observed is None else self._x[:, self._observed]
+        if t == 0 or self.cue_always:
+            o[:, seen:] = self.cues[self._conditions]
         return o
 
     def step(self, t: int, actions: np.ndarray) -> None:
         """Hold the torques ``actions`` (``(B, nu)``, clipped to the limits) for
-        ``substeps`` physics steps; at ``t == 0`` apply zero torque instead."""
+        ``substeps`` physics steps; at ``t == 0`` apply zero torque instead
+        (unless not ``freeze_first_step``)."""
         self._require_reset()
         u = np.asarray(actions, dtype=float)
         nu = self.model.nu
@@ -560,14 +617,14 @@ class PointsArmSystem(BatchedSystem):
         if not np.all(np.isfinite(u)):
             raise ValueError("actions must be finite")
         physics = self.physics
-        if t == 0:
+        if t == 0 and self.freeze_first_step:
             physics.ctrl[:] = 0.0
         else:
             np.clip(u, self.action_low, self.action_high, out=physics.ctrl)
         points_before = self._x[:, self._points].copy()
         physics.step(self.substeps)
-        self._x[:, self._q] = physics.qpos
-        self._x[:, self._qdot] = physics.qvel
+        self._x[:, self._q] = physics.qpos[:, self._joints]
+        self._x[:, self._qdot] = physics.qvel[:, self._joints]
         self._read_points()
         self._x[:, self._velocities] = (self._x[:, self._points] - points_before) / self.dt
 
@@ -599,5 +656,5 @@ class PointsArmSystem(BatchedSystem):
         B = self.batch_size
         p = self.physics.site_positions()  # (B, S, 3)
         self._x[:, self._points] = p.reshape(B, -1)
-        jq = self.physics.site_jacobians(p)  # (B, S, 3, n)
+        jq = self.physics.site_jacobians(p)[..., self._joints]  # (B, S, 3, n)
         self._jac[:, :, self._q] = jq.reshape(B, 3 * self.num_points, self.num_joints)

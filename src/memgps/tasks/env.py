@@ -131,8 +131,7 @@ class TaskEnv(gym.Env):
         # The cost's ramps depend on the horizon, so it is evaluated on the
         # full-length buffers and step t is read off.
         cost = self.task.cost(self._condition)
-        e = cost.evaluate(self._states, self._actions, self._extras)
-        return float(e.l[0, t])
+        return float(cost.value(self._states, self._actions, self._extras)[0, t])
 
 
 def task_action_bounds(task: Task) -> tuple[np.ndarray, np.ndarray]:

@@ -33,6 +33,10 @@ class TaskSpec:
         reproduce: whether ``memgps reproduce`` runs the task by default (the
             paper's tasks; not the point-mass demo). A newly registered task
             is included unless it says otherwise.
+        options_defaults: ``"module:function"``,
+            ``function(task_options, method) -> overrides``: defaults that
+            depend on the task's options (a task file's ``[training]``
+            table), above :attr:`defaults` and :attr:`method_defaults`.
     """
 
     name: str
@@ -42,6 +46,7 @@ class TaskSpec:
     method_defaults: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     random_conditions: str | None = None
     reproduce: bool = True
+    options_defaults: str | None = None
 
     def build(self, options: Mapping[str, Any] | None = None) -> Task:
         module, cls = self.factory.split(":")
@@ -83,9 +88,15 @@ def merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any
     return out
 
 
-def task_defaults(name: str, method: str) -> dict[str, Any]:
+def task_defaults(name: str, method: str, task_options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The task's RunConfig defaults for ``method`` (and, for tasks whose
+    defaults depend on them, its ``task_options``)."""
     spec = get_task_spec(name)
-    return merge(dict(spec.defaults), dict(spec.method_defaults.get(method, {})))
+    out = merge(dict(spec.defaults), dict(spec.method_defaults.get(method, {})))
+    if spec.options_defaults is not None:
+        module, fn = spec.options_defaults.split(":")
+        out = merge(out, getattr(importlib.import_module(module), fn)(dict(task_options or {}), method))
+    return out
 
 
 def reproduction_tasks() -> list[str]:
@@ -167,5 +178,20 @@ register_task(
         method_defaults={
             "rwr": RWR_DEFAULTS,
         },
+    )
+)
+
+register_task(
+    TaskSpec(
+        name="mujoco",
+        factory="memgps.tasks.mujoco_task:MujocoTask",
+        description="a MuJoCo memory task declared in a TOML file (memgps train --task-file FILE)",
+        reproduce=False,
+        defaults={
+            "iterations": 15,
+            "policy": {"hidden_sizes": [40, 40]},
+        },
+        method_defaults={"rwr": RWR_DEFAULTS},
+        options_defaults="memgps.tasks.mujoco_task:training_defaults",
     )
 )
