@@ -201,7 +201,7 @@ def test_render(tmp_path):
 
 def test_config_reads_training_table():
     config = resolve({"task": "mujoco", "task_options": {"file": str(REACHER)}, "method": "memory"})
-    assert config.iterations == 15 and config.memory.dim == 2
+    assert config.iterations == 30 and config.memory.dim == 4 and config.badmm.max_policy_weight == 1.0
     config = resolve({"task": "mujoco", "task_options": {"file": str(REACHER)}, "iterations": 3})
     assert config.iterations == 3
 

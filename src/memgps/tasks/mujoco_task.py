@@ -74,11 +74,11 @@ shape, a joint, body or site the model does not have are errors naming it)::
     final_multiplier = 1.0
     weight = 1.0
 
-    [[cost.joints]]                # joint targets (core StateCost on q)
-    joints = ["joint1"]
-    target = [0.0]
+    [[cost.state]]                 # state targets (core StateCost), e.g. a joint
+    entries = ["qpos:joint1"]      # names as in [observation] state
+    target = [0.0]                 # per entry coordinate, or one number (default 0)
     weights = 1.0
-    penalty = "l2"  ...            # as above
+    penalty = "l2"  ...            # and ramp, weight, as above
 
     [cost.action]
     weights = [1e-3, 1e-3]         # per actuator, or one number
@@ -588,17 +588,17 @@ class MujocoTask(Task):
         # ---- cost
         cost_t = top.table("cost", required=True)
         point_tables = cost_t.tables("points")
-        joint_tables = cost_t.tables("joints")
+        state_tables = cost_t.tables("state")
         action_t = cost_t.table("action")
         cost_t.done()
         self._point_specs = [self._point_spec(pt) for pt in point_tables]
-        self._joint_specs = [self._joint_spec(jt) for jt in joint_tables]
+        self._state_specs = [self._state_spec(st) for st in state_tables]
         self._action_cost = ActionCost(
             weights=action_t.vector("weights", self.action_dim, default=0.0, scalar_ok=True), ramp=_ramp(action_t)
         ) if action_t.data else None
         action_t.done()
-        if not self._point_specs and not self._joint_specs:
-            cost_t.fail("cost", "needs at least one [[cost.points]] or [[cost.joints]] term")
+        if not self._point_specs and not self._state_specs:
+            cost_t.fail("cost", "needs at least one [[cost.points]] or [[cost.state]] term")
         for i, (sites, *_rest) in enumerate(self._point_specs):
             for m, (ct, tg) in enumerate(raw_targets):
                 missing = [s for s in sites if s not in tg]
@@ -723,20 +723,25 @@ class MujocoTask(Task):
         pt.done()
         return spec
 
-    def _joint_spec(self, jt: _Table):
-        joints = jt.strings("joints", required=True)
-        for j, name in enumerate(joints):
-            if name not in self.joints:
-                jt.fail(jt.path(f"joints[{j}]"), f"is {name!r}, not one of model.joints {list(self.joints)}")
+    def _state_spec(self, st: _Table):
+        """A StateCost on named entries of ``x`` (``qpos:joint1``, ``qvel``, ...)."""
+        entries = st.strings("entries", required=True)
+        if not entries:
+            st.fail(st.path("entries"), "must name at least one entry of the state")
+        idx: list[int] = []
+        for e, name in enumerate(entries):
+            if name not in self.state_layout:
+                _check_name(st, st.path(f"entries[{e}]"), name, list(self.state_layout), "state entry")
+            idx.extend(self.state_layout[name].tolist())
         cost = StateCost(
-            indices=[self.joints.index(j) for j in joints],
-            target=jt.vector("target", len(joints), required=True),
-            weights=jt.vector("weights", len(joints), default=1.0, scalar_ok=True),
-            penalty=_penalty(jt, "l2"),
-            ramp=_ramp(jt),
+            indices=idx,
+            target=st.vector("target", len(idx), default=0.0, scalar_ok=True),
+            weights=st.vector("weights", len(idx), default=1.0, scalar_ok=True),
+            penalty=_penalty(st, "l2"),
+            ramp=_ramp(st),
         )
-        spec = (cost, jt.number("weight", 1.0, minimum=0.0))
-        jt.done()
+        spec = (cost, st.number("weight", 1.0, minimum=0.0))
+        st.done()
         return spec
 
     def _make_cost(self, m: int) -> Cost:
@@ -746,7 +751,7 @@ class MujocoTask(Task):
             terms.append(PointCost(target=self.targets[m], weights=w, penalty=penalty, ramp=ramp,
                                    points_key=POINTS_KEY, jacobian_key=f"{POINTS_KEY}_jacobian"))
             weights.append(weight)
-        for cost, weight in self._joint_specs:
+        for cost, weight in self._state_specs:
             terms.append(cost)
             weights.append(weight)
         if self._action_cost is not None:
