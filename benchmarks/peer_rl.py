@@ -211,7 +211,7 @@ def run_memgps(env_name: str, seeds: list[int], runs: Path) -> list[dict]:
     subprocess.run(cmd, check=False)
     entries = []
     for seed in seeds:
-        folder = next(out.glob(f"*-memory-seed{seed}"))
+        folder = out / f"memory-seed{seed}"  # memgps sweep's folder name
         results = json.loads((folder / "results.json").read_text())
         its = results["iterations"]
         solved = next((it["samples"] for it in its if all(it["success"])), None)

@@ -58,7 +58,7 @@ def variant(tmp_path: Path, old: str, new: str, count: int = 1) -> Path:
          r"conditions\[0\]\.targets\.tip\.body names body 'tagret'.*did you mean 'target'"),
         ("targets = { tip = { body = \"target\" } }", "targets = { }", r"conditions\[0\]\.targets has no target for site 'tip'"),
         ('kind = "lqr"', 'kind = "ilqr"', r"teacher\.kind must be one of 'lqr', 'pd'"),
-        ("weights = 0.01", "weights = [0.01]", r"cost\.action\.weights must have 2 entries"),
+        ("weights = 0.05 ", "weights = [0.05] ", r"cost\.action\.weights must have 2 entries"),
         ("[training]", "[trainin]", r"trainin is not a known key; did you mean 'training'"),
     ],
 )
@@ -214,3 +214,65 @@ def test_smoke_train(tmp_path, capsys):
     text = capsys.readouterr().out
     assert re.search(r"training mujoco/memory seed 0 for 1 iterations", text)
     assert (out / "results.json").is_file()
+
+
+# --------------------------------------------------------------------------- #
+# peg_sort as a file
+# --------------------------------------------------------------------------- #
+PEG_FILE = ROOT / "examples" / "peg_sort.toml"
+
+
+def test_peg_sort_file_is_the_python_task():
+    """Bit for bit: x_0, targets, teachers, rollouts, cost expansions, metric."""
+    from memgps.tasks.peg_sort import PegSortTask
+
+    a, b = PegSortTask(), mt.MujocoTask(PEG_FILE)
+    assert (b.state_dim, b.obs_dim, b.action_dim, b.horizon, b.dt) == (a.state_dim, a.obs_dim, a.action_dim, a.horizon, a.dt)
+    np.testing.assert_array_equal(a.action_low, b.action_low)
+    rng = np.random.default_rng(0)
+    U = 5.0 * rng.standard_normal((a.horizon, 2, 7))
+    ra = rollout(a, np.arange(2), lambda t, x, o: U[t])
+    rb = rollout(b, np.arange(2), lambda t, x, o: U[t])
+    np.testing.assert_array_equal(ra.states, rb.states)
+    np.testing.assert_array_equal(ra.observations, rb.observations)
+    np.testing.assert_array_equal(ra.extras["peg_points_jacobian"], rb.extras["points_jacobian"])
+    np.testing.assert_array_equal(a.distance(ra.states, ra.conditions), b.distance(rb.states, rb.conditions))
+    assert a.success_threshold == b.success_threshold
+    for m in range(2):
+        np.testing.assert_array_equal(a.initial_state(m), b.initial_state(m))
+        np.testing.assert_array_equal(a.point_target(m), b.targets[m])
+        ka, kb = a.initial_controller(m), b.initial_controller(m)
+        np.testing.assert_array_equal(ka.K, kb.K)
+        np.testing.assert_array_equal(ka.k, kb.k)
+        ea = a.cost(m).evaluate(ra.states[m: m + 1], ra.actions[m: m + 1],
+                                {"peg_points": ra.extras["peg_points"][m: m + 1],
+                                 "peg_points_jacobian": ra.extras["peg_points_jacobian"][m: m + 1]})
+        eb = b.cost(m).evaluate(rb.states[m: m + 1], rb.actions[m: m + 1], {k: v[m: m + 1] for k, v in rb.extras.items()})
+        for f in ("l", "lx", "lu", "lxx", "luu", "lux"):
+            np.testing.assert_array_equal(getattr(ea, f), getattr(eb, f))
+
+
+def test_peg_sort_file_resolves_to_the_same_run_settings():
+    from memgps.experiments.config import to_dict
+
+    a = to_dict(resolve({"task": "peg_sort", "method": "memory"}))
+    b = to_dict(resolve({"task": "mujoco", "task_options": {"file": str(PEG_FILE)}, "method": "memory"}))
+    for d in (a, b):
+        d.pop("task"), d.pop("task_options")
+    assert a == b
+
+
+@pytest.mark.slow
+def test_peg_sort_file_trains_like_the_python_task(tmp_path):
+    """The same results.json numbers (3 iterations, memory, seed 0)."""
+    import json
+
+    runs = {}
+    for name, flags in (("py", ["--task", "peg_sort"]), ("file", ["--task-file", str(PEG_FILE)])):
+        out = tmp_path / name
+        assert main(["train", *flags, "--method", "memory", "--iterations", "3", "--out", str(out),
+                     "--no-progress", "--no-plots"]) == 0
+        runs[name] = json.loads((out / "results.json").read_text())["iterations"]
+    for ra, rb in zip(runs["py"], runs["file"]):
+        for key in ("distance", "success", "sample_cost", "samples"):
+            assert ra[key] == rb[key], key
