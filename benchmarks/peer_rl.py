@@ -112,12 +112,12 @@ def find(data: dict, **key) -> dict | None:
 # --------------------------------------------------------------------------- #
 # RecurrentPPO
 # --------------------------------------------------------------------------- #
-def evaluate_ppo(model, env_id: str, kwargs: dict, vecnorm) -> list[bool]:
-    """Success of the deterministic policy from every condition."""
+def evaluate_ppo(model, env_id: str, kwargs: dict, vecnorm) -> tuple[list[bool], list[float]]:
+    """Success and distance (the task metric) of the deterministic policy from every condition."""
     import gymnasium as gym
 
     env = gym.make(env_id, **kwargs)
-    successes = []
+    successes, distances = [], []
     for m in range(env.unwrapped.task.num_conditions):
         obs, _ = env.reset(seed=0, options={"condition": m})
         state, start, done, info = None, np.ones((1,), dtype=bool), False, {}
@@ -128,8 +128,9 @@ def evaluate_ppo(model, env_id: str, kwargs: dict, vecnorm) -> list[bool]:
             start = np.zeros((1,), dtype=bool)
             done = term or trunc
         successes.append(bool(info["success"]))
+        distances.append(round(float(info["distance"]), 4))
     env.close()
-    return successes
+    return successes, distances
 
 
 def run_ppo(env_name: str, setting: str, seed: int) -> dict:
@@ -173,9 +174,10 @@ def run_ppo(env_name: str, setting: str, seed: int) -> dict:
             if self.episodes < self.next_eval:
                 return True
             self.next_eval += case.eval_every
-            ok = evaluate_ppo(self.model, case.env_id, case.kwargs, venv)
-            log.append({"episodes": self.episodes, "success": ok})
-            print(f"  {env_name} {setting} seed {seed}: {self.episodes} episodes, {sum(ok)}/{len(ok)}", flush=True)
+            ok, dist = evaluate_ppo(self.model, case.env_id, case.kwargs, venv)
+            log.append({"episodes": self.episodes, "success": ok, "distance": dist})
+            print(f"  {env_name} {setting} seed {seed}: {self.episodes} episodes, {sum(ok)}/{len(ok)}, "
+                  f"distances {dist}", flush=True)
             return not all(ok)
 
     t0 = time.perf_counter()
@@ -193,6 +195,7 @@ def run_ppo(env_name: str, setting: str, seed: int) -> dict:
         "episodes_trained": callback.episodes,
         "solved_at": solved,
         "best_conditions": max((sum(e["success"]) for e in log), default=0),
+        "conditions": len(log[0]["success"]) if log else None,
         "log": log,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
@@ -215,6 +218,7 @@ def run_memgps(env_name: str, seeds: list[int], runs: Path) -> list[dict]:
         results = json.loads((folder / "results.json").read_text())
         its = results["iterations"]
         solved = next((it["samples"] for it in its if all(it["success"])), None)
+        stable = next((its[k]["samples"] for k in range(len(its)) if all(all(it["success"]) for it in its[k:])), None)
         entries.append(
             {
                 "method": "memgps",
@@ -223,6 +227,7 @@ def run_memgps(env_name: str, seeds: list[int], runs: Path) -> list[dict]:
                 "seed": seed,
                 "budget": its[-1]["samples"],
                 "solved_at": solved,
+                "stable_from": stable,
                 "final_success": sum(its[-1]["success"]),
                 "conditions": len(its[-1]["success"]),
                 "wall_s": results.get("wall_s"),
@@ -251,7 +256,10 @@ def table(data: dict) -> str:
             if e is None:
                 cells.append("-")
             elif e["solved_at"] is None:
-                cells.append(f"not within budget (best {e.get('best_conditions', e.get('final_success'))})")
+                M = e.get("conditions") or (len(e["log"][0]["success"]) if e.get("log") else "?")
+                cells.append(f"not within budget (best {e.get('best_conditions', e.get('final_success'))}/{M})")
+            elif e.get("stable_from") is not None and e["stable_from"] != e["solved_at"]:
+                cells.append(f"{e['solved_at']} (all later: {e['stable_from']})")
             else:
                 cells.append(str(e["solved_at"]))
         walls = [e["wall_s"] for e in entries if e.get("wall_s") is not None]
