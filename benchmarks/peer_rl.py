@@ -18,7 +18,7 @@ from run folders that ``memgps sweep`` writes (complete runs are reused).
 Usage (needs ``pip install -e ".[peers]"``)::
 
     python benchmarks/peer_rl.py ppo --env nav2d --settings base lr1e-3 --seeds 0 --json peer.json
-    python benchmarks/peer_rl.py memgps --env nav2d --seeds 0-2 --runs runs/peer --json peer.json
+    python benchmarks/peer_rl.py memgps --env nav2d --seeds 0-2 --runs runs/peer --json peer.json   # reuses complete runs
     python benchmarks/peer_rl.py table --json peer.json          # the markdown table
 
 Results accumulate in the JSON file (one entry per method, env, setting and
