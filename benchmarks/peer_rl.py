@@ -75,9 +75,10 @@ ENVS = {
     ),
 }
 
-# RecurrentPPO settings tried. "base" is sb3-contrib's defaults but for
-# n_steps (its 128 per env, with 8 envs = 1024 steps a rollout) and
-# observation/reward normalization (VecNormalize, as the RL zoo does on MuJoCo).
+# RecurrentPPO settings tried. "base" is sb3-contrib's defaults (learning rate
+# 3e-4, n_steps 128 per env: with 8 envs 1024 steps a rollout, LSTM 64); every
+# setting adds observation/reward normalization (VecNormalize, as the RL zoo
+# does on MuJoCo) and 4 minibatches per rollout.
 SETTINGS = {
     "base": dict(learning_rate=3e-4, n_steps=128, lstm=64),
     "lr1e-3": dict(learning_rate=1e-3, n_steps=128, lstm=64),
