@@ -60,6 +60,7 @@ def _register_envs() -> None:
         "memgps/PegSort-v0": "memgps.tasks.peg_sort:PegSortEnv",
         "memgps/PointMass-v0": "memgps.tasks.pointmass:PointMassEnv",
         "memgps/Cubby-v0": "memgps.tasks.cubby:CubbyEnv",
+        "memgps/MujocoTask-v0": "memgps.tasks.mujoco_task:MujocoTaskEnv",  # gym.make(..., task_file=FILE)
     }
     for env_id, entry_point in specs.items():
         if env_id not in gymnasium.registry:
