@@ -273,7 +273,8 @@ def _check_name(table: _Table, key_path: str, name: str, names: Sequence[str], w
     if name not in names:
         close = difflib.get_close_matches(name, names, n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
-        table.fail(key_path, f"names {what} {name!r}, which the model does not have{hint}; its {what}s: {list(names)}")
+        plural = f"{what[:-1]}ies" if what.endswith("y") else f"{what}s"
+        table.fail(key_path, f"names {what} {name!r}, which the model does not have{hint}; its {plural}: {list(names)}")
 
 
 def _names(model: mujoco.MjModel, kind: str) -> list[str]:
