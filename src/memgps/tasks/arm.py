@@ -85,6 +85,7 @@ import mujoco  # noqa: E402
 import mujoco.batch  # noqa: E402
 import numpy as np  # noqa: E402
 
+from memgps.core.costs import ActionCost, CostSum, Penalty, PointCost, Ramp  # noqa: E402
 from memgps.tasks.base import BatchedSystem  # noqa: E402
 
 __all__ = [
@@ -658,3 +659,30 @@ class PointsArmSystem(BatchedSystem):
         self._x[:, self._points] = p.reshape(B, -1)
         jq = self.physics.site_jacobians(p)[..., self._joints]  # (B, S, 3, n)
         self._jac[:, :, self._q] = jq.reshape(B, 3 * self.num_points, self.num_joints)
+
+
+def points_task_cost(config, target: np.ndarray, points_key: str, jacobian_key: str) -> CostSum:
+    """The arm tasks' cost (peg_sort, cubby): a running and a final-only
+    ``logl2`` cost of two tracked points to ``target`` (2, 3), plus an
+    action cost. ``config`` has the fields of the tasks' cost configs
+    (``point_weights``, ``l2``/``l1``/``alpha``, the ``final_`` ones,
+    ``final_multiplier``, ``hessian``, ``action_weights``)."""
+    c = config
+    keys = dict(points_key=points_key, jacobian_key=jacobian_key)
+    weights = np.asarray(c.point_weights, dtype=float)
+    running = PointCost(
+        target=target,
+        weights=weights,
+        penalty=Penalty(kind="logl2", l2=c.l2, l1=c.l1, alpha=c.alpha, hessian=c.hessian),
+        ramp=Ramp("constant"),
+        **keys,
+    )
+    final = PointCost(
+        target=target,
+        weights=weights,
+        penalty=Penalty(kind="logl2", l2=c.final_l2, l1=c.final_l1, alpha=c.final_alpha, hessian=c.hessian),
+        ramp=Ramp("final_only", final_multiplier=c.final_multiplier),
+        **keys,
+    )
+    action = ActionCost(weights=np.asarray(c.action_weights, dtype=float))
+    return CostSum(terms=(running, final, action))

@@ -80,7 +80,7 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from memgps.core.costs import ActionCost, Cost, CostSum, Penalty, PointCost, Ramp  # noqa: E402
+from memgps.core.costs import Cost  # noqa: E402
 from memgps.core.initialization import init_lqr  # noqa: E402
 from memgps.core.lingauss import LinearGaussianController  # noqa: E402
 from memgps.tasks.arm import JOINT_NAMES, PR2_GAINS, PointsArmSystem, default_nthread  # noqa: E402, F401
@@ -397,25 +397,7 @@ class PegSortTask(Task):
         return system.state()[0]
 
     def _make_cost(self, condition: int) -> Cost:
-        c = self.cost_config
-        target = self.point_target(condition)
-        keys = dict(points_key="peg_points", jacobian_key="peg_points_jacobian")
-        running = PointCost(
-            target=target,
-            weights=np.asarray(c.point_weights, dtype=float),
-            penalty=Penalty(kind="logl2", l2=c.l2, l1=c.l1, alpha=c.alpha, hessian=c.hessian),
-            ramp=Ramp("constant"),
-            **keys,
-        )
-        final = PointCost(
-            target=target,
-            weights=np.asarray(c.point_weights, dtype=float),
-            penalty=Penalty(kind="logl2", l2=c.final_l2, l1=c.final_l1, alpha=c.final_alpha, hessian=c.hessian),
-            ramp=Ramp("final_only", final_multiplier=c.final_multiplier),
-            **keys,
-        )
-        action = ActionCost(weights=np.asarray(c.action_weights, dtype=float))
-        return CostSum(terms=(running, final, action))
+        return arm.points_task_cost(self.cost_config, self.point_target(condition), "peg_points", "peg_points_jacobian")
 
 
 # --------------------------------------------------------------------------- #
