@@ -80,3 +80,27 @@ def toml_file(tmp_path):
         return path
 
     return write
+
+
+# check_env's advice that does not apply to the MuJoCo task envs (the spaces
+# are TaskEnv's design: torques in N m, unbounded observations); any other
+# warning fails the test.
+EXPECTED_CHECK_ENV_WARNINGS = (
+    "For Box action spaces, we recommend using a symmetric and normalized space",
+    "A Box observation space minimum value is -infinity",
+    "A Box observation space maximum value is infinity",
+    "Not able to test alternative render modes due to the environment not having a spec",
+)
+
+
+def strict_check_env(env) -> None:
+    """``gymnasium.utils.env_checker.check_env`` with every unexpected warning an error."""
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for message in EXPECTED_CHECK_ENV_WARNINGS:
+            warnings.filterwarnings("ignore", message=f".*{message}")
+        check_env(env, skip_render_check=env.render_mode is None)

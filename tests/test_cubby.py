@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import warnings
 
 from memgps.tasks import cubby as cb  # first: it picks MUJOCO_GL before mujoco loads
 
@@ -11,7 +10,7 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from gymnasium.utils.env_checker import check_env  # noqa: E402
+from conftest import strict_check_env  # noqa: E402
 
 from memgps.core.costs import ActionCost, CostSum, PointCost  # noqa: E402
 from memgps.tasks.arm import PR2_GAINS  # noqa: E402
@@ -429,25 +428,11 @@ def test_bad_inputs(task):
 # --------------------------------------------------------------------------- #
 # Gymnasium
 # --------------------------------------------------------------------------- #
-_EXPECTED_WARNINGS = (
-    "For Box action spaces, we recommend using a symmetric and normalized space",
-    "A Box observation space minimum value is -infinity",
-    "A Box observation space maximum value is infinity",
-    "Not able to test alternative render modes due to the environment not having a spec",
-)
-
-
-def _strict_check_env(env) -> None:
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        for message in _EXPECTED_WARNINGS:
-            warnings.filterwarnings("ignore", message=f".*{message}")
-        check_env(env, skip_render_check=env.render_mode is None)
 
 
 def test_env_passes_check_env():
     env = CubbyEnv()
-    _strict_check_env(env.unwrapped)
+    strict_check_env(env.unwrapped)
     env.close()
 
 
@@ -498,7 +483,7 @@ def test_rgb_array_rendering_shows_each_conditions_model():
     for i in range(M):
         for j in range(i + 1, M):
             assert np.abs(images[i] - images[j]).sum(axis=-1).astype(bool).mean() > 0.002, (i, j)
-    _strict_check_env(env.unwrapped)
+    strict_check_env(env.unwrapped)
     env.close()
     assert CubbyEnv().render() is None
 

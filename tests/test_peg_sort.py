@@ -11,7 +11,7 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from gymnasium.utils.env_checker import check_env  # noqa: E402
+from conftest import strict_check_env  # noqa: E402
 
 from memgps.core.costs import ActionCost, CostSum, PointCost  # noqa: E402
 from memgps.tasks.base import rollout  # noqa: E402
@@ -511,27 +511,11 @@ def test_distance_is_at_the_last_step(task):
 # --------------------------------------------------------------------------- #
 # Gymnasium
 # --------------------------------------------------------------------------- #
-# check_env's advice that does not apply (the spaces are TaskEnv's design: torques
-# in N m, unbounded observations); any other warning fails the test.
-_EXPECTED_WARNINGS = (
-    "For Box action spaces, we recommend using a symmetric and normalized space",
-    "A Box observation space minimum value is -infinity",
-    "A Box observation space maximum value is infinity",
-    "Not able to test alternative render modes due to the environment not having a spec",
-)
-
-
-def _strict_check_env(env) -> None:
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        for message in _EXPECTED_WARNINGS:
-            warnings.filterwarnings("ignore", message=f".*{message}")
-        check_env(env, skip_render_check=env.render_mode is None)
 
 
 def test_env_passes_check_env():
     env = PegSortEnv()
-    _strict_check_env(env.unwrapped)
+    strict_check_env(env.unwrapped)
     env.close()
 
 
@@ -609,6 +593,6 @@ def test_rgb_array_rendering_and_check_env():
         env.step(0.3 * env.unwrapped.task.action_high)
     moved = env.render()
     assert np.abs(moved.astype(int) - img).sum(axis=-1).astype(bool).mean() > 0.005
-    _strict_check_env(env.unwrapped)
+    strict_check_env(env.unwrapped)
     env.close()
     assert PegSortEnv().render() is None
