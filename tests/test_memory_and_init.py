@@ -111,3 +111,35 @@ def test_controller_factorizations_agree():
     c = LinearGaussianController.from_covariance(np.zeros((5, 3, 2)), np.zeros((5, 3)), S)
     np.testing.assert_allclose(c.chol @ np.swapaxes(c.chol, 1, 2), S)
     np.testing.assert_allclose(c.precision @ S, np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-10)
+
+
+def test_imports_flow_down_the_layers():
+    """core < policies, tasks < sampling < algorithms < experiments: no module
+    imports (even lazily) from a layer above its own, and the plots read run
+    folders without the runner (the runner draws plots)."""
+    import ast
+    from pathlib import Path
+
+    import memgps
+
+    root = Path(memgps.__file__).parent
+    above = {
+        "core": ("memgps.policies", "memgps.tasks", "memgps.algorithms", "memgps.sampling", "memgps.experiments"),
+        "policies": ("memgps.tasks", "memgps.algorithms", "memgps.sampling", "memgps.experiments"),
+        "tasks": ("memgps.policies", "memgps.algorithms", "memgps.sampling", "memgps.experiments"),
+        "sampling": ("memgps.algorithms", "memgps.experiments"),
+        "algorithms": ("memgps.experiments",),
+    }
+    bad = []
+    for path in root.rglob("*.py"):
+        rel = path.relative_to(root)
+        layer = rel.parts[0] if len(rel.parts) > 1 else rel.stem
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
+            for name in names:
+                if layer in above and name.startswith(above[layer]):
+                    bad.append(f"{rel} imports {name}")
+                if rel.as_posix() == "experiments/plots.py" and name == "memgps.experiments.runner":
+                    bad.append(f"{rel} imports {name}")
+    assert not bad, bad

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
-import tomllib
 import types
 import typing
 from collections.abc import Mapping
@@ -38,6 +37,7 @@ from memgps.algorithms.config import (
     TrajOptConfig,
 )
 from memgps.errors import ConfigError
+from memgps.tomlfile import read_toml  # noqa: F401  (part of this module's API)
 from memgps.policies.config import PolicyConfig
 from memgps.tasks.registry import merge
 
@@ -247,22 +247,6 @@ def check_task_options(config: RunConfig) -> None:
     from memgps.tasks.registry import build_task
 
     build_task(config.task, config.task_options)
-
-
-def read_toml(path: str | Path, what: str) -> dict[str, Any]:
-    """Parse a TOML file; every failure is a :class:`ConfigError` naming it."""
-    path = Path(path)
-    if not path.is_file():
-        reason = "is a folder, not a file" if path.is_dir() else "does not exist"
-        raise ConfigError(f"{what} {str(path)!r} {reason}")
-    try:
-        return tomllib.loads(path.read_bytes().decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{what} {str(path)!r} is not UTF-8 text (byte {exc.start}); TOML files must be UTF-8") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{what} {str(path)!r} is not valid TOML: {exc}") from exc
-    except OSError as exc:
-        raise ConfigError(f"{what} {str(path)!r} cannot be read: {exc.strerror or exc}") from exc
 
 
 def save_config(config: RunConfig, path: str | Path) -> None:

@@ -27,7 +27,7 @@ COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
 def plot_run(run_dir: str | Path) -> list[Path]:
     """Draw both figures of ``run_dir``; returns their paths."""
-    from memgps.experiments.runner import ROLLOUTS_FILE, load_results, load_run_config
+    from memgps.experiments.run_folder import ROLLOUTS_FILE, load_results, load_run_config
 
     run_dir = Path(run_dir)
     results = load_results(run_dir)
@@ -217,7 +217,7 @@ def plot_reproduction_traces(by_task: dict, path: Path) -> Path:
     """One row per task, one panel per method: the first seed's noise-free
     traces of every condition at its last iteration (3D traces in the y-z
     side view), with the task's landmarks."""
-    from memgps.experiments.runner import ROLLOUTS_FILE, load_run_config
+    from memgps.experiments.run_folder import ROLLOUTS_FILE, load_run_config
     from memgps.tasks.registry import build_task
 
     tasks = [t for t, runs in by_task.items() if runs]

@@ -20,13 +20,15 @@ The folder counts as holding a run when it has any of ``config.toml``,
 from __future__ import annotations
 
 import errno
+import json
 import fcntl
 import os
 import shutil
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from memgps.errors import RunFolderError
+from memgps.experiments.config import RunConfig, load_config
 
 CONFIG_FILE = "config.toml"
 RESULTS_FILE = "results.json"
@@ -177,3 +179,24 @@ class RunFolder:
                 shutil.rmtree(entry)
             else:
                 entry.unlink()
+
+
+def load_run_config(run_dir: str | Path) -> RunConfig:
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        raise RunFolderError(f"{path} does not exist: is {str(run_dir)!r} a memgps run folder?")
+    return load_config(path)
+
+
+def load_results(run_dir: str | Path) -> dict[str, Any]:
+    """The content of a run folder's ``results.json``; errors name the file."""
+    path = Path(run_dir) / RESULTS_FILE
+    if not path.is_file():
+        raise RunFolderError(f"{path} does not exist: is {str(run_dir)!r} a memgps run folder?")
+    try:
+        results = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RunFolderError(f"{path} is not valid JSON ({exc}); it is damaged (empty or truncated?)") from exc
+    if not isinstance(results, dict) or not isinstance(results.get("iterations"), list):
+        raise RunFolderError(f"{path} is not a memgps results file (no list of iterations)")
+    return results

@@ -49,10 +49,10 @@ from memgps.core.lingauss import LinearGaussianController
 from memgps.core.memory import MemoryLayout, pad_controller
 from memgps.core.state import generator_state, load_tree, save_tree, set_generator_state, write_atomic
 from memgps.errors import RunFolderError
-from memgps.experiments.config import RunConfig, load_config, save_config, to_dict, with_added_settings
+from memgps.experiments.config import RunConfig, save_config, to_dict, with_added_settings
 from memgps.experiments.diagnostics import iteration_diagnostics
 from memgps.experiments.evaluation import TrainedPolicy
-from memgps.experiments.run_folder import (  # noqa: F401  (the file names are part of this module's API)
+from memgps.experiments.run_folder import (  # noqa: F401  (file names and loaders are part of this module's API)
     CHECKPOINT_FILE,
     CONFIG_FILE,
     POLICY_FILE,
@@ -60,6 +60,8 @@ from memgps.experiments.run_folder import (  # noqa: F401  (the file names are p
     RESULTS_FILE,
     ROLLOUTS_FILE,
     RunFolder,
+    load_results,
+    load_run_config,
 )
 from memgps.experiments.signals import deferred_stop, signals_interrupt
 from memgps.sampling import SampleBatch, run_augmented, run_policy, sample_policy, sample_teachers
@@ -219,13 +221,6 @@ def train(
 def resume(out_dir: str | Path, *, progress: bool = True, plots: bool = True) -> dict[str, Any]:
     """Continue the run in ``out_dir`` with its own ``config.toml``."""
     return train(load_run_config(out_dir), out_dir, progress=progress, plots=plots, resume=True)
-
-
-def load_run_config(run_dir: str | Path) -> RunConfig:
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.is_file():
-        raise RunFolderError(f"{path} does not exist: is {str(run_dir)!r} a memgps run folder?")
-    return load_config(path)
 
 
 @contextmanager
@@ -546,20 +541,6 @@ def _progress_csv(results: dict) -> str:
 # --------------------------------------------------------------------------- #
 # Reading runs back
 # --------------------------------------------------------------------------- #
-def load_results(run_dir: str | Path) -> dict[str, Any]:
-    """The content of a run folder's ``results.json``; errors name the file."""
-    path = Path(run_dir) / RESULTS_FILE
-    if not path.is_file():
-        raise RunFolderError(f"{path} does not exist: is {str(run_dir)!r} a memgps run folder?")
-    try:
-        results = json.loads(path.read_bytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise RunFolderError(f"{path} is not valid JSON ({exc}); it is damaged (empty or truncated?)") from exc
-    if not isinstance(results, dict) or not isinstance(results.get("iterations"), list):
-        raise RunFolderError(f"{path} is not a memgps results file (no list of iterations)")
-    return results
-
-
 def load_policy(run_dir: str | Path) -> TrainedPolicy:
     """The trained policy of a run folder, ready for
     :func:`~memgps.experiments.evaluation.rollout_policy_in_env`."""

@@ -132,6 +132,7 @@ from memgps.core.costs import ActionCost, Cost, CostSum, Penalty, PointCost, Ram
 from memgps.core.initialization import init_lqr, init_pd  # noqa: E402
 from memgps.core.lingauss import LinearGaussianController  # noqa: E402
 from memgps.errors import ConfigError  # noqa: E402
+from memgps.tomlfile import read_toml  # noqa: E402
 from memgps.tasks.base import Task  # noqa: E402
 from memgps.tasks.env import TaskEnv  # noqa: E402
 
@@ -406,8 +407,6 @@ class MujocoTask(Task):
     """
 
     def __init__(self, file: str | os.PathLike, nthread: int | None = None):
-        from memgps.experiments.config import read_toml
-
         path = Path(file).expanduser().resolve()
         self.file = str(path)
         source = repr(str(file))
