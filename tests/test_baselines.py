@@ -240,6 +240,19 @@ def test_reproduce_on_a_tiny_setting(tmp_path, toml_file, capsys):
     assert cli_main(["reproduce", "--methods", "gru", "--out", str(out)]) == 2
 
 
+def test_a_second_reproduction_in_the_same_folder_adds_its_tasks(tmp_path):
+    from memgps.experiments.reproduce import MANIFEST_FILE, _tasks_already_in
+
+    methods = [{"label": "memory", "method": "memory", "overrides": {}}]
+    (tmp_path / MANIFEST_FILE).write_text(json.dumps({"tasks": ["nav2d", "peg_sort"], "methods": methods, "seeds": [0, 1]}))
+    assert _tasks_already_in(tmp_path, {"tasks": ["cubby"], "methods": methods, "seeds": [0, 1]}) == ["nav2d", "peg_sort"]
+    # other seeds or methods: a new reproduction, the earlier tasks are not claimed
+    assert _tasks_already_in(tmp_path, {"tasks": ["cubby"], "methods": methods, "seeds": [0]}) == []
+    assert _tasks_already_in(tmp_path, {"tasks": ["cubby"], "methods": [], "seeds": [0, 1]}) == []
+    (tmp_path / MANIFEST_FILE).write_text("{damaged")
+    assert _tasks_already_in(tmp_path, {"tasks": ["cubby"], "methods": methods, "seeds": [0, 1]}) == []
+
+
 def test_run_folders_from_before_the_new_settings_still_load_and_resume(tmp_path, monkeypatch):
     from memgps.core.state import load_tree, save_tree
 

@@ -123,11 +123,28 @@ def run_reproduction(
         "methods": [{"label": v.label, "method": v.method, "overrides": dict(v.overrides)} for v in variants],
         "seeds": [int(s) for s in seeds],
     }
+    earlier = _tasks_already_in(out, manifest)
+    manifest["tasks"] = earlier + [t for t in manifest["tasks"] if t not in earlier]
     (out / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1))
     rows = run_jobs(jobs, workers=workers, backend=backend, progress=progress)
     failed = [{"run_dir": r["run_dir"], "status": r["status"], "error": r.get("error")}
               for r in rows if r["status"] != "complete"]
     return report(out, failed)
+
+
+def _tasks_already_in(out: Path, manifest: dict[str, Any]) -> list[str]:
+    """The tasks of the folder's earlier reproduction if it had the same
+    methods and seeds: a second call with other ``tasks`` adds them to the
+    folder (its report covers all), rather than hiding the earlier ones."""
+    path = out / MANIFEST_FILE
+    if not path.is_file():
+        return []
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return []
+    same = isinstance(old, dict) and old.get("methods") == manifest["methods"] and old.get("seeds") == manifest["seeds"]
+    return [t for t in old.get("tasks", []) if isinstance(t, str)] if same else []
 
 
 # --------------------------------------------------------------------------- #
