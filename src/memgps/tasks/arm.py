@@ -86,6 +86,7 @@ import mujoco.batch  # noqa: E402
 import numpy as np  # noqa: E402
 
 from memgps.core.costs import ActionCost, CostSum, Penalty, PointCost, Ramp  # noqa: E402
+from memgps.core.initialization import init_lqr  # noqa: E402
 from memgps.tasks.base import BatchedSystem  # noqa: E402
 
 __all__ = [
@@ -686,3 +687,12 @@ def points_task_cost(config, target: np.ndarray, points_key: str, jacobian_key: 
     )
     action = ActionCost(weights=np.asarray(c.action_weights, dtype=float))
     return CostSum(terms=(running, final, action))
+
+
+def initial_teacher(x0: np.ndarray, action_dim: int, horizon: int, dt: float, init_var: float):
+    """The arm tasks' initial teacher (the reference peg example's):
+    ``init_lqr`` holding ``x0`` on a double-integrator guess with gains
+    ``1 / PR2_GAINS`` (stiffness 1, velocity stiffness 0.5, final weight 50),
+    exploration variance at most ``init_var``."""
+    return init_lqr(x0, action_dim, horizon, dt, init_var=init_var, stiffness=1.0, stiffness_vel=0.5,
+                    final_weight=50.0, init_gains=1.0 / PR2_GAINS)

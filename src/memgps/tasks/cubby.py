@@ -103,7 +103,6 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from memgps.core.costs import Cost  # noqa: E402
-from memgps.core.initialization import init_lqr  # noqa: E402
 from memgps.core.lingauss import LinearGaussianController  # noqa: E402
 from memgps.tasks.arm import JOINT_NAMES, PR2_GAINS, PointsArmSystem  # noqa: E402
 from memgps.tasks.base import Task  # noqa: E402
@@ -563,21 +562,10 @@ class CubbyTask(Task):
         }
 
     def initial_controller(self, condition: int) -> LinearGaussianController:
-        """peg_sort's initial teacher: ``init_lqr`` holding ``x0`` on a
-        double-integrator guess with gains ``1 / PR2_GAINS`` (stiffness 1,
-        velocity stiffness 0.5, final weight 50), exploration variance at most
-        :attr:`initial_action_var`."""
-        return init_lqr(
-            self.initial_state(condition),
-            self.action_dim,
-            self.horizon,
-            self.dt,
-            init_var=self.initial_action_var,
-            stiffness=1.0,
-            stiffness_vel=0.5,
-            final_weight=50.0,
-            init_gains=1.0 / PR2_GAINS,
-        )
+        """The arm tasks' initial teacher (:func:`memgps.tasks.arm.initial_teacher`),
+        exploration variance at most :attr:`initial_action_var`."""
+        return arm.initial_teacher(self.initial_state(condition), self.action_dim, self.horizon, self.dt,
+                                   self.initial_action_var)
 
     # ------------------------------------------------------------ helpers
     def _check_condition(self, condition: int) -> None:
