@@ -3,7 +3,8 @@
 Measured in one invocation, for this tree's ``memgps`` (``new``) and for a
 baseline source tree (``base``, default ``/tmp/base12/src``, a ``git worktree``
 of commit bd0abdd), each run in a fresh subprocess with ``PYTHONPATH`` set to
-that tree's ``src`` and one BLAS/OpenMP/torch thread:
+that tree's ``src``, one BLAS/OpenMP/torch thread and one simulation thread
+(``MEMGPS_SIM_THREADS=1``, what each of a 2-worker sweep's runs gets):
 
 * **runs**: a full nav2d and a full peg_sort memory run (the tasks' default
   settings, seed 0 and 1), two runs of the same code started together (2
@@ -73,6 +74,9 @@ def _env(src: Path) -> dict:
     env["PYTHONPATH"] = str(src)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         env[var] = "1"
+    # The two runs of a pair share the 2 cores as two sweep workers do, and a
+    # sweep gives each worker one simulation thread (bd0abdd ignores this).
+    env["MEMGPS_SIM_THREADS"] = "1"
     return env
 
 

@@ -174,3 +174,25 @@ def test_default_gl_backend(monkeypatch):
     assert arm._default_gl_backend() is None and "MUJOCO_GL" not in os.environ
     monkeypatch.setattr(arm.sys, "platform", "darwin")
     assert arm._default_gl_backend() is None
+
+
+def test_simulation_threads_follow_the_batch_size_and_the_environment_cap(monkeypatch):
+    from memgps.experiments.sweep import SIM_THREADS_ENV, worker_sim_threads
+    from memgps.tasks import arm
+
+    assert SIM_THREADS_ENV == arm.SIM_THREADS_ENV
+    monkeypatch.delenv(arm.SIM_THREADS_ENV, raising=False)
+    assert arm.default_nthread(2) == 1
+    uncapped = arm.default_nthread(1000)
+    assert uncapped >= 1
+    monkeypatch.setenv(arm.SIM_THREADS_ENV, "1")
+    assert arm.default_nthread(1000) == 1
+    monkeypatch.setenv(arm.SIM_THREADS_ENV, "0")
+    with pytest.raises(ValueError, match="MEMGPS_SIM_THREADS must be >= 1"):
+        arm.default_nthread(10)
+    monkeypatch.setenv(arm.SIM_THREADS_ENV, "two")
+    with pytest.raises(ValueError, match="whole number"):
+        arm.default_nthread(10)
+    # a sweep's workers split the CPUs between them
+    assert worker_sim_threads(1) == uncapped  # all the CPUs
+    assert worker_sim_threads(10**6) == 1

@@ -163,7 +163,8 @@ def test_fast_gradient_trains_the_same_network_up_to_round_off(batch_size):
     fused = gaussian._FusedTraining(slow.net, slow.optimizer, fast=True)
     xg, tg, Wg = fused._group_rows(x, t, W)
     assert fused.groups is not None and fused.groups[1] == S
-    fused._gradient(xg, tg, Wg)
+    fused._hidden = [np.ones((S * T, n + 1)) for n in (12, 8)]
+    fused._gradient_folded(np.concatenate([xg, np.ones((S * T, 1))], axis=1), tg, Wg)
     _, want = slow.net.forward_backward(x, lambda out: _loss_and_grad(out, t, W))
     for a, b in zip(fused.g, want, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)

@@ -19,7 +19,6 @@ controllers and fitted dynamics) and for NumPy generators.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import os
 import zipfile
@@ -107,9 +106,13 @@ def save_tree(path: str | Path, tree: Any) -> None:
     # allow_nan: NaN and inf are valid state (e.g. an unset bracket); Python's
     # JSON reads them back.
     text = json.dumps(structure, allow_nan=True)
-    buf = io.BytesIO()
-    np.savez(buf, **{TREE_MEMBER: np.frombuffer(text.encode(), dtype=np.uint8)}, **arrays)
-    write_atomic(path, buf.getvalue())
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    # Straight to the temporary file (no in-memory copy of a checkpoint of
+    # tens of MB), then the rename, as in write_atomic.
+    with open(tmp, "wb") as file:
+        np.savez(file, **{TREE_MEMBER: np.frombuffer(text.encode(), dtype=np.uint8)}, **arrays)
+    os.replace(tmp, path)
 
 
 def load_tree(path: str | Path) -> Any:

@@ -256,9 +256,24 @@ PARENT_POLL_S = 0.5
 ORPHAN_GRACE_S = 60.0
 
 
-def _worker_init(parent_pid: int) -> None:
+SIM_THREADS_ENV = "MEMGPS_SIM_THREADS"  # read by memgps.tasks.arm.default_nthread
+
+
+def worker_sim_threads(workers: int) -> int:
+    """Simulation threads per run when ``workers`` runs share the CPUs."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, cpus // max(1, workers))
+
+
+def _worker_init(parent_pid: int, sim_threads: int) -> None:
     """Pool worker start-up: leave Ctrl-C to the sweep process (which stops
-    the workers with SIGTERM), and watch for the sweep process dying."""
+    the workers with SIGTERM), watch for the sweep process dying, and cap
+    the runs' simulation threads at this worker's share of the CPUs (unless
+    the user set ``$MEMGPS_SIM_THREADS``)."""
+    os.environ.setdefault(SIM_THREADS_ENV, str(sim_threads))
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _IN_POOL.set()
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True, name="memgps-watch-parent").start()
@@ -284,7 +299,8 @@ def _run_local(jobs: list[tuple[dict, str, str]], workers: int, progress: bool =
     rows = []
     # "spawn": fresh interpreters, so no thread pools or RNG state leak across runs.
     pool = ProcessPoolExecutor(
-        max_workers=max(1, workers), mp_context=get_context("spawn"), initializer=_worker_init, initargs=(os.getpid(),)
+        max_workers=max(1, workers), mp_context=get_context("spawn"), initializer=_worker_init,
+        initargs=(os.getpid(), worker_sim_threads(workers)),
     )
     futures = {pool.submit(_run_one, cfg, run_dir, mode): (cfg, run_dir) for cfg, run_dir, mode in jobs}
     stopped = False

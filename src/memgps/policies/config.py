@@ -44,11 +44,13 @@ class PolicyConfig:
         fast_gradient: feedforward MLP training: compute each Adam step's
             gradient with the sums reassociated (off by default; the same
             gradient up to round-off, not bit for bit, so a run's result
-            differs from the default's as a different seed's would): the bias
-            gradients as one matrix-vector product, and, in full-batch steps,
-            the weighted residuals ``w_i P_i d_i`` of the rows that share a
+            differs from the default's as a different seed's would): each
+            layer's bias folded into its weights (one product per layer and
+            per gradient), ``w_i P_i d_i`` as a row-vector product, and, in
+            full-batch steps, the residuals of the rows that share a
             precision matrix and weight (BADMM's samples of one condition at
-            one time step) as one matrix product per group.
+            one time step) as one matrix product per group. About 1.6x faster
+            training on nav2d, 1.1-1.2x on peg_sort.
     """
 
     hidden_sizes: tuple[int, ...] = (40, 40)

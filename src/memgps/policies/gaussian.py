@@ -161,16 +161,17 @@ class _FusedTraining:
     are written back in place.
 
     With ``fast`` (``PolicyConfig.fast_gradient``) the gradient's sums are
-    reassociated (same gradient up to round-off): bias gradients are a
-    matrix-vector product with ones, and a full batch whose rows fall into
-    groups of equal size sharing a weighted precision ``W_i`` is reordered
-    group by group, each group's ``W d`` one matrix product.
+    reassociated (same gradient up to round-off): each layer's bias is folded
+    into its weights (the input carries a column of ones), so a layer and its
+    gradient are one product each; ``W_i d_i`` is the row-vector product
+    ``d_i^T W_i^T``; and a full batch whose rows fall into groups of equal
+    size sharing a weighted precision ``W_i`` is reordered group by group,
+    each group's ``W d`` one matrix product.
     """
 
     def __init__(self, net: MLP, optimizer: Adam, fast: bool = False):
         self.net, self.optimizer, self.fast = net, optimizer, fast
         self.groups = None  # (unique W (U, A, A), rows per group) in fast full-batch mode
-        self._ones = None
         shapes = [p.shape for p in net.params]
         sizes = [int(np.prod(s)) for s in shapes]
         offsets = np.concatenate([[0], np.cumsum(sizes)])
@@ -186,15 +187,31 @@ class _FusedTraining:
         for mine, src in ((self.p, net.params), (self.m, optimizer.m), (self.v, optimizer.v)):
             for a, b in zip(mine, src):
                 a[...] = b
+        if fast:
+            # Each layer's weights and bias are adjacent in the flat vector, so
+            # [W; b] is one (in + 1, out) view: with a column of ones appended
+            # to its input, a layer is one product, and so is its gradient.
+            aug = [(a, (s[0] + 1, s[1])) for a, s in zip(offsets[:-1:2], shapes[::2])]
+            self.p_aug = [self.flat_p[a : a + r * c].reshape(r, c) for a, (r, c) in aug]
+            self.g_aug = [self.flat_g[a : a + r * c].reshape(r, c) for a, (r, c) in aug]
+            self._hidden = None
 
     def run(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
         K = x.shape[0]
         full = B == K
         perm = rng.permutation(K)  # drawn for full batches too, as every version has
         pos = 0
+        gradient = self._gradient
         if self.fast:
+            gradient = self._gradient_folded
             if full:
                 x, target, W = self._group_rows(x, target, W)
+            if self.groups is None:
+                # W_i d_i as the row-vector product d_i^T W_i^T: the same sums,
+                # several times faster in NumPy's batched matmul at these sizes.
+                W = np.ascontiguousarray(W.swapaxes(1, 2))
+            x = np.concatenate([x, np.ones((K, 1))], axis=1)
+            self._hidden = [np.ones((B, Wa.shape[1] + 1)) for Wa in self.p_aug[:-1]]  # last column stays 1
         if not full:
             xs, ts, Ws = x[perm], target[perm], W[perm]
         for _ in range(iterations):
@@ -207,7 +224,7 @@ class _FusedTraining:
                     xs, ts, Ws = x[perm], target[perm], W[perm]
                 xb, tb, Wb = xs[pos : pos + B], ts[pos : pos + B], Ws[pos : pos + B]
                 pos += B
-            self._gradient(xb, tb, Wb)
+            gradient(xb, tb, Wb)
             self._adam_step()
         for dst, src in ((self.net.params, self.p), (self.optimizer.m, self.m), (self.optimizer.v, self.v)):
             for a, b in zip(dst, src):
@@ -238,26 +255,41 @@ class _FusedTraining:
                 np.maximum(x, 0.0, out=x)
             activations.append(x)
         d = x - target
-        if self.groups is not None:
-            WT, n = self.groups  # (W d)^T = d^T W^T, group by group
-            K, A = d.shape
-            g = np.matmul(d.reshape(-1, n, A), WT).reshape(K, A)
-        else:
-            g = (W @ d[:, :, None])[:, :, 0]
+        g = (W @ d[:, :, None])[:, :, 0]
         g /= len(d)
-        fast = self.fast
-        if fast and (self._ones is None or len(self._ones) != len(d)):
-            self._ones = np.ones(len(d))
         for i in range(last, -1, -1):
             if i < last:
                 g *= activations[i + 1] > 0.0
             np.matmul(activations[i].T, g, out=grads[2 * i])
-            if fast:
-                np.matmul(self._ones, g, out=grads[2 * i + 1])
-            else:
-                np.sum(g, axis=0, out=grads[2 * i + 1])
+            np.sum(g, axis=0, out=grads[2 * i + 1])
             if i > 0:
                 g = g @ p[2 * i].T
+
+    def _gradient_folded(self, x, target, W) -> None:
+        """Fast mode: the gradient into ``flat_g`` with the biases folded into
+        the weights (``x`` carries a column of ones, see :meth:`__init__`)."""
+        p, g_aug, hidden = self.p_aug, self.g_aug, self._hidden
+        activations = [x]
+        for Wa, h in zip(p[:-1], hidden):
+            z = h[:, :-1]
+            np.matmul(x, Wa, out=z)
+            np.maximum(z, 0.0, out=z)
+            activations.append(h)
+            x = h
+        d = x @ p[-1]
+        d -= target
+        if self.groups is not None:
+            WT, n = self.groups  # (W d)^T = d^T W^T, group by group
+            K, A = d.shape
+            g = np.matmul(d.reshape(-1, n, A), WT).reshape(K, A)
+        else:  # W holds W_i^T (see run)
+            g = np.matmul(d[:, None, :], W)[:, 0, :]
+        g /= len(d)
+        for i in range(len(p) - 1, -1, -1):
+            np.matmul(activations[i].T, g, out=g_aug[i])
+            if i > 0:
+                g = g @ p[i][:-1].T
+                g *= activations[i][:, :-1] > 0.0
 
     def _adam_step(self) -> None:
         opt = self.optimizer

@@ -130,12 +130,27 @@ _DIVERGENCE_WARNINGS = slice(mujoco.mjtWarning.mjWARN_BADQPOS.value, mujoco.mjtW
 _COPIES_PER_THREAD = 5
 
 
+SIM_THREADS_ENV = "MEMGPS_SIM_THREADS"
+"""Environment variable: at most this many threads per batch (unset: the
+usable CPUs). ``memgps sweep`` sets it to ``CPUs // workers`` in its workers,
+so that parallel runs do not oversubscribe the cores."""
+
+
 def default_nthread(batch_size: int) -> int:
-    """Threads for a batch of ``batch_size`` copies: ``B // 5``, within [1, CPUs]."""
+    """Threads for a batch of ``batch_size`` copies: ``B // 5``, within [1, CPUs]
+    (or within [1, ``$MEMGPS_SIM_THREADS``] when that is set)."""
     try:
         cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         cpus = os.cpu_count() or 1
+    cap = os.environ.get(SIM_THREADS_ENV)
+    if cap:
+        try:
+            cpus = int(cap)
+        except ValueError:
+            raise ValueError(f"${SIM_THREADS_ENV} must be a whole number of threads; got {cap!r}") from None
+        if cpus < 1:
+            raise ValueError(f"${SIM_THREADS_ENV} must be >= 1; got {cap!r}")
     return max(1, min(cpus, batch_size // _COPIES_PER_THREAD))
 
 
