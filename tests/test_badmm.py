@@ -170,7 +170,9 @@ def test_nu_is_floored_at_1e_12_and_capped():
 
 
 def test_dual_gradient_update():
-    algorithm, _, _ = make_algorithm({"policy_weight_update": "dual_gradient", "policy_weight_step": 0.5})
+    algorithm, _, _ = make_algorithm(
+        {"policy_weight_update": "dual_gradient", "policy_weight_step": 0.5, "max_policy_weight": 1e6}
+    )
     algorithm.nu = np.full((4, 40), 0.1)
     kl = np.random.default_rng(0).uniform(0, 1, size=(4, 40))
     np.testing.assert_allclose(algorithm._updated_nu(kl), 0.1 + 0.5 * kl)
@@ -245,3 +247,13 @@ def test_badmm_step_rule_reacts_to_the_new_local_model():
     worse = dataclasses.replace(prev.cost, cc=prev.cost.cc + 1e6)
     algorithm.adapt_step_size(worse, prev.dynamics, prev.policy)
     np.testing.assert_allclose(algorithm.step_mult, np.maximum(0.1 * start, algorithm.trajopt.min_step_mult))
+
+
+def test_nu_is_capped_by_default_except_on_cubby():
+    """The cap of docs/robustness.md (0.3) is the default; cubby, tuned
+    without it, keeps nu uncapped."""
+    from memgps.experiments.config import resolve
+
+    assert resolve({"task": "nav2d"}).badmm.max_policy_weight == 0.3
+    assert resolve({"task": "peg_sort"}).badmm.max_policy_weight == 0.3
+    assert resolve({"task": "cubby"}).badmm.max_policy_weight == 1e6

@@ -209,7 +209,14 @@ class BADMMConfig:
         exp_step_increase, exp_step_decrease: factors of ``"exp_step"``.
         exp_step_upper: ``nu_t`` grows where ``KL_t >= mean + exp_step_upper * std``.
         exp_step_lower: ``nu_t`` shrinks where ``KL_t < mean - exp_step_lower * std``.
-        max_policy_weight: ``nu_t`` is capped here (keeps the dual search well posed).
+        max_policy_weight: ``nu_t`` is capped here. The ``"exp_step"`` rule
+            compares each step's KL with the others', so it keeps doubling
+            some ``nu_t`` whatever their level: uncapped, a condition's mean
+            ``nu`` grew from 0.01 to 1-80 over a run, tying its teachers to the
+            policy's errors, and policies lost conditions they had solved.
+            0.3 (chosen on nav2d tuning seeds, docs/robustness.md) lets ``nu``
+            grow 30-fold from its start; the reference has no cap (1e6
+            here restores that).
         ent_reg_schedule: the policy's variance penalty, interpolated
             log-linearly over the run (one value: constant).
         target_mean_correction: how the multipliers shift the policy's
@@ -241,7 +248,7 @@ class BADMMConfig:
     exp_step_decrease: float = 0.5
     exp_step_upper: float = 0.5
     exp_step_lower: float = 1.0
-    max_policy_weight: float = 1e6
+    max_policy_weight: float = 0.3
     ent_reg_schedule: tuple[float, ...] = (1e-3, 1e-3, 1e-2, 1e-1)
     target_mean_correction: Literal["exact", "reference"] = "exact"
     policy_averaging: float = 0.7

@@ -190,10 +190,12 @@ register_task(
         "object and slot cued at the first step only (MuJoCo)",
         # Tuned on seeds 0-4 only (docs/tasks/cubby.md): memory writes cost
         # 0.03 (nav2d's), and the delivered policy averages over ~7 iterations.
+        # nu stays uncapped, as when it was tuned: the cap of the other tasks
+        # (0.3) gave 2 stable runs of 5 on seeds 0-4 against 3.
         defaults={
             "iterations": 20,
             "memory": {"dim": 7, "action_cost": 0.03},
-            "badmm": {"policy_averaging": 0.85},
+            "badmm": {"policy_averaging": 0.85, "max_policy_weight": 1e6},
             "policy": {"hidden_sizes": [40, 40]},
         },
         method_defaults={
