@@ -2,6 +2,7 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -31,8 +32,15 @@ def memgps_command() -> list[str]:
     return [str(script)] if script.is_file() else [sys.executable, "-m", "memgps.experiments.cli"]
 
 
+def _default_ctrl_c() -> None:
+    # A shell without job control starts background commands with SIGINT
+    # ignored, and the ignoring is inherited: the tests that send Ctrl-C
+    # would then wait forever. The child gets Ctrl-C's default back.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def memgps_process(*args: str, **kwargs) -> subprocess.Popen:
-    """``memgps ARGS`` in a fresh process."""
+    """``memgps ARGS`` in a fresh process (Ctrl-C not ignored)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
         [*memgps_command(), *args],
@@ -40,6 +48,7 @@ def memgps_process(*args: str, **kwargs) -> subprocess.Popen:
         stderr=subprocess.PIPE,
         text=True,
         env=env,
+        preexec_fn=_default_ctrl_c,
         **kwargs,
     )
 
