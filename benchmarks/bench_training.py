@@ -7,7 +7,7 @@ that tree's ``src``, one BLAS/OpenMP/torch thread and one simulation thread
 (``MEMGPS_SIM_THREADS=1``, what each of a 2-worker sweep's runs gets):
 
 * **runs**: a full nav2d and a full peg_sort memory run (the tasks' default
-  settings, seed 0 and 1), two runs of the same code started together (2
+  settings at 20 iterations, ``--iterations``; seed 0 and 1), two runs of the same code started together (2
   runs in parallel on the 2 cores, as a sweep runs them). Per run: the
   process's wall seconds (start-up and imports included), the run's own
   ``wall_s`` and its per-phase seconds from ``results.json``'s ``timing_s``
@@ -84,11 +84,17 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
+ITERATIONS = 20
+"""Outer iterations of every measured run: the task defaults when issue 12 set
+its bars (nav2d and peg_sort now default to 30, docs/robustness.md), so both
+versions run the same work; ``--iterations`` changes it."""
+
+
 def _start_run(src: Path, task: str, seed: int, workdir: Path):
     out = workdir / f"{task}-{seed}"
     calls = workdir / f"{task}-{seed}-calls.json"
     cmd = [sys.executable, "-c", DRIVER, str(calls), "train", "--task", task, "--method", "memory",
-           "--seed", str(seed), "--out", str(out), "--no-progress", "--no-plots"]
+           "--seed", str(seed), "--out", str(out), "--no-progress", "--no-plots", "--iterations", str(ITERATIONS)]
     proc = subprocess.Popen(cmd, env=_env(src), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     return proc, out, calls, time.perf_counter()
 
@@ -121,7 +127,8 @@ def measure_pair(src: Path, task: str) -> list[dict]:
 def measure_sweep(src: Path, seeds: str, workers: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
         cmd = [sys.executable, "-m", "memgps.experiments.cli", "sweep", "--task", "nav2d", "--methods", "memory",
-               "--seeds", seeds, "--workers", str(workers), "--out", str(Path(tmp) / "sweep")]
+               "--seeds", seeds, "--workers", str(workers), "--out", str(Path(tmp) / "sweep"),
+               "--iterations", str(ITERATIONS)]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, env=_env(src), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         wall = time.perf_counter() - t0
@@ -161,13 +168,18 @@ def main() -> None:
     parser.add_argument("--skip-sweep", action="store_true")
     parser.add_argument("--sweep-seeds", default="0-9")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--iterations", type=int, default=ITERATIONS,
+                        help="outer iterations of every run (default 20, issue 12's setting)")
     args = parser.parse_args()
+    global ITERATIONS
+    ITERATIONS = args.iterations
     versions = {"new": NEW_SRC, "base": Path(args.base_src)}
     report: dict = {
         "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "load_before": _load(),
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
         "repeats": args.repeats,
+        "iterations": ITERATIONS,
         "base_src": str(versions["base"]),
     }
     tasks = ["nav2d"] + ([] if args.skip_peg else ["peg_sort"])

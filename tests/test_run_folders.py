@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import finished_iterations, memgps_process, read_results, wait_for
+from conftest import finish, finished_iterations, memgps_process, read_results, wait_for
 
 import memgps
 from memgps.errors import RunFolderError
@@ -168,7 +168,7 @@ def test_sigterm_marks_the_run_interrupted_and_draws_the_plots(tmp_path):
     proc = memgps_process("train", *TRAJOPT, "--iterations", "100000", "--out", str(out))
     wait_for(lambda: finished_iterations(out) >= 1)
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
+    _, err = finish(proc, 60)
     assert proc.returncode == 128 + signal.SIGTERM
     assert "Traceback" not in err and f"continue with: memgps train --resume {out}" in err
     results = read_results(out)
@@ -182,7 +182,7 @@ def test_ctrl_c_early_gives_no_traceback_and_no_missing_file(tmp_path):
         proc = memgps_process("train", *TRAJOPT, "--iterations", "100000", "--out", str(out))
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        _, err = finish(proc, 60)
         assert proc.returncode == 130, err
         assert "Traceback" not in err
         if "results.json" in err:

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import finished_iterations, memgps_process, numbers, read_results, wait_for
+from conftest import finish, finished_iterations, memgps_process, numbers, read_results, wait_for
 
 from memgps.algorithms.badmm import BADMMAlgorithm
 from memgps.algorithms.local_models import layout_for
@@ -278,7 +278,7 @@ def kill_and_resume(tmp_path, overrides: dict, min_iterations: int, seed: int) -
         proc.communicate()
     killed_at = finished_iterations(out)
     resume = memgps_process("train", "--resume", str(out), "--no-progress", "--no-plots")
-    stdout, stderr = resume.communicate(timeout=600)
+    stdout, stderr = finish(resume, 600)
     assert resume.returncode == 0, stderr
     return {"results": read_results(out), "killed_at": killed_at, "was_running": proc.returncode == -signal.SIGKILL}
 

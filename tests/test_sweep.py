@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import finished_iterations, memgps_process, numbers, read_results, wait_for
+from conftest import finish, finished_iterations, memgps_process, numbers, read_results, wait_for
 
 from memgps.experiments import runner
 from memgps.experiments.cli import main as cli_main
@@ -114,7 +114,7 @@ def test_stopping_the_sweep_process_stops_its_workers(tmp_path, sig):
     workers = _workers_of(proc.pid)
     assert len(workers) >= 2
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
+    _, err = finish(proc, 60)
     if sig == signal.SIGTERM:
         assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in err
     wait_for(lambda: not any(_running(w) for w in workers), timeout=30)

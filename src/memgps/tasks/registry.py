@@ -147,8 +147,11 @@ register_task(
         factory="memgps.tasks.nav2d:Nav2DTask",
         description="2D navigation to a target and back to the unobserved start (needs memory)",
         random_conditions="memgps.tasks.nav2d:random_conditions",
+        # 30 iterations, not 20: with nu capped, runs no longer lose solved
+        # conditions late, so the extra iterations turn late runs into
+        # stable ones (docs/robustness.md, measured on tuning seeds).
         defaults={
-            "iterations": 20,
+            "iterations": 30,
             "trajopt": {"kl_step": 0.5},
             "sampling": {"smooth_noise_sigma": 0.0},
             "memory": {"dim": 4, "action_cost": 0.03, "initial_action_var": 0.01},
@@ -171,7 +174,7 @@ register_task(
         description="7-DOF arm sorting a peg into the hole cued at the first step only (MuJoCo)",
         random_conditions="memgps.tasks.peg_sort:random_conditions",
         defaults={
-            "iterations": 20,
+            "iterations": 30,  # as nav2d's (docs/robustness.md)
             "memory": {"dim": 7},
             "policy": {"hidden_sizes": [40, 40]},
         },
