@@ -85,16 +85,20 @@ import mujoco  # noqa: E402
 import mujoco.batch  # noqa: E402
 import numpy as np  # noqa: E402
 
-from memgps.core.costs import ActionCost, CostSum, Penalty, PointCost, Ramp  # noqa: E402
+from memgps.core.costs import ActionCost, Cost, CostSum, Penalty, PointCost, Ramp  # noqa: E402
 from memgps.core.initialization import init_lqr  # noqa: E402
-from memgps.tasks.base import BatchedSystem  # noqa: E402
+from memgps.core.lingauss import LinearGaussianController  # noqa: E402
+from memgps.tasks.base import BatchedSystem, Task  # noqa: E402
+from memgps.tasks.env import TaskEnv  # noqa: E402
 
 __all__ = [
     "ARM_XML",
     "ArmPhysics",
+    "ArmTaskEnv",
     "JOINT_NAMES",
     "PR2_GAINS",
     "PointsArmSystem",
+    "TwoPointArmTask",
     "asset_path",
     "build_mjcf",
     "check_arm_model",
@@ -711,3 +715,78 @@ def initial_teacher(x0: np.ndarray, action_dim: int, horizon: int, dt: float, in
     exploration variance at most ``init_var``."""
     return init_lqr(x0, action_dim, horizon, dt, init_var=init_var, stiffness=1.0, stiffness_vel=0.5,
                     final_weight=50.0, init_gains=1.0 / PR2_GAINS)
+
+
+# --------------------------------------------------------------------------- #
+# Tasks that track two points on the arm (peg_sort, cubby)
+# --------------------------------------------------------------------------- #
+NUM_JOINTS = 7
+SUBSTEPS = 5
+"""Physics steps per control step."""
+HORIZON = 100
+
+# Layout of x: [q, qdot, p_bottom, p_top, v_bottom, v_top].
+Q = slice(0, 7)
+QDOT = slice(7, 14)
+POINTS = slice(14, 20)
+POINT_VELOCITIES = slice(20, 26)
+BOTTOM = slice(14, 17)
+TOP = slice(17, 20)
+STATE_DIM = 26
+
+
+class TwoPointArmTask(Task):
+    """What the tasks tracking two points on the arm share: the state layout
+    above, the joint-angle start, the torque bounds, the initial teachers.
+
+    A subclass calls :meth:`_set_arm` in its constructor and sets
+    ``initial_action_var``, ``_x0`` (the start, every condition) and
+    ``_costs`` (one per condition).
+    """
+
+    horizon = HORIZON
+    state_dim = STATE_DIM
+    action_dim = NUM_JOINTS
+
+    def _set_arm(self, model: mujoco.MjModel, initial_qpos, default_qpos: np.ndarray, nthread: int | None) -> None:
+        """``model``'s control step and torque bounds; the start ``initial_qpos``
+        (None: ``default_qpos``), checked."""
+        self.model = model
+        self.dt = SUBSTEPS * float(model.opt.timestep)
+        q0 = default_qpos if initial_qpos is None else np.asarray(initial_qpos, dtype=float)
+        if q0.shape != (NUM_JOINTS,) or not np.all(np.isfinite(q0)):
+            raise ValueError(f"initial_qpos must be 7 finite joint angles; got {initial_qpos!r}")
+        self.initial_qpos = q0.copy()
+        self.initial_qpos.flags.writeable = False
+        self.nthread = nthread
+        self.action_low = model.actuator_ctrlrange[:, 0].copy()
+        self.action_high = model.actuator_ctrlrange[:, 1].copy()
+
+    def initial_state(self, condition: int) -> np.ndarray:
+        self._check_condition(condition)
+        return self._x0.copy()
+
+    def cost(self, condition: int) -> Cost:
+        self._check_condition(condition)
+        return self._costs[condition]
+
+    def initial_controller(self, condition: int) -> LinearGaussianController:
+        """The arm tasks' initial teacher (:func:`initial_teacher`), exploration
+        variance at most :attr:`initial_action_var`."""
+        return initial_teacher(self.initial_state(condition), self.action_dim, self.horizon, self.dt,
+                               self.initial_action_var)
+
+
+class ArmTaskEnv(TaskEnv):
+    """Gymnasium view of an arm task (``B = 1``), rendering ``width x height``
+    images (at most the model's offscreen buffer, 640 x 480)."""
+
+    def __init__(self, task: TwoPointArmTask, render_mode: str | None, width: int, height: int):
+        vis = task.model.vis.global_
+        if not (0 < width <= vis.offwidth and 0 < height <= vis.offheight):
+            raise ValueError(
+                f"width x height must be within the model's offscreen buffer, "
+                f"{vis.offwidth} x {vis.offheight}; got {width} x {height}"
+            )
+        super().__init__(task, render_mode=render_mode)
+        self._system.render_size = (int(height), int(width))

@@ -153,6 +153,11 @@ class Task(ABC):
     def cost(self, condition: int) -> Cost:
         """The cost of ``condition`` (on physical states and actions)."""
 
+    def _check_condition(self, condition: int) -> None:
+        """``ValueError`` unless ``condition`` is in ``[0, num_conditions)``."""
+        if not 0 <= int(condition) < self.num_conditions:
+            raise ValueError(f"condition must be in [0, {self.num_conditions}); got {condition}")
+
     @abstractmethod
     def distance(self, states: np.ndarray, conditions: np.ndarray) -> np.ndarray:
         """The task metric of each trajectory: ``(B, T, dX)``, ``(B,)`` -> ``(B,)``."""

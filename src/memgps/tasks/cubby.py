@@ -103,10 +103,22 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from memgps.core.costs import Cost  # noqa: E402
-from memgps.core.lingauss import LinearGaussianController  # noqa: E402
-from memgps.tasks.arm import JOINT_NAMES, PR2_GAINS, PointsArmSystem  # noqa: E402
-from memgps.tasks.base import Task  # noqa: E402
-from memgps.tasks.env import TaskEnv  # noqa: E402
+from memgps.tasks.arm import (  # noqa: E402, F401  (the layout names are part of this module's API)
+    BOTTOM,
+    HORIZON,
+    JOINT_NAMES,
+    NUM_JOINTS,
+    POINTS,
+    PR2_GAINS,
+    QDOT,
+    STATE_DIM,
+    SUBSTEPS,
+    TOP,
+    ArmTaskEnv,
+    PointsArmSystem,
+    Q,
+    TwoPointArmTask,
+)
 
 __all__ = [
     "CONDITIONS",
@@ -131,20 +143,9 @@ CONDITIONS = tuple((obj, slot) for obj in OBJECTS for slot in SLOTS)
 
 POINT_SITES = ("object_bottom", "object_top")
 CAMERA = "overview"
-SUBSTEPS = 5
-HORIZON = 100
-NUM_JOINTS = 7
-STATE_DIM = 26
 CUE_DIM = 2
 OBS_DIM = STATE_DIM + CUE_DIM
-
-# Layout of x.
-Q = slice(0, 7)
-QDOT = slice(7, 14)
-POINTS = slice(14, 20)
-BOTTOM = slice(14, 17)
-TOP = slice(17, 20)
-CUE = slice(26, 28)
+CUE = slice(26, 28)  # of the observation; the state's layout is arm's
 
 DEFAULT_INITIAL_QPOS = np.array([0.0, 1.0569, 0.0, -1.9415, 0.0, 0.8846, 0.0])
 """Gripper level and unrolled, the object's centre at about (0.72, 0, -0.10),
@@ -451,7 +452,7 @@ class CubbyCostConfig:
     hessian: str = "psd"
 
 
-class CubbyTask(Task):
+class CubbyTask(TwoPointArmTask):
     """Push a plate or a bottle through a horizontal or vertical slot.
 
     Args:
@@ -470,9 +471,6 @@ class CubbyTask(Task):
     """
 
     name = "cubby"
-    horizon = HORIZON
-    state_dim = STATE_DIM
-    action_dim = NUM_JOINTS
     obs_dim = OBS_DIM
     num_conditions = len(CONDITIONS)
 
@@ -494,17 +492,8 @@ class CubbyTask(Task):
         self.conditions = _as_conditions(conditions)
         self.num_conditions = len(self.conditions)
         self.models = load_models(self.geometry, self.conditions)
-        self.model = self.models[0]
-        self.dt = SUBSTEPS * float(self.model.opt.timestep)
-        q0 = DEFAULT_INITIAL_QPOS if initial_qpos is None else np.asarray(initial_qpos, dtype=float)
-        if q0.shape != (NUM_JOINTS,) or not np.all(np.isfinite(q0)):
-            raise ValueError(f"initial_qpos must be 7 finite joint angles; got {initial_qpos!r}")
-        self.initial_qpos = q0.copy()
-        self.initial_qpos.flags.writeable = False
+        self._set_arm(self.models[0], initial_qpos, DEFAULT_INITIAL_QPOS, nthread)
         self.cost_config = _settings(cost_config, CubbyCostConfig, "cost_config")
-        self.nthread = nthread
-        self.action_low = self.model.actuator_ctrlrange[:, 0].copy()
-        self.action_high = self.model.actuator_ctrlrange[:, 1].copy()
         self.cues = cues(self.conditions)
         self._targets = np.array([self.geometry.target_points(self.geometry.target_roll(o, s)) for o, s in self.conditions])
         self._targets.flags.writeable = False
@@ -516,18 +505,10 @@ class CubbyTask(Task):
             self.models, batch_size, self.initial_qpos, substeps=SUBSTEPS, nthread=self.nthread, conditions=self.conditions
         )
 
-    def initial_state(self, condition: int) -> np.ndarray:
-        self._check_condition(condition)
-        return self._x0.copy()
-
     def point_target(self, condition: int) -> np.ndarray:
         """``(6,)``: the targets of ``[p_bottom, p_top]`` behind the slot."""
         self._check_condition(condition)
         return self._targets[condition].copy()
-
-    def cost(self, condition: int) -> Cost:
-        self._check_condition(condition)
-        return self._costs[condition]
 
     def point_distances(self, states: np.ndarray, conditions: np.ndarray) -> np.ndarray:
         """``(B, 2)``: each point's distance to its target at ``x_{T-1}``."""
@@ -561,17 +542,7 @@ class CubbyTask(Task):
             "start": 0.5 * (self._x0[None, BOTTOM] + self._x0[None, TOP]),
         }
 
-    def initial_controller(self, condition: int) -> LinearGaussianController:
-        """The arm tasks' initial teacher (:func:`memgps.tasks.arm.initial_teacher`),
-        exploration variance at most :attr:`initial_action_var`."""
-        return arm.initial_teacher(self.initial_state(condition), self.action_dim, self.horizon, self.dt,
-                                   self.initial_action_var)
-
     # ------------------------------------------------------------ helpers
-    def _check_condition(self, condition: int) -> None:
-        if not 0 <= int(condition) < self.num_conditions:
-            raise ValueError(f"condition must be in [0, {self.num_conditions}); got {condition}")
-
     def _initial_state(self) -> np.ndarray:
         system = self.make_system(self.num_conditions)
         system.reset(np.arange(self.num_conditions))
@@ -588,7 +559,7 @@ class CubbyTask(Task):
 # --------------------------------------------------------------------------- #
 # Gymnasium
 # --------------------------------------------------------------------------- #
-class CubbyEnv(TaskEnv):
+class CubbyEnv(ArmTaskEnv):
     """Gymnasium view of :class:`CubbyTask` (``B = 1``); see :mod:`memgps.tasks.env`.
 
     Args:
@@ -608,14 +579,7 @@ class CubbyEnv(TaskEnv):
         geometry: CubbyGeometry | Mapping[str, Any] | None = None,
     ):
         task = CubbyTask(initial_qpos=initial_qpos, cost_config=cost_config, geometry=geometry)
-        vis = task.model.vis.global_
-        if not (0 < width <= vis.offwidth and 0 < height <= vis.offheight):
-            raise ValueError(
-                f"width x height must be within the model's offscreen buffer, "
-                f"{vis.offwidth} x {vis.offheight}; got {width} x {height}"
-            )
-        super().__init__(task, render_mode=render_mode)
-        self._system.render_size = (int(height), int(width))
+        super().__init__(task, render_mode, width, height)
 
 
 def random_conditions(rng: np.random.Generator, max_shift: float = 0.03) -> dict:

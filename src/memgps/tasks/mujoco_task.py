@@ -824,9 +824,6 @@ class MujocoTask(Task):
         """The file's ``[training]`` table (RunConfig overrides)."""
         return dict(self._training)
 
-    def _check_condition(self, condition: int) -> None:
-        if not 0 <= int(condition) < self.num_conditions:
-            raise ValueError(f"condition must be in [0, {self.num_conditions}); got {condition}")
 
 
 def load_task_file(file: str | os.PathLike) -> MujocoTask:

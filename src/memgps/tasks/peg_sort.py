@@ -81,10 +81,23 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from memgps.core.costs import Cost  # noqa: E402
-from memgps.core.lingauss import LinearGaussianController  # noqa: E402
-from memgps.tasks.arm import JOINT_NAMES, PR2_GAINS, PointsArmSystem, default_nthread  # noqa: E402, F401
-from memgps.tasks.base import Task  # noqa: E402
-from memgps.tasks.env import TaskEnv  # noqa: E402
+from memgps.tasks.arm import (  # noqa: E402, F401  (the layout names are part of this module's API)
+    BOTTOM,
+    HORIZON,
+    JOINT_NAMES,
+    NUM_JOINTS,
+    POINT_VELOCITIES,
+    POINTS,
+    PR2_GAINS,
+    QDOT,
+    STATE_DIM,
+    SUBSTEPS,
+    ArmTaskEnv,
+    PointsArmSystem,
+    Q,
+    TwoPointArmTask,
+    default_nthread,
+)
 
 __all__ = [
     "ENV_ID",
@@ -117,20 +130,9 @@ SOCKET_HALF_WIDTH = 0.14
 PEG_LENGTH = 0.30
 PEG_RADIUS = 0.025
 
-SUBSTEPS = 5
-HORIZON = 100
-NUM_JOINTS = 7
-STATE_DIM = 26
 CUE_DIM = 3
 OBS_DIM = STATE_DIM + CUE_DIM
-
-# Layout of x.
-Q = slice(0, 7)
-QDOT = slice(7, 14)
-POINTS = slice(14, 20)
-POINT_VELOCITIES = slice(20, 26)
-BOTTOM = slice(14, 17)
-CUE = slice(26, 29)
+CUE = slice(26, 29)  # of the observation; the state's layout is arm's
 
 # --------------------------------------------------------------------------- #
 # Model
@@ -268,7 +270,7 @@ class PegSortCostConfig:
     hessian: str = "psd"
 
 
-class PegSortTask(Task):
+class PegSortTask(TwoPointArmTask):
     """Sort the peg into the left (condition 0) or right (condition 1) hole.
 
     Args:
@@ -283,9 +285,6 @@ class PegSortTask(Task):
     """
 
     name = "peg_sort"
-    horizon = HORIZON
-    state_dim = STATE_DIM
-    action_dim = NUM_JOINTS
     obs_dim = OBS_DIM
     num_conditions = len(HOLE_BODIES)
 
@@ -300,20 +299,12 @@ class PegSortTask(Task):
         if not initial_action_var > 0:
             raise ValueError(f"initial_action_var must be > 0; got {initial_action_var}")
         self.initial_action_var = float(initial_action_var)
-        self.model = load_model(hole_positions)
-        _check_model(self.model)
-        self.dt = SUBSTEPS * float(self.model.opt.timestep)
+        model = load_model(hole_positions)
+        _check_model(model)
+        self._set_arm(model, initial_qpos, DEFAULT_INITIAL_QPOS, nthread)
         self.hole_positions = np.array([self.model.body(n).pos for n in HOLE_BODIES])
         self.hole_positions.flags.writeable = False
-        q0 = DEFAULT_INITIAL_QPOS if initial_qpos is None else np.asarray(initial_qpos, dtype=float)
-        if q0.shape != (NUM_JOINTS,) or not np.all(np.isfinite(q0)):
-            raise ValueError(f"initial_qpos must be 7 finite joint angles; got {q0!r}")
-        self.initial_qpos = q0.copy()
-        self.initial_qpos.flags.writeable = False
         self.cost_config = cost_config or PegSortCostConfig()
-        self.nthread = nthread
-        self.action_low = self.model.actuator_ctrlrange[:, 0].copy()
-        self.action_high = self.model.actuator_ctrlrange[:, 1].copy()
         self.hole_depth = HOLE_DEPTH
         self._x0 = self._initial_state()
         self._costs = [self._make_cost(m) for m in range(self.num_conditions)]
@@ -328,19 +319,11 @@ class PegSortTask(Task):
             nthread=self.nthread,
         )
 
-    def initial_state(self, condition: int) -> np.ndarray:
-        self._check_condition(condition)
-        return self._x0.copy()
-
     def point_target(self, condition: int) -> np.ndarray:
         """``(6,)``: peg bottom at the hole bottom, peg top ``top_height`` above."""
         self._check_condition(condition)
         h = self.hole_positions[condition]
         return np.concatenate([h, h + np.array([0.0, 0.0, self.cost_config.top_height])])
-
-    def cost(self, condition: int) -> Cost:
-        self._check_condition(condition)
-        return self._costs[condition]
 
     def distance(self, states: np.ndarray, conditions: np.ndarray) -> np.ndarray:
         """``(B,)``: peg bottom at ``x_{T-1}`` to the chosen hole's bottom."""
@@ -368,17 +351,7 @@ class PegSortTask(Task):
             "start": self._x0[None, BOTTOM].copy(),
         }
 
-    def initial_controller(self, condition: int) -> LinearGaussianController:
-        """The arm tasks' initial teacher (:func:`memgps.tasks.arm.initial_teacher`),
-        exploration variance at most :attr:`initial_action_var`."""
-        return arm.initial_teacher(self.initial_state(condition), self.action_dim, self.horizon, self.dt,
-                                   self.initial_action_var)
-
     # ------------------------------------------------------------ helpers
-    def _check_condition(self, condition: int) -> None:
-        if not 0 <= int(condition) < self.num_conditions:
-            raise ValueError(f"condition must be in [0, {self.num_conditions}); got {condition}")
-
     def _initial_state(self) -> np.ndarray:
         system = self.make_system(1)
         system.reset(np.zeros(1, dtype=int))
@@ -391,7 +364,7 @@ class PegSortTask(Task):
 # --------------------------------------------------------------------------- #
 # Gymnasium
 # --------------------------------------------------------------------------- #
-class PegSortEnv(TaskEnv):
+class PegSortEnv(ArmTaskEnv):
     """Gymnasium view of :class:`PegSortTask` (``B = 1``); see :mod:`memgps.tasks.env`.
 
     Args:
@@ -411,14 +384,7 @@ class PegSortEnv(TaskEnv):
         height: int = 480,
     ):
         task = PegSortTask(hole_positions=hole_positions, initial_qpos=initial_qpos, cost_config=cost_config)
-        vis = task.model.vis.global_
-        if not (0 < width <= vis.offwidth and 0 < height <= vis.offheight):
-            raise ValueError(
-                f"width x height must be within the model's offscreen buffer, "
-                f"{vis.offwidth} x {vis.offheight}; got {width} x {height}"
-            )
-        super().__init__(task, render_mode=render_mode)
-        self._system.render_size = (int(height), int(width))
+        super().__init__(task, render_mode, width, height)
 
 
 DEFAULT_HOLE_POSITIONS = ((0.75, 0.25, -0.52), (0.75, -0.25, -0.52))
