@@ -22,9 +22,10 @@ import dataclasses
 import json
 import os
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -90,14 +91,23 @@ def unflatten_tree(structure: Any, arrays: Mapping[str, np.ndarray]) -> Any:
 # --------------------------------------------------------------------------- #
 # Files
 # --------------------------------------------------------------------------- #
-def write_atomic(path: str | Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename, so
-    that readers (and a process killed mid-write) see the old or the new
-    content, never a part."""
+@contextmanager
+def atomic_file(path: str | Path) -> Iterator[BinaryIO]:
+    """A binary file to write ``path``'s new content into: a temporary file,
+    renamed to ``path`` when the block ends without an error, so that readers
+    (and a process killed mid-write) see the old or the new content, never a
+    part."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+    with open(tmp, "wb") as file:
+        yield file
     os.replace(tmp, path)
+
+
+def write_atomic(path: str | Path, data: bytes | str) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_file`)."""
+    with atomic_file(path) as file:
+        file.write(data.encode() if isinstance(data, str) else data)
 
 
 def save_tree(path: str | Path, tree: Any) -> None:
@@ -106,13 +116,9 @@ def save_tree(path: str | Path, tree: Any) -> None:
     # allow_nan: NaN and inf are valid state (e.g. an unset bracket); Python's
     # JSON reads them back.
     text = json.dumps(structure, allow_nan=True)
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    # Straight to the temporary file (no in-memory copy of a checkpoint of
-    # tens of MB), then the rename, as in write_atomic.
-    with open(tmp, "wb") as file:
+    # Straight into the file: no in-memory copy of a checkpoint of tens of MB.
+    with atomic_file(path) as file:
         np.savez(file, **{TREE_MEMBER: np.frombuffer(text.encode(), dtype=np.uint8)}, **arrays)
-    os.replace(tmp, path)
 
 
 def load_tree(path: str | Path) -> Any:

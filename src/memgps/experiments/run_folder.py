@@ -181,18 +181,21 @@ class RunFolder:
                 entry.unlink()
 
 
-def load_run_config(run_dir: str | Path) -> RunConfig:
-    path = Path(run_dir) / CONFIG_FILE
+def _run_file(run_dir: str | Path, name: str) -> Path:
+    """``run_dir/name``, which must exist."""
+    path = Path(run_dir) / name
     if not path.is_file():
         raise RunFolderError(f"{path} does not exist: is {str(run_dir)!r} a memgps run folder?")
-    return load_config(path)
+    return path
+
+
+def load_run_config(run_dir: str | Path) -> RunConfig:
+    return load_config(_run_file(run_dir, CONFIG_FILE))
 
 
 def load_results(run_dir: str | Path) -> dict[str, Any]:
     """The content of a run folder's ``results.json``; errors name the file."""
-    path = Path(run_dir) / RESULTS_FILE
-    if not path.is_file():
-        raise RunFolderError(f"{path} does not exist: is {str(run_dir)!r} a memgps run folder?")
+    path = _run_file(run_dir, RESULTS_FILE)
     try:
         results = json.loads(path.read_bytes().decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:

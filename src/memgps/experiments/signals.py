@@ -35,27 +35,36 @@ def exit_code(exc: KeyboardInterrupt) -> int:
 
 
 @contextmanager
+def _handling(signals, handler) -> Iterator[dict | None]:
+    """``handler`` for ``signals`` within the block, the previous handlers
+    restored after; yields those (``None`` outside the main thread, where
+    Python cannot install handlers and nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield None
+        return
+    previous = {sig: signal.signal(sig, handler) for sig in signals}
+    try:
+        yield previous
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+@contextmanager
 def signals_interrupt() -> Iterator[None]:
     """Within the block, SIGTERM and SIGHUP raise :class:`Terminated` in the
     main thread. Only the first one raises: repeats are ignored, so that the
     cleanup the first one starts (saving results, drawing plots) can finish.
     Outside the main thread (where Python cannot install handlers) this does
     nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
 
     def handler(signum, frame):
         for sig in STOP_SIGNALS:
             signal.signal(sig, signal.SIG_IGN)
         raise Terminated(signum)
 
-    previous = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS}
-    try:
+    with _handling(STOP_SIGNALS, handler):
         yield
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
 
 
 @contextmanager
@@ -67,22 +76,14 @@ def deferred_stop() -> Iterator[None]:
     either before the iteration is recorded or after its checkpoint is on
     disk, never between ``results.json`` and ``checkpoint.npz``. Outside the
     main thread this does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
     pending: list[int] = []
 
     def hold(signum, frame):
         if not pending:
             pending.append(signum)
 
-    held = (signal.SIGINT, *STOP_SIGNALS)
-    previous = {sig: signal.signal(sig, hold) for sig in held}
-    try:
+    with _handling((signal.SIGINT, *STOP_SIGNALS), hold) as previous:
         yield
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
     if pending:
         signum = pending[0]
         old = previous[signum]

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from memgps.errors import ConfigError, RunFolderError
+from memgps.threads import SIM_THREADS_ENV, usable_cpus  # noqa: F401  (SIM_THREADS_ENV: part of this module's API)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -256,16 +257,9 @@ PARENT_POLL_S = 0.5
 ORPHAN_GRACE_S = 60.0
 
 
-SIM_THREADS_ENV = "MEMGPS_SIM_THREADS"  # read by memgps.tasks.arm.default_nthread
-
-
 def worker_sim_threads(workers: int) -> int:
     """Simulation threads per run when ``workers`` runs share the CPUs."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
-    return max(1, cpus // max(1, workers))
+    return max(1, usable_cpus() // max(1, workers))
 
 
 def _worker_init(parent_pid: int, sim_threads: int) -> None:

@@ -128,18 +128,32 @@ class Adam:
 
     def step(self, params: list[np.ndarray], grads: list[np.ndarray]) -> None:
         """Update ``params`` in place."""
-        b1, b2 = self.betas
+        step_size, root_bc2 = self.advance()
+        for p, g, m, v in zip(params, grads, self.m, self.v, strict=True):
+            self.update(p, g, m, v, step_size, root_bc2)
+
+    def advance(self) -> tuple[float, float]:
+        """Count a step; its bias corrections ``(lr / (1 - b1^k), sqrt(1 - b2^k))``."""
         self.steps += 1
-        step_size = self.lr / (1.0 - b1**self.steps)
-        root_bc2 = np.sqrt(1.0 - b2**self.steps)
-        for p, g, m, v in zip(params, grads, self.m, self.v):
-            if self.weight_decay:
-                g = g + self.weight_decay * p
-            m *= b1
-            m += (1.0 - b1) * g
-            v *= b2
-            v += (1.0 - b2) * (g * g)
-            p -= step_size * m / (np.sqrt(v) / root_bc2 + self.eps)
+        b1, b2 = self.betas
+        return self.lr / (1.0 - b1**self.steps), float(np.sqrt(1.0 - b2**self.steps))
+
+    def update(self, p, g, m, v, step_size: float, root_bc2: float) -> None:
+        """One Adam update of the array ``p`` (gradient ``g``, moments ``m``,
+        ``v``, all updated in place but ``g``)."""
+        b1, b2 = self.betas
+        if self.weight_decay:
+            g = g + self.weight_decay * p
+        m *= b1
+        m += (1.0 - b1) * g
+        v *= b2
+        v += (1.0 - b2) * (g * g)
+        denom = np.sqrt(v)
+        denom /= root_bc2
+        denom += self.eps
+        upd = step_size * m
+        upd /= denom
+        p -= upd
 
 
 class _FusedTraining:
@@ -293,23 +307,7 @@ class _FusedTraining:
 
     def _adam_step(self) -> None:
         opt = self.optimizer
-        b1, b2 = opt.betas
-        opt.steps += 1
-        step_size = opt.lr / (1.0 - b1**opt.steps)
-        root_bc2 = np.sqrt(1.0 - b2**opt.steps)
-        g, m, v, p = self.flat_g, self.flat_m, self.flat_v, self.flat_p
-        if opt.weight_decay:
-            g += opt.weight_decay * p
-        m *= b1
-        m += (1.0 - b1) * g
-        v *= b2
-        v += (1.0 - b2) * (g * g)
-        denom = np.sqrt(v)
-        denom /= root_bc2
-        denom += opt.eps
-        upd = step_size * m
-        upd /= denom
-        p -= upd
+        opt.update(self.flat_p, self.flat_g, self.flat_m, self.flat_v, *opt.advance())
 
 
 class GaussianMLPPolicy:

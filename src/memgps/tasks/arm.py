@@ -90,6 +90,7 @@ from memgps.core.initialization import init_lqr  # noqa: E402
 from memgps.core.lingauss import LinearGaussianController  # noqa: E402
 from memgps.tasks.base import BatchedSystem, Task  # noqa: E402
 from memgps.tasks.env import TaskEnv  # noqa: E402
+from memgps.threads import SIM_THREADS_ENV, usable_cpus  # noqa: E402
 
 __all__ = [
     "ARM_XML",
@@ -134,19 +135,10 @@ _DIVERGENCE_WARNINGS = slice(mujoco.mjtWarning.mjWARN_BADQPOS.value, mujoco.mjtW
 _COPIES_PER_THREAD = 5
 
 
-SIM_THREADS_ENV = "MEMGPS_SIM_THREADS"
-"""Environment variable: at most this many threads per batch (unset: the
-usable CPUs). ``memgps sweep`` sets it to ``CPUs // workers`` in its workers,
-so that parallel runs do not oversubscribe the cores."""
-
-
 def default_nthread(batch_size: int) -> int:
     """Threads for a batch of ``batch_size`` copies: ``B // 5``, within [1, CPUs]
     (or within [1, ``$MEMGPS_SIM_THREADS``] when that is set)."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
+    cpus = usable_cpus()
     cap = os.environ.get(SIM_THREADS_ENV)
     if cap:
         try:
