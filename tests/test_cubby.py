@@ -10,6 +10,7 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from armhelpers import gaussian_torques, min_jerk, site_positions, solve_ik, track_joints  # noqa: E402
 from conftest import strict_check_env  # noqa: E402
 
 from memgps.core.costs import ActionCost, CostSum, PointCost  # noqa: E402
@@ -25,11 +26,6 @@ def task() -> CubbyTask:
     return CubbyTask()
 
 
-def gaussian_torques(seed: int, B: int, scale: float = 1.0):
-    rng = np.random.default_rng(seed)
-    return lambda t, x, o: scale * PR2_GAINS * rng.standard_normal((B, 7))
-
-
 def roll_angle(states: np.ndarray) -> np.ndarray:
     """The object's roll (degrees) about +x from the points: 0 axis up, 90 axis along -y."""
     a = states[..., cb.TOP] - states[..., cb.BOTTOM]
@@ -39,43 +35,6 @@ def roll_angle(states: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- #
 # Helpers: inverse kinematics and a scripted push through the slot
 # --------------------------------------------------------------------------- #
-def object_points(model: mujoco.MjModel, q: np.ndarray) -> np.ndarray:
-    d = mujoco.MjData(model)
-    d.qpos[:] = q
-    mujoco.mj_kinematics(model, d)
-    return np.concatenate([d.site(s).xpos for s in cb.POINT_SITES])
-
-
-def solve_ik(model: mujoco.MjModel, target: np.ndarray, q: np.ndarray, iters: int = 200) -> tuple[np.ndarray, float]:
-    """Damped least squares on the 6 point coordinates, within joint limits."""
-    d = mujoco.MjData(model)
-    ids = [model.site(s).id for s in cb.POINT_SITES]
-    lo, hi = model.jnt_range.T.copy()
-    free = ~model.jnt_limited.astype(bool)
-    lo[free], hi[free] = -np.inf, np.inf
-    jp = np.zeros((3, model.nv))
-    J = np.zeros((6, model.nv))
-    q = np.array(q, dtype=float)
-    e = np.zeros(6)
-    for _ in range(iters):
-        d.qpos[:] = q
-        mujoco.mj_kinematics(model, d)
-        mujoco.mj_comPos(model, d)
-        e = target - np.concatenate([d.site_xpos[i] for i in ids])
-        if np.linalg.norm(e) < 1e-10:
-            break
-        for k, i in enumerate(ids):
-            mujoco.mj_jacSite(model, d, jp, None, i)
-            J[3 * k : 3 * k + 3] = jp
-        q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), e), lo, hi)
-    return q, float(np.linalg.norm(e))
-
-
-def min_jerk(s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, 1.0)
-    return s**3 * (10 - 15 * s + 6 * s**2)
-
-
 def joint_reference(task: CubbyTask, final_roll: float, T: int | None = None) -> np.ndarray:
     """(T, 7) joint angles rolling the object from its start roll to
     ``final_roll`` (radians about +x) in the first 25 steps while pushing its
@@ -96,26 +55,11 @@ def joint_reference(task: CubbyTask, final_roll: float, T: int | None = None) ->
         theta = roll0 + a[k] * (final_roll - roll0)
         axis = np.array([0.0, -np.sin(theta), np.cos(theta)])
         centre = start + b[k] * (goal - start)
-        q, err = solve_ik(task.model, np.concatenate([centre - g.point_offset * axis, centre + g.point_offset * axis]), q)
+        q, err = solve_ik(task.model, np.concatenate([centre - g.point_offset * axis, centre + g.point_offset * axis]), q,
+                          cb.POINT_SITES)
         assert err < 1e-6, f"the path is out of reach at step {k} (IK error {err:.2e})"
         qs[k] = q
     return qs
-
-
-def track(task: CubbyTask, qref: np.ndarray, conditions: np.ndarray, kp: float = 30.0, kd: float = 6.0) -> np.ndarray:
-    """Joint PD (gains scaled by PR2_GAINS) tracking ``qref`` (B, T, 7); the states (B, T, 26)."""
-    B, T = qref.shape[:2]
-    system = task.make_system(B)
-    system.reset(conditions)
-    X = np.empty((B, T, task.state_dim))
-    for t in range(T):
-        X[:, t] = system.state()
-        nxt = min(t + 1, T - 1)
-        qd_ref = (qref[:, nxt] - qref[:, t]) / task.dt
-        u = PR2_GAINS * (kp * (qref[:, nxt] - X[:, t, :7]) + kd * (qd_ref - X[:, t, 7:14]))
-        if t + 1 < T:
-            system.step(t, u)
-    return X
 
 
 @pytest.fixture(scope="module")
@@ -129,7 +73,7 @@ def scripted(task):
     references = {r: joint_reference(task, np.radians(r)) for r in set(right + wrong)}
     qref = np.stack([references[r] for r in right] + [references[r] for r in wrong])
     conditions = np.concatenate([np.arange(M), np.arange(M)])
-    return track(task, qref, conditions), conditions
+    return track_joints(task, qref, conditions), conditions
 
 
 # --------------------------------------------------------------------------- #
@@ -392,7 +336,7 @@ def test_cost_gradient_matches_finite_differences(task):
             values = []
             for sgn in (1.0, -1.0):
                 pts = extras["object_points"].copy()
-                pts[0, t] = object_points(task.models[b], X[0, t, :7] + sgn * eps * dq)
+                pts[0, t] = site_positions(task.models[b], X[0, t, :7] + sgn * eps * dq, cb.POINT_SITES)
                 values.append(cost.evaluate(X, U, {**extras, "object_points": pts}).l[0, t])
             fd = (values[0] - values[1]) / (2 * eps)
             np.testing.assert_allclose(e.lx[0, t, :7] @ dq, fd, rtol=1e-5, atol=1e-7)

@@ -11,6 +11,7 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from armhelpers import gaussian_torques, min_jerk, site_positions, solve_ik, track_joints  # noqa: E402
 from conftest import strict_check_env  # noqa: E402
 
 from memgps.core.costs import ActionCost, CostSum, PointCost  # noqa: E402
@@ -37,54 +38,11 @@ def moved_task() -> PegSortTask:
     return PegSortTask(hole_positions=MOVED_HOLES)
 
 
-def gaussian_torques(seed: int, B: int, scale: float = 1.0):
-    rng = np.random.default_rng(seed)
-    return lambda t, x, o: scale * PR2_GAINS * rng.standard_normal((B, 7))
-
-
 # --------------------------------------------------------------------------- #
 # Helpers: inverse kinematics and a hand-made insertion controller
 # --------------------------------------------------------------------------- #
-def peg_points(model: mujoco.MjModel, q: np.ndarray) -> np.ndarray:
-    """(6,) peg bottom and top at joint angles q, by plain forward kinematics."""
-    d = mujoco.MjData(model)
-    d.qpos[:] = q
-    mujoco.mj_kinematics(model, d)
-    return np.concatenate([d.site("peg_bottom").xpos, d.site("peg_top").xpos])
-
-
-def solve_ik(model: mujoco.MjModel, target: np.ndarray, q: np.ndarray, iters: int = 200) -> tuple[np.ndarray, float]:
-    """Damped least squares on the 6 peg-point coordinates, within joint limits."""
-    d = mujoco.MjData(model)
-    bottom, top = model.site("peg_bottom").id, model.site("peg_top").id
-    lo, hi = model.jnt_range.T.copy()
-    free = ~model.jnt_limited.astype(bool)
-    lo[free], hi[free] = -np.inf, np.inf
-    jp = np.zeros((3, model.nv))
-    J = np.zeros((6, model.nv))
-    q = np.array(q, dtype=float)
-    for _ in range(iters):
-        d.qpos[:] = q
-        mujoco.mj_kinematics(model, d)
-        mujoco.mj_comPos(model, d)
-        e = target - np.concatenate([d.site_xpos[bottom], d.site_xpos[top]])
-        if np.linalg.norm(e) < 1e-10:
-            break
-        mujoco.mj_jacSite(model, d, jp, None, bottom)
-        J[:3] = jp
-        mujoco.mj_jacSite(model, d, jp, None, top)
-        J[3:] = jp
-        q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), e), lo, hi)
-    return q, float(np.linalg.norm(e))
-
-
 def vertical_peg(bottom: np.ndarray) -> np.ndarray:
     return np.concatenate([bottom, bottom + [0.0, 0.0, ps.PEG_LENGTH]])
-
-
-def min_jerk(s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, 1.0)
-    return s**3 * (10 - 15 * s + 6 * s**2)
 
 
 def joint_reference(task: PegSortTask, goal: np.ndarray, clearance: float = 0.06) -> np.ndarray:
@@ -101,27 +59,10 @@ def joint_reference(task: PegSortTask, goal: np.ndarray, clearance: float = 0.06
     qs = np.empty((T, 7))
     q = task.initial_qpos.copy()
     for k in range(T):
-        q, err = solve_ik(task.model, vertical_peg(path[k]), q)
+        q, err = solve_ik(task.model, vertical_peg(path[k]), q, ps.PEG_SITES)
         assert err < 1e-6, f"goal {goal} is out of reach at step {k} (IK error {err:.2e})"
         qs[k] = q
     return qs
-
-
-def track(task: PegSortTask, qref: np.ndarray, kp: float = 30.0, kd: float = 6.0) -> np.ndarray:
-    """Joint PD (gains scaled by PR2_GAINS) tracking ``qref`` (B, T, 7) on the
-    batched system; returns the states (B, T, 26)."""
-    B, T = qref.shape[:2]
-    system = task.make_system(B)
-    system.reset(np.arange(B) % task.num_conditions)
-    X = np.empty((B, T, task.state_dim))
-    for t in range(T):
-        X[:, t] = system.state()
-        nxt = min(t + 1, T - 1)
-        qd_ref = (qref[:, nxt] - qref[:, t]) / task.dt
-        u = PR2_GAINS * (kp * (qref[:, nxt] - X[:, t, :7]) + kd * (qd_ref - X[:, t, 7:14]))
-        if t + 1 < T:
-            system.step(t, u)
-    return X
 
 
 # --------------------------------------------------------------------------- #
@@ -208,9 +149,9 @@ def test_jacobian_matches_mujoco_and_finite_differences(task):
             np.testing.assert_allclose(J[3 * k : 3 * k + 3, :7], jp, atol=1e-12)
         # the points move as the Jacobian predicts
         p = system.extras()["peg_points"][0]
-        np.testing.assert_allclose(p, peg_points(m, q), atol=1e-12)
+        np.testing.assert_allclose(p, site_positions(m, q, ps.PEG_SITES), atol=1e-12)
         dq = 1e-6 * rng.standard_normal(7)
-        dp = peg_points(m, q + dq) - peg_points(m, q)
+        dp = site_positions(m, q + dq, ps.PEG_SITES) - site_positions(m, q, ps.PEG_SITES)
         np.testing.assert_allclose(dp, J[:, :7] @ dq, rtol=1e-4, atol=1e-12)
         # and a wrong Jacobian would be caught: dropping one column breaks it
         assert np.linalg.norm(J[:, 1:7] @ dq[1:] - dp) > 1e-3 * np.linalg.norm(dp)
@@ -379,7 +320,7 @@ def test_hole_positions_move_the_geometry(moved_task):
 def test_metric_is_zero_with_peg_at_hole_bottom(task, moved_task, which):
     t0 = task if which == "default" else moved_task
     for c in range(2):
-        q, err = solve_ik(t0.model, t0.point_target(c), t0.initial_qpos)
+        q, err = solve_ik(t0.model, t0.point_target(c), t0.initial_qpos, ps.PEG_SITES)
         assert err < 1e-8
         placed = PegSortTask(hole_positions=t0.hole_positions, initial_qpos=q)
         X = np.broadcast_to(placed.initial_state(c), (1, 100, 26))
@@ -398,7 +339,7 @@ def test_hand_made_controller_inserts_the_peg(task, moved_task, which):
     t0 = task if which == "default" else moved_task
     goals = t0.hole_positions + [0.0, 0.0, 0.005]
     qref = np.stack([joint_reference(t0, g) for g in goals])
-    X = track(t0, qref)
+    X = track_joints(t0, qref, np.arange(len(qref)) % t0.num_conditions)
     conds = np.array([0, 1])
     dist = t0.distance(X, conds)
     assert np.all(dist < 0.02), dist
@@ -417,7 +358,7 @@ def test_walls_and_table_are_solid(task):
     into_wall = h[0] + [0.0, 0.095, 0.0]  # under the outer wall of the left socket
     on_table = np.array([h[0, 0], 0.0, h[0, 2]])  # between the sockets, at the hole-bottom height
     qref = np.stack([joint_reference(task, into_wall), joint_reference(task, on_table)])
-    X = track(task, qref)
+    X = track_joints(task, qref, np.arange(len(qref)) % task.num_conditions)
     bottom = X[:, -1, ps.BOTTOM]
     rim = h[0, 2] + HOLE_DEPTH
     table_top = h[0, 2] - 2 * task.model.geom("hole_left_floor").size[2]
@@ -494,7 +435,7 @@ def test_cost_on_rollout_is_finite_and_its_gradient_matches_finite_differences(t
             values = []
             for sgn in (1.0, -1.0):
                 pts = extras["peg_points"].copy()
-                pts[0, t] = peg_points(m, X[0, t, :7] + sgn * eps * dq)
+                pts[0, t] = site_positions(m, X[0, t, :7] + sgn * eps * dq, ps.PEG_SITES)
                 values.append(cost.evaluate(X, U, {**extras, "peg_points": pts}).l[0, t])
             fd = (values[0] - values[1]) / (2 * eps)
             np.testing.assert_allclose(e.lx[0, t, :7] @ dq, fd, rtol=1e-5, atol=1e-7)
