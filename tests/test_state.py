@@ -284,11 +284,14 @@ def kill_and_resume(tmp_path, overrides: dict, min_iterations: int, seed: int) -
 
 
 def test_kill_9_then_resume_gives_the_uninterrupted_numbers(tmp_path):
-    overrides = {**FAST_NAV, "iterations": 5, "policy": {"train_iterations": 50}}
+    # Enough iterations that the kill (up to 0.3 s after the second one) lands
+    # before the end however fast an iteration is (~0.05-0.1 s here).
+    iterations = 12
+    overrides = {**FAST_NAV, "iterations": iterations, "policy": {"train_iterations": 50}}
     expected = runner.train(resolve(overrides), tmp_path / "full", progress=False, plots=False)
     outcome = kill_and_resume(tmp_path, overrides, min_iterations=2, seed=0)
     assert outcome["was_running"], "the run finished before it could be killed"
-    assert outcome["killed_at"] < 5
+    assert outcome["killed_at"] < iterations
     assert numbers(outcome["results"]) == numbers(expected)
 
 
