@@ -69,7 +69,7 @@ def parse_set(items: list[str]) -> dict:
     return out
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", required=True, help="output file (input with --from-json)")
     parser.add_argument("--from-json", action="store_true", help="do not run: read --json and only print/render it")
@@ -80,8 +80,15 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--backend", choices=["local", "ray"], default="local")
     parser.add_argument("--runs", default="runs/robustness", help="folder of the run folders")
-    parser.add_argument("--set", nargs="*", default=[], help="extra settings KEY=VALUE (TOML values)")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+        help="extra settings (TOML values); repeat --set or give several after one",
+    )
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
 
     from memgps.experiments.sweep import parse_seeds
 

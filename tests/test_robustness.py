@@ -90,6 +90,21 @@ def _plain(tmp_path):
     return path
 
 
+def test_benchmark_keeps_every_set_option():
+    """``--set a=1 --set b=2`` applies both (a later ``--set`` once replaced the earlier ones)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "robustness.py"
+    spec = importlib.util.spec_from_file_location("robustness_benchmark", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    args = bench.build_parser().parse_args(
+        ["--json", "x.json", "--set", "memory.action_cost=0.03", "--set", "memory.initial_action_var=0.01", "iterations=5"]
+    )
+    assert bench.parse_set(args.set) == {"memory": {"action_cost": 0.03, "initial_action_var": 0.01}, "iterations": 5}
+
+
 def test_paper_observation_drops_the_phase_flag():
     env = gym.make("memgps/Nav2D-v0", observe_phase=False)
     obs, info = env.reset(seed=0, options={"condition": 1})

@@ -173,9 +173,13 @@ register_task(
         factory="memgps.tasks.peg_sort:PegSortTask",
         description="7-DOF arm sorting a peg into the hole cued at the first step only (MuJoCo)",
         random_conditions="memgps.tasks.peg_sort:random_conditions",
+        # Memory writes explored with variance 1e-3, not 0.1: the teachers'
+        # write noise stays near its initial level for the whole run, and at
+        # 0.1 it drowned the cue's code, so both holes' policies could end in
+        # one hole (docs/robustness.md, measured on tuning seeds).
         defaults={
             "iterations": 30,  # as nav2d's (docs/robustness.md)
-            "memory": {"dim": 7},
+            "memory": {"dim": 7, "initial_action_var": 1e-3},
             "policy": {"hidden_sizes": [40, 40]},
         },
         method_defaults={
