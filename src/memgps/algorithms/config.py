@@ -146,7 +146,7 @@ class MemoryConfig:
         initial_action_var: variance of the initial teachers' memory writes
             (the paper does not give it; memory has to be explored to be learned).
             The teachers' write noise stays near this level for the whole run
-            (nothing in the cost shrinks it), so it also sets how noisy the
+            (a small write cost barely shrinks it), so it also sets how noisy the
             memory the policy reads is: nav2d uses 0.01 and peg_sort 1e-3
             (docs/robustness.md).
         noise_var: ``sigma^2`` of the memory dynamics ``h' = h + a + N(0, sigma^2 I)``
