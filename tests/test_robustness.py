@@ -117,7 +117,7 @@ def test_paper_observation_drops_the_phase_flag():
 
 
 # --------------------------------------------------------------------------- #
-# The bar, on the evaluation seeds (about 45 minutes on 2 cores).
+# The bar, on the evaluation seeds (about 12 minutes on a quiet 2-core machine).
 # MEMGPS_ROBUSTNESS_RUNS keeps the run folders (and resumes them).
 # --------------------------------------------------------------------------- #
 BAR = {
