@@ -85,16 +85,16 @@ def _load() -> list[float]:
 
 
 ITERATIONS = 20
-"""Outer iterations of every measured run: the task defaults when issue 12 set
-its bars (nav2d and peg_sort now default to 30, docs/robustness.md), so both
-versions run the same work; ``--iterations`` changes it."""
+"""Default outer iterations of every measured run (``--iterations``): the task
+defaults when issue 12 set its bars (nav2d and peg_sort now default to 30,
+docs/robustness.md), so both versions run the same work."""
 
 
-def _start_run(src: Path, task: str, seed: int, workdir: Path):
+def _start_run(src: Path, task: str, seed: int, workdir: Path, iterations: int):
     out = workdir / f"{task}-{seed}"
     calls = workdir / f"{task}-{seed}-calls.json"
     cmd = [sys.executable, "-c", DRIVER, str(calls), "train", "--task", task, "--method", "memory",
-           "--seed", str(seed), "--out", str(out), "--no-progress", "--no-plots", "--iterations", str(ITERATIONS)]
+           "--seed", str(seed), "--out", str(out), "--no-progress", "--no-plots", "--iterations", str(iterations)]
     proc = subprocess.Popen(cmd, env=_env(src), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     return proc, out, calls, time.perf_counter()
 
@@ -117,18 +117,18 @@ def _finish_run(proc, out: Path, calls: Path, t0: float) -> dict:
     }
 
 
-def measure_pair(src: Path, task: str) -> list[dict]:
+def measure_pair(src: Path, task: str, iterations: int) -> list[dict]:
     """Two runs of ``task`` (seeds 0 and 1) started together."""
     with tempfile.TemporaryDirectory(prefix="bench_training_") as tmp:
-        started = [_start_run(src, task, seed, Path(tmp)) for seed in (0, 1)]
+        started = [_start_run(src, task, seed, Path(tmp), iterations) for seed in (0, 1)]
         return [_finish_run(*s) for s in started]
 
 
-def measure_sweep(src: Path, seeds: str, workers: int) -> dict:
+def measure_sweep(src: Path, seeds: str, workers: int, iterations: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
         cmd = [sys.executable, "-m", "memgps.experiments.cli", "sweep", "--task", "nav2d", "--methods", "memory",
                "--seeds", seeds, "--workers", str(workers), "--out", str(Path(tmp) / "sweep"),
-               "--iterations", str(ITERATIONS)]
+               "--iterations", str(iterations)]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, env=_env(src), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         wall = time.perf_counter() - t0
@@ -171,15 +171,13 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=ITERATIONS,
                         help="outer iterations of every run (default 20, issue 12's setting)")
     args = parser.parse_args()
-    global ITERATIONS
-    ITERATIONS = args.iterations
     versions = {"new": NEW_SRC, "base": Path(args.base_src)}
     report: dict = {
         "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "load_before": _load(),
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
         "repeats": args.repeats,
-        "iterations": ITERATIONS,
+        "iterations": args.iterations,
         "base_src": str(versions["base"]),
     }
     tasks = ["nav2d"] + ([] if args.skip_peg else ["peg_sort"])
@@ -189,11 +187,11 @@ def main() -> None:
         for task in tasks:
             for name, src in versions.items():
                 print(f"[{rep}] {task} {name} (2 runs in parallel) ...", file=sys.stderr, flush=True)
-                raw[task][name] += measure_pair(src, task)
+                raw[task][name] += measure_pair(src, task, args.iterations)
         if not args.skip_sweep:
             for name, src in versions.items():
                 print(f"[{rep}] sweep {name} ...", file=sys.stderr, flush=True)
-                sweeps[name].append(measure_sweep(src, args.sweep_seeds, args.workers))
+                sweeps[name].append(measure_sweep(src, args.sweep_seeds, args.workers, args.iterations))
     for task in tasks:
         summ = {name: _summarize_runs(raw[task][name]) for name in versions}
         new, base = summ["new"], summ["base"]

@@ -282,6 +282,9 @@ def test_bad_inputs(task):
         PegSortTask(initial_qpos=np.zeros(6))
     with pytest.raises(ValueError):
         task.initial_state(2)
+    for bad in (0.0, float("inf"), True):  # the arm tasks' one check (arm.TwoPointArmTask)
+        with pytest.raises(ValueError, match="initial_action_var"):
+            PegSortTask(initial_action_var=bad)
     with pytest.raises(ValueError, match="offscreen"):
         PegSortEnv(render_mode="rgb_array", width=1920, height=1080)
 

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from memgps.errors import ConfigError, RunFolderError
-from memgps.threads import SIM_THREADS_ENV, usable_cpus  # noqa: F401  (SIM_THREADS_ENV: part of this module's API)
+from memgps.threads import SIM_THREADS_ENV, usable_cpus
 
 
 def parse_seeds(text: str) -> list[int]:

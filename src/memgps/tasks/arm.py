@@ -731,18 +731,23 @@ class TwoPointArmTask(Task):
     """What the tasks tracking two points on the arm share: the state layout
     above, the joint-angle start, the torque bounds, the initial teachers.
 
-    A subclass calls :meth:`_set_arm` in its constructor and sets
-    ``initial_action_var``, ``_x0`` (the start, every condition) and
-    ``_costs`` (one per condition).
+    A subclass calls :meth:`_set_arm` in its constructor and sets ``_x0``
+    (the start, every condition) and ``_costs`` (one per condition).
     """
 
     horizon = HORIZON
     state_dim = STATE_DIM
     action_dim = NUM_JOINTS
 
-    def _set_arm(self, model: mujoco.MjModel, initial_qpos, default_qpos: np.ndarray, nthread: int | None) -> None:
+    def _set_arm(self, model: mujoco.MjModel, initial_qpos, default_qpos: np.ndarray, nthread: int | None,
+                 initial_action_var: float) -> None:
         """``model``'s control step and torque bounds; the start ``initial_qpos``
-        (None: ``default_qpos``), checked."""
+        (None: ``default_qpos``) and the initial teachers' variance bound, checked."""
+        if isinstance(initial_action_var, bool) or not (
+            isinstance(initial_action_var, (int, float)) and np.isfinite(initial_action_var) and initial_action_var > 0
+        ):
+            raise ValueError(f"initial_action_var must be a finite number > 0; got {initial_action_var!r}")
+        self.initial_action_var = float(initial_action_var)
         self.model = model
         self.dt = SUBSTEPS * float(model.opt.timestep)
         q0 = default_qpos if initial_qpos is None else np.asarray(initial_qpos, dtype=float)

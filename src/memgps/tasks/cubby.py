@@ -483,16 +483,11 @@ class CubbyTask(TwoPointArmTask):
         geometry: CubbyGeometry | Mapping[str, Any] | None = None,
         conditions: Sequence[Sequence[str]] | None = None,
     ):
-        if isinstance(initial_action_var, bool) or not (
-            isinstance(initial_action_var, (int, float)) and np.isfinite(initial_action_var) and initial_action_var > 0
-        ):
-            raise ValueError(f"initial_action_var must be a finite number > 0; got {initial_action_var!r}")
-        self.initial_action_var = float(initial_action_var)
         self.geometry = _settings(geometry, CubbyGeometry, "geometry")
         self.conditions = _as_conditions(conditions)
         self.num_conditions = len(self.conditions)
         self.models = load_models(self.geometry, self.conditions)
-        self._set_arm(self.models[0], initial_qpos, DEFAULT_INITIAL_QPOS, nthread)
+        self._set_arm(self.models[0], initial_qpos, DEFAULT_INITIAL_QPOS, nthread, initial_action_var)
         self.cost_config = _settings(cost_config, CubbyCostConfig, "cost_config")
         self.cues = cues(self.conditions)
         self._targets = np.array([self.geometry.target_points(self.geometry.target_roll(o, s)) for o, s in self.conditions])

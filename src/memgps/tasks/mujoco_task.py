@@ -825,7 +825,6 @@ class MujocoTask(Task):
         return dict(self._training)
 
 
-
 def load_task_file(file: str | os.PathLike) -> MujocoTask:
     """The task of a task file (errors name the file and the key)."""
     return MujocoTask(file)

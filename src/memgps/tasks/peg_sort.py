@@ -296,12 +296,9 @@ class PegSortTask(TwoPointArmTask):
         nthread: int | None = None,
         initial_action_var: float = 1.0,
     ):
-        if not initial_action_var > 0:
-            raise ValueError(f"initial_action_var must be > 0; got {initial_action_var}")
-        self.initial_action_var = float(initial_action_var)
         model = load_model(hole_positions)
         _check_model(model)
-        self._set_arm(model, initial_qpos, DEFAULT_INITIAL_QPOS, nthread)
+        self._set_arm(model, initial_qpos, DEFAULT_INITIAL_QPOS, nthread, initial_action_var)
         self.hole_positions = np.array([self.model.body(n).pos for n in HOLE_BODIES])
         self.hole_positions.flags.writeable = False
         self.cost_config = cost_config or PegSortCostConfig()
