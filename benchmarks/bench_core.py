@@ -180,8 +180,10 @@ def bench(M: int, repeats: int, seed: int) -> dict:
         sampled = badmm.controllers
         sampled_term = kl_penalty_term(sampled)
         passes = 0
-        for _ in range(4):
-            _, reports = badmm.optimize_teachers(cost, dynamics, sampled, policy_lin, sampled_term)
+        for inner in range(4):
+            _, reports = badmm.optimize_teachers(
+                cost, dynamics, sampled, policy_lin, sampled_term, check_problem=inner == 0
+            )
             passes += sum(r.backward_passes for r in reports)
         return passes
 

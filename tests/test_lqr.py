@@ -367,3 +367,22 @@ def test_non_finite_input_is_a_value_error_naming_the_array(name, array, bad):
     cost, dyn, ref, policy_term, target, eta0 = problem
     with pytest.raises(ValueError, match=name.replace(".", r"\.")):
         solve_kl_constrained(cost, dyn, ref, target, eta0, policy_term=policy_term)
+
+
+def test_check_problem_false_skips_only_the_problem_checks():
+    dyn, cost, ref = _problem(13, B=2)
+    checked, checked_reports = solve_kl_constrained(cost, dyn, ref, kl_target=1.0)
+    unchecked, unchecked_reports = solve_kl_constrained(cost, dyn, ref, kl_target=1.0, check_problem=False)
+    np.testing.assert_array_equal(unchecked.K, checked.K)  # the same solve, bit for bit
+    np.testing.assert_array_equal(unchecked.covar, checked.covar)
+    assert [r.eta for r in unchecked_reports] == [r.eta for r in checked_reports]
+    covar = dyn.covar.copy()
+    covar[1, 4] = -np.eye(covar.shape[-1])  # not positive semi-definite
+    bad = LinearGaussianDynamics(dyn.Fm, dyn.fv, covar, dyn.x0_mean, dyn.x0_covar)
+    with pytest.raises(ValueError, match="dynamics.covar"):
+        solve_kl_constrained(cost, bad, ref, kl_target=1.0)
+    solve_kl_constrained(cost, bad, ref, kl_target=1.0, check_problem=False)  # skipped: the caller vouches
+    c = cost.c.copy()
+    c[0, 2, 1] = np.nan
+    with pytest.raises(ValueError, match="cost.c"):  # cost.c is checked either way (BADMM's lambda changes it)
+        solve_kl_constrained(QuadraticTerm(cost.C, c), dyn, ref, kl_target=1.0, check_problem=False)

@@ -167,7 +167,11 @@ class BADMMAlgorithm:
                     last = inner == self.config.inner_iterations - 1
                     policy_kl = self.dual_step(samples, teachers, update_nu=last)
             with clock("trajopt"):
-                teachers, reports = self.optimize_teachers(cost, dynamics, sampled, policy_lin, sampled_term)
+                # The cost's quadratic part, the dynamics and the sampled
+                # controllers are the same in every inner step: checked once.
+                teachers, reports = self.optimize_teachers(
+                    cost, dynamics, sampled, policy_lin, sampled_term, check_problem=inner == 0
+                )
 
         self.update_delivered_policy()
         self.previous = _Previous(cost, dynamics, sampled, policy_lin)
@@ -301,9 +305,11 @@ class BADMMAlgorithm:
         sampled: LinearGaussianController,
         policy_lin: LinearGaussianController,
         sampled_term: QuadraticTerm | None = None,
+        check_problem: bool = True,
     ) -> tuple[LinearGaussianController, list[TrajOptReport]]:
         """The constrained teacher step from the sampled controllers
-        (``sampled_term``: their ``kl_penalty_term``, if already computed)."""
+        (``sampled_term``: their ``kl_penalty_term``, if already computed;
+        ``check_problem``: see :func:`~memgps.core.lqr.solve_kl_constrained`)."""
         dXa = sampled.dX
         c = cost.c.copy()
         c[..., dXa:] -= self.lam  # the multiplier term -u^T lambda_t
@@ -316,6 +322,7 @@ class BADMMAlgorithm:
             self.eta,
             policy_term=PolicyTerm(policy_lin, self.nu),
             reference_term=sampled_term,
+            check_problem=check_problem,
         )
         return new, reports
 

@@ -468,6 +468,7 @@ def solve_kl_constrained(
     tol: float = 0.1,
     max_iterations: int = 50,
     pd_initial_increase: float = 1e-4,
+    check_problem: bool = True,
 ) -> tuple[LinearGaussianController, list[TrajOptReport]]:
     """Minimize the cost subject to ``KL(p || reference) <= kl_target``.
 
@@ -487,6 +488,13 @@ def solve_kl_constrained(
         pd_initial_increase: first increment of eta when ``Q_uu`` is not
             positive definite; it doubles (and is at least a quarter of eta)
             on every retry.
+        check_problem: check that ``cost.C``, the dynamics (finite, covariances
+            positive semi-definite) and the reference are valid. ``False``
+            skips these checks (shapes, ``cost.c`` and the policy term are
+            always checked): for a caller that solves again a problem it has
+            already passed once, as BADMM does in its inner iterations (the
+            dynamics' positive semi-definiteness test costs about 3% of an
+            iteration).
 
     Returns:
         The new controllers ``(B, ...)`` and one :class:`TrajOptReport` per
@@ -511,7 +519,7 @@ def solve_kl_constrained(
             reference_term = QuadraticTerm(reference_term.C[None], reference_term.c[None])
     B, T, dU, dX = reference.K.shape
     D = dX + dU
-    _check_inputs(cost, dynamics, reference, policy_term, B, T, D)
+    _check_inputs(cost, dynamics, reference, policy_term, B, T, D, check_problem)
     _check_search_settings(eta_min, eta_max, tol, max_iterations, pd_initial_increase)
     target = _per_condition_values("kl_target", kl_target, B)
     eta = np.clip(_per_condition_values("eta0", eta0, B), eta_min, eta_max)
@@ -739,7 +747,7 @@ def _check_covariance(name: str, covar: np.ndarray) -> None:
         )
 
 
-def _check_inputs(cost, dynamics, reference, policy_term, B, T, D) -> None:
+def _check_inputs(cost, dynamics, reference, policy_term, B, T, D, check_problem: bool = True) -> None:
     if cost.C.shape != (B, T, D, D) or cost.c.shape != (B, T, D):
         raise ValueError(
             f"cost.C must be {(B, T, D, D)} and cost.c {(B, T, D)} to match the reference controller; "
@@ -747,13 +755,14 @@ def _check_inputs(cost, dynamics, reference, policy_term, B, T, D) -> None:
         )
     if dynamics.Fm.shape != (B, T, D - reference.dU, D):
         raise ValueError(f"dynamics.Fm must be {(B, T, D - reference.dU, D)}; got {dynamics.Fm.shape}")
-    check_finite("cost.C", cost.C)
     check_finite("cost.c", cost.c)
-    dynamics.check_finite()
-    _check_covariance("dynamics.covar", dynamics.covar)
-    _check_covariance("dynamics.x0_covar", dynamics.x0_covar)
-    for f in ("K", "k", "covar", "precision", "chol"):
-        check_finite(f"reference.{f}", getattr(reference, f))
+    if check_problem:
+        check_finite("cost.C", cost.C)
+        dynamics.check_finite()
+        _check_covariance("dynamics.covar", dynamics.covar)
+        _check_covariance("dynamics.x0_covar", dynamics.x0_covar)
+        for f in ("K", "k", "covar", "precision", "chol"):
+            check_finite(f"reference.{f}", getattr(reference, f))
     if policy_term is not None:
         nu = np.asarray(policy_term.nu)
         if nu.shape != (B, T):
