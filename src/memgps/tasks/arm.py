@@ -78,6 +78,7 @@ _default_gl_backend()  # before mujoco is imported, which picks its backend then
 import copy  # noqa: E402
 import xml.etree.ElementTree as ET  # noqa: E402
 from collections.abc import Mapping, Sequence  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
 from importlib import resources  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -673,12 +674,36 @@ class PointsArmSystem(BatchedSystem):
         self._jac[:, :, self._q] = jq.reshape(B, 3 * self.num_points, self.num_joints)
 
 
-def points_task_cost(config, target: np.ndarray, points_key: str, jacobian_key: str) -> CostSum:
+@dataclass(frozen=True)
+class PointsCostConfig:
+    """Weights of the arm tasks' cost (peg_sort, cubby; the reference peg
+    example's form), each task's config a subclass with its own defaults.
+
+    Attributes:
+        point_weights: ``wp`` on ``[p_bottom, p_top]`` (6,).
+        l2, l1, alpha: the running ``logl2`` point penalty (constant ramp).
+        final_l2, final_l1, final_alpha: the final-only ``logl2`` point penalty.
+        final_multiplier: its weight at ``t = T-1``.
+        action_weights: ``(7,)`` torque weights, ``1e-3 / PR2_GAINS``.
+        hessian: ``"psd"`` or ``"exact"`` log-penalty Hessian (see costs.py).
+    """
+
+    point_weights: tuple[float, ...] = (2.0,) * 6
+    l2: float = 10.0
+    l1: float = 0.1
+    alpha: float = 1e-5
+    final_l2: float = 0.0
+    final_l1: float = 1.0
+    final_alpha: float = 1e-5
+    final_multiplier: float = 10.0
+    action_weights: tuple[float, ...] = tuple(float(w) for w in 1e-3 / PR2_GAINS)
+    hessian: str = "psd"
+
+
+def points_task_cost(config: PointsCostConfig, target: np.ndarray, points_key: str, jacobian_key: str) -> CostSum:
     """The arm tasks' cost (peg_sort, cubby): a running and a final-only
     ``logl2`` cost of two tracked points to ``target`` (2, 3), plus an
-    action cost. ``config`` has the fields of the tasks' cost configs
-    (``point_weights``, ``l2``/``l1``/``alpha``, the ``final_`` ones,
-    ``final_multiplier``, ``hessian``, ``action_weights``)."""
+    action cost, weighted by ``config``."""
     c = config
     keys = dict(points_key=points_key, jacobian_key=jacobian_key)
     weights = np.asarray(c.point_weights, dtype=float)

@@ -116,6 +116,7 @@ from memgps.tasks.arm import (  # noqa: E402, F401  (the layout names are part o
     TOP,
     ArmTaskEnv,
     PointsArmSystem,
+    PointsCostConfig,
     Q,
     TwoPointArmTask,
 )
@@ -428,28 +429,10 @@ def cues(conditions: Sequence[tuple[str, str]] = CONDITIONS) -> np.ndarray:
 # Task logic
 # --------------------------------------------------------------------------- #
 @dataclass(frozen=True)
-class CubbyCostConfig:
-    """Weights of the cubby cost (peg_sort's form).
-
-    Attributes:
-        point_weights: ``wp`` on ``[p_bottom, p_top]`` (6,).
-        l2, l1, alpha: the running ``logl2`` point penalty (constant ramp).
-        final_l2, final_l1, final_alpha: the final-only ``logl2`` point penalty.
-        final_multiplier: its weight at ``t = T-1``.
-        action_weights: ``(7,)`` torque weights, ``1e-3 / PR2_GAINS``.
-        hessian: ``"psd"`` or ``"exact"`` log-penalty Hessian (see costs.py).
-    """
-
-    point_weights: tuple[float, ...] = (2.0, 2.0, 2.0, 2.0, 2.0, 2.0)
-    l2: float = 10.0
-    l1: float = 0.1
-    alpha: float = 1e-5
-    final_l2: float = 0.0
-    final_l1: float = 1.0
-    final_alpha: float = 1e-5
-    final_multiplier: float = 10.0
-    action_weights: tuple[float, ...] = tuple(float(w) for w in 1e-3 / PR2_GAINS)
-    hessian: str = "psd"
+class CubbyCostConfig(PointsCostConfig):
+    """Weights of the cubby cost: the fields and defaults of
+    :class:`~memgps.tasks.arm.PointsCostConfig` (peg_sort's form, every
+    coordinate of both points weighted 2)."""
 
 
 class CubbyTask(TwoPointArmTask):

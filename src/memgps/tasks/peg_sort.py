@@ -94,6 +94,7 @@ from memgps.tasks.arm import (  # noqa: E402, F401  (the layout names are part o
     SUBSTEPS,
     ArmTaskEnv,
     PointsArmSystem,
+    PointsCostConfig,
     Q,
     TwoPointArmTask,
     default_nthread,
@@ -244,30 +245,17 @@ class PegSortSystem(PointsArmSystem):
 # Task logic
 # --------------------------------------------------------------------------- #
 @dataclass(frozen=True)
-class PegSortCostConfig:
-    """Weights of the peg-sort cost; the defaults are the reference peg example's.
+class PegSortCostConfig(PointsCostConfig):
+    """Weights of the peg-sort cost; the defaults are the reference peg
+    example's. The fields of :class:`~memgps.tasks.arm.PointsCostConfig`, and:
 
     Attributes:
-        point_weights: ``wp`` on ``[p_bottom, p_top]`` (6,).
-        l2, l1, alpha: the running ``logl2`` point penalty (constant ramp).
-        final_l2, final_l1, final_alpha: the final-only ``logl2`` point penalty.
-        final_multiplier: its weight at ``t = T-1``.
-        action_weights: ``(7,)`` torque weights, ``1e-3 / PR2_GAINS``.
+        point_weights: ``wp`` on ``[p_bottom, p_top]`` (6,): the points' heights weigh half.
         top_height: the peg-top target's height above the hole bottom.
-        hessian: ``"psd"`` or ``"exact"`` log-penalty Hessian (see costs.py).
     """
 
     point_weights: tuple[float, ...] = (2.0, 2.0, 1.0, 2.0, 2.0, 1.0)
-    l2: float = 10.0
-    l1: float = 0.1
-    alpha: float = 1e-5
-    final_l2: float = 0.0
-    final_l1: float = 1.0
-    final_alpha: float = 1e-5
-    final_multiplier: float = 10.0
-    action_weights: tuple[float, ...] = tuple(float(w) for w in 1e-3 / PR2_GAINS)
     top_height: float = PEG_LENGTH
-    hessian: str = "psd"
 
 
 class PegSortTask(TwoPointArmTask):
