@@ -89,7 +89,7 @@ import numpy as np  # noqa: E402
 from memgps.core.costs import ActionCost, Cost, CostSum, Penalty, PointCost, Ramp  # noqa: E402
 from memgps.core.initialization import init_lqr  # noqa: E402
 from memgps.core.lingauss import LinearGaussianController  # noqa: E402
-from memgps.tasks.base import BatchedSystem, Task  # noqa: E402
+from memgps.tasks.base import BatchedSystem, Task, check_settings  # noqa: E402
 from memgps.tasks.env import TaskEnv  # noqa: E402
 from memgps.threads import SIM_THREADS_ENV, usable_cpus  # noqa: E402
 
@@ -768,10 +768,8 @@ class TwoPointArmTask(Task):
                  initial_action_var: float) -> None:
         """``model``'s control step and torque bounds; the start ``initial_qpos``
         (None: ``default_qpos``) and the initial teachers' variance bound, checked."""
-        if isinstance(initial_action_var, bool) or not (
-            isinstance(initial_action_var, (int, float)) and np.isfinite(initial_action_var) and initial_action_var > 0
-        ):
-            raise ValueError(f"initial_action_var must be a finite number > 0; got {initial_action_var!r}")
+        self.initial_action_var = initial_action_var
+        check_settings(self, positive=("initial_action_var",))
         self.initial_action_var = float(initial_action_var)
         self.model = model
         self.dt = SUBSTEPS * float(model.opt.timestep)
