@@ -747,7 +747,7 @@ def _check_covariance(name: str, covar: np.ndarray) -> None:
         )
 
 
-def _check_inputs(cost, dynamics, reference, policy_term, B, T, D, check_problem: bool = True) -> None:
+def _check_inputs(cost, dynamics, reference, policy_term, B, T, D, check_problem: bool) -> None:
     if cost.C.shape != (B, T, D, D) or cost.c.shape != (B, T, D):
         raise ValueError(
             f"cost.C must be {(B, T, D, D)} and cost.c {(B, T, D)} to match the reference controller; "
