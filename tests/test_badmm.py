@@ -249,11 +249,9 @@ def test_badmm_step_rule_reacts_to_the_new_local_model():
     np.testing.assert_allclose(algorithm.step_mult, np.maximum(0.1 * start, algorithm.trajopt.min_step_mult))
 
 
-def test_nu_is_capped_by_default_except_on_cubby():
-    """The cap of docs/robustness.md (0.3) is the default; cubby, tuned
-    without it, keeps nu uncapped."""
+def test_nu_is_capped_by_default_on_every_task():
+    """The cap of docs/robustness.md (0.3) is the default of every task."""
     from memgps.experiments.config import resolve
 
-    assert resolve({"task": "nav2d"}).badmm.max_policy_weight == 0.3
-    assert resolve({"task": "peg_sort"}).badmm.max_policy_weight == 0.3
-    assert resolve({"task": "cubby"}).badmm.max_policy_weight == 1e6
+    for task in ("nav2d", "peg_sort", "cubby"):
+        assert resolve({"task": task}).badmm.max_policy_weight == 0.3

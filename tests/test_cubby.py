@@ -464,3 +464,33 @@ def test_random_condition_sets_move_the_cubby_across_the_approach():
     assert np.ptp(np.array(centres)[:, 1:], axis=0).min() > 0.01  # they do move
     task = CubbyTask(**random_task_options("cubby", 0))
     assert np.allclose(task.geometry.target_center(), np.array(task.geometry.slot_center) + [0.10, 0, 0])
+
+
+# --------------------------------------------------------------------------- #
+# The issue's bar (about 4 minutes on a quiet 2-core machine; `pytest -m slow`).
+# MEMGPS_ROBUSTNESS_RUNS keeps the run folders (and resumes them).
+# --------------------------------------------------------------------------- #
+@pytest.fixture(scope="module")
+def cubby_bar_runs(tmp_path_factory):
+    from memgps.experiments.robustness import run_cases
+
+    runs = os.environ.get("MEMGPS_ROBUSTNESS_RUNS") or tmp_path_factory.mktemp("cubby_bar")
+    cases = ["cubby_memory", "cubby_feedforward"]
+    # tune: seeds 0-4, eval: 100-104 (the cases' own splits).
+    return {split: run_cases(cases, split, runs, progress=False) for split in ("tune", "eval")}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("split, rate", [("tune", 1.0), ("eval", 0.8)])
+def test_cubby_memory_is_stable(cubby_bar_runs, split, rate):
+    """All 4 conditions at each of the last 3 iterations: seeds 0-4 all, seeds 100-104 at least 4 of 5."""
+    summary = cubby_bar_runs[split]["cubby_memory"]
+    failing = [(r["seed"], r["success_per_iteration"][-3:]) for r in summary["per_run"] if not r["stable"]]
+    assert summary["stable_rate"] >= rate, failing
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("split", ["tune", "eval"])
+def test_cubby_feedforward_fails_a_condition_on_every_seed(cubby_bar_runs, split):
+    runs = cubby_bar_runs[split]["cubby_feedforward"]["per_run"]
+    assert not any(r["all_success"] for r in runs), [r["seed"] for r in runs if r["all_success"]]

@@ -195,14 +195,12 @@ register_task(
         random_conditions="memgps.tasks.cubby:random_conditions",
         description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
         "object and slot cued at the first step only (MuJoCo)",
-        # Tuned on seeds 0-4 only (docs/tasks/cubby.md): memory writes cost
-        # 0.03 (nav2d's), and the delivered policy averages over ~7 iterations.
-        # nu stays uncapped, as when it was tuned: the cap of the other tasks
-        # (0.3) gave 2 stable runs of 5 on seeds 0-4 against 3.
+        # peg_sort's settings on the same arm (tuned on seeds 0-19 only,
+        # docs/tasks/cubby.md): memory writes explored with variance 1e-3, for
+        # the reason given at peg_sort; 20 iterations, the budget.
         defaults={
             "iterations": 20,
-            "memory": {"dim": 7, "action_cost": 0.03},
-            "badmm": {"policy_averaging": 0.85, "max_policy_weight": 1e6},
+            "memory": {"dim": 7, "initial_action_var": 1e-3},
             "policy": {"hidden_sizes": [40, 40]},
         },
         method_defaults={
