@@ -34,6 +34,7 @@ CASES = {
     "peg_memory_random": ("peg_sort", "memory", {}, True, range(100, 105), range(0, 5)),
     "peg_feedforward": ("peg_sort", "feedforward", {}, False, range(100, 110), range(0, 10)),
     "cubby_memory": ("cubby", "memory", {}, False, range(100, 105), range(0, 5)),
+    "cubby_memory_random": ("cubby", "memory", {}, True, range(100, 105), range(0, 5)),
     "cubby_feedforward": ("cubby", "feedforward", {}, False, range(100, 105), range(0, 5)),
 }
 DEFAULT_CASES = [
