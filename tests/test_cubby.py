@@ -467,7 +467,7 @@ def test_random_condition_sets_move_the_cubby_across_the_approach():
 
 
 # --------------------------------------------------------------------------- #
-# The bar (about 4 minutes on a quiet 2-core machine; `pytest -m slow`).
+# The bar (about 7 minutes on a quiet 2-core machine; `pytest -m slow`).
 # MEMGPS_ROBUSTNESS_RUNS keeps the run folders (and resumes them).
 # --------------------------------------------------------------------------- #
 @pytest.fixture(scope="module")
