@@ -114,6 +114,18 @@ NAV2D_LSTM = {"policy": {"lstm_size": 20, "learning_rate": 1e-3, "train_iteratio
 """nav2d's LSTM setting: the best of the tuning grid of docs/baselines.md."""
 
 
+ARM_DEFAULTS = {
+    "memory": {"dim": 7, "initial_action_var": 1e-3},
+    "policy": {"hidden_sizes": [40, 40]},
+}
+"""The MuJoCo arm tasks' settings (peg_sort, cubby): 7 memory states, a 2 x 40
+network, and memory writes explored with variance 1e-3, not 0.1: the
+teachers' write noise stays near its initial level for the whole run, and at
+0.1 it drowned the cue's code, so both holes' policies could end in one hole
+(docs/robustness.md) and cubby's bottle forgot its slot (docs/tasks/cubby.md);
+measured on tuning seeds."""
+
+
 def random_task_options(name: str, seed: int) -> dict[str, Any]:
     """``task_options`` of a condition set drawn at random from ``seed``
     (the task's own ``random_conditions(rng)``; see each task's docs)."""
@@ -173,15 +185,7 @@ register_task(
         factory="memgps.tasks.peg_sort:PegSortTask",
         description="7-DOF arm sorting a peg into the hole cued at the first step only (MuJoCo)",
         random_conditions="memgps.tasks.peg_sort:random_conditions",
-        # Memory writes explored with variance 1e-3, not 0.1: the teachers'
-        # write noise stays near its initial level for the whole run, and at
-        # 0.1 it drowned the cue's code, so both holes' policies could end in
-        # one hole (docs/robustness.md, measured on tuning seeds).
-        defaults={
-            "iterations": 30,  # as nav2d's (docs/robustness.md)
-            "memory": {"dim": 7, "initial_action_var": 1e-3},
-            "policy": {"hidden_sizes": [40, 40]},
-        },
+        defaults={**ARM_DEFAULTS, "iterations": 30},  # 30 as nav2d's (docs/robustness.md)
         method_defaults={
             "rwr": RWR_DEFAULTS,
         },
@@ -195,14 +199,9 @@ register_task(
         random_conditions="memgps.tasks.cubby:random_conditions",
         description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
         "object and slot cued at the first step only (MuJoCo)",
-        # peg_sort's settings on the same arm (tuned on seeds 0-19 only,
-        # docs/tasks/cubby.md): memory writes explored with variance 1e-3, for
-        # the reason given at peg_sort; 20 iterations, the issue's budget.
-        defaults={
-            "iterations": 20,
-            "memory": {"dim": 7, "initial_action_var": 1e-3},
-            "policy": {"hidden_sizes": [40, 40]},
-        },
+        # peg_sort's settings on the same arm (chosen on seeds 0-19 only,
+        # docs/tasks/cubby.md); 20 iterations, issue 10's sample budget.
+        defaults={**ARM_DEFAULTS, "iterations": 20},
         method_defaults={
             "rwr": RWR_DEFAULTS,
         },
