@@ -91,15 +91,18 @@ def plain_fit_steps(policy, x, target, W, B, iterations):
         policy.optimizer.step(policy.net.params, grads)
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["numba", "numpy"])
 @pytest.mark.parametrize(
     "hidden, batch_size, weight_decay", [((10,), 0, 5e-3), ((40, 40), 128, 5e-3), ((8, 6, 5), 50, 0.0)]
 )
-def test_fit_is_bit_identical_to_the_plain_adam_loop(hidden, batch_size, weight_decay, monkeypatch):
+def test_fit_is_bit_identical_to_the_plain_adam_loop(hidden, batch_size, weight_decay, compiled, monkeypatch):
     """Two training calls (warm-started network and optimizer), once by ``fit``
-    and once by the plain loop in its place: equal weights, moments, losses
-    and generator state, bit for bit."""
+    (its compiled steps, or its NumPy loop) and once by the plain loop in its
+    place: equal weights, moments, losses and generator state, bit for bit."""
     import memgps.policies.gaussian as gaussian
-    from memgps.policies import GaussianMLPPolicy, PolicyConfig
+    from memgps.policies import GaussianMLPPolicy, PolicyConfig, mlp_kernel
+
+    monkeypatch.setattr(mlp_kernel, "available", lambda: compiled)
 
     rng = np.random.default_rng(3)
     K, dO, dU = 300, 6, 4
@@ -168,3 +171,14 @@ def test_fast_gradient_trains_the_same_network_up_to_round_off(batch_size):
     _, want = slow.net.forward_backward(x, lambda out: _loss_and_grad(out, t, W))
     for a, b in zip(fused.g, want, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_the_compiled_training_steps_are_used_by_default():
+    """Numba is a dependency: a default install trains with the compiled
+    steps (the speed of docs/benchmarks.md), unless ``MEMGPS_NUMBA=0``."""
+    import os
+
+    from memgps.policies import mlp_kernel
+
+    assert mlp_kernel.numba is not None
+    assert mlp_kernel.available() == (os.environ.get("MEMGPS_NUMBA", "1") != "0")

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from memgps.core.state import generator_state, set_generator_state
+from memgps.policies import mlp_kernel
 from memgps.policies.config import PolicyConfig
 
 
@@ -174,6 +175,12 @@ class _FusedTraining:
     step). At the end the network's parameters and the optimizer's moments
     are written back in place.
 
+    By default the steps run compiled, in one call
+    (:mod:`memgps.policies.mlp_kernel`, Numba), with the same products and
+    the same elementwise order, so the same numbers bit for bit; the NumPy
+    loop is the fallback (no Numba, or ``MEMGPS_NUMBA=0``) and the ``fast``
+    mode's path.
+
     With ``fast`` (``PolicyConfig.fast_gradient``) the gradient's sums are
     reassociated (same gradient up to round-off): each layer's bias is folded
     into its weights (the input carries a column of ones), so a layer and its
@@ -211,6 +218,39 @@ class _FusedTraining:
             self._hidden = None
 
     def run(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
+        if not self.fast and mlp_kernel.available():
+            self._run_compiled(x, target, W, B, iterations, rng)
+        else:
+            self._run_numpy(x, target, W, B, iterations, rng)
+        for dst, src in ((self.net.params, self.p), (self.optimizer.m, self.m), (self.optimizer.v, self.v)):
+            for a, b in zip(dst, src):
+                a[...] = b
+
+    def _run_compiled(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
+        """The steps of :meth:`_run_numpy` in one compiled call
+        (:mod:`memgps.policies.mlp_kernel`), bit for bit: the minibatch
+        orders and Adam's step sizes are drawn here in the same sequence."""
+        K = x.shape[0]
+        perms = [rng.permutation(K)]
+        if B < K:
+            pos = 0
+            for _ in range(iterations):
+                if pos + B > K:
+                    perms.append(rng.permutation(K))
+                    pos = 0
+                pos += B
+        corrections = np.array([self.optimizer.advance() for _ in range(iterations)]).reshape(iterations, 2)
+        sizes = np.array([self.net.params[0].shape[0]] + [b.shape[0] for b in self.net.params[1::2]], dtype=np.int64)
+        opt = self.optimizer
+        mlp_kernel.train(
+            self.flat_p, self.flat_g, self.flat_m, self.flat_v, sizes,
+            np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(target, dtype=np.float64),
+            np.ascontiguousarray(W, dtype=np.float64), np.stack(perms), B,
+            np.ascontiguousarray(corrections[:, 0]), np.ascontiguousarray(corrections[:, 1]),
+            opt.betas[0], opt.betas[1], opt.eps, float(opt.weight_decay),
+        )
+
+    def _run_numpy(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
         K = x.shape[0]
         full = B == K
         perm = rng.permutation(K)  # drawn for full batches too, as every version has
@@ -240,9 +280,6 @@ class _FusedTraining:
                 pos += B
             gradient(xb, tb, Wb)
             self._adam_step()
-        for dst, src in ((self.net.params, self.p), (self.optimizer.m, self.m), (self.optimizer.v, self.v)):
-            for a, b in zip(dst, src):
-                a[...] = b
 
     def _group_rows(self, x, target, W):
         """In fast full-batch mode: the rows reordered by groups of equal

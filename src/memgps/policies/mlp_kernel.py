@@ -1,0 +1,171 @@
+r"""The MLP's Adam steps as one compiled loop (Numba), the same arithmetic as NumPy.
+
+:class:`memgps.policies.gaussian._FusedTraining` runs ``iterations`` Adam steps
+on the weighted least-squares loss
+
+.. math::
+    \frac{1}{B}\sum_{i \in \text{batch}} \tfrac12 (\mu_\theta(x_i) - m_i)^\top W_i (\mu_\theta(x_i) - m_i).
+
+At these sizes (a 2 x 40 or 1 x 10 ReLU network, 128 to 1,000 rows) a NumPy
+step is some 30 array calls of a few microseconds of overhead each, which is
+most of its time. :func:`train` runs the same steps in one compiled call: the
+products are the same BLAS calls on the same operands (matrix products through
+Numba's ``np.dot``, which calls SciPy's BLAS ``dgemm``; each row's ``W_i d_i``
+through ``dgemv``, as NumPy's batched ``matmul`` does), and the elementwise
+work is written in the order NumPy evaluates it (no fused multiply-adds: Numba
+does not contract without ``fastmath``). On the project's machines the result
+is **bit for bit** that of the NumPy loop (``tests/test_mlp_kernel.py``),
+2-2.5 times faster per training call on the peg task's network.
+
+It is used when Numba imports and ``MEMGPS_NUMBA`` is not ``0``; otherwise the
+NumPy loop runs. NumPy and SciPy may link different BLAS libraries on other
+machines (e.g. Accelerate and OpenBLAS), and then the two paths agree to
+round-off rather than bit for bit.
+
+Shapes: ``flat_*`` ``(n,)`` the parameters, gradient and Adam moments, each
+layer's weights ``(in, out)`` (row-major) followed by its bias ``(out,)``;
+``sizes`` ``(L + 1,)`` the layer widths; ``x`` ``(K, in)``, ``target``
+``(K, A)``, ``W`` ``(K, A, A)``; ``perms`` ``(P, K)`` the minibatch orders, in
+the order the NumPy loop draws them; ``step_sizes``, ``root_bc2`` ``(iterations,)``
+Adam's bias-corrected step size and ``sqrt(1 - beta2^k)`` per step.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+
+import numpy as np
+
+try:  # an optional speed-up: without Numba the NumPy loop runs, same results
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; this is the fallback
+    numba = None
+
+
+def available() -> bool:
+    """Whether :func:`train` can run (Numba imports and ``MEMGPS_NUMBA != 0``)."""
+    return numba is not None and os.environ.get("MEMGPS_NUMBA", "1") != "0"
+
+
+def _blas_function(name: str):
+    """SciPy's Fortran BLAS routine ``name`` as a ctypes function of 11 pointers."""
+    from scipy.linalg import cython_blas
+
+    capsule = cython_blas.__pyx_capi__[name]
+    get_name = ctypes.pythonapi.PyCapsule_GetName
+    get_name.restype, get_name.argtypes = ctypes.c_char_p, [ctypes.py_object]
+    get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
+    get_pointer.restype, get_pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+    address = get_pointer(capsule, get_name(capsule))
+    return ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * 11)(address)
+
+
+_DGEMV = None
+
+
+def train(flat_p, flat_g, flat_m, flat_v, sizes, x, target, W, perms, batch_size, step_sizes, root_bc2,
+          beta1: float, beta2: float, eps: float, weight_decay: float) -> None:
+    """``len(step_sizes)`` Adam steps, updating ``flat_p``, ``flat_m``,
+    ``flat_v`` (and ``flat_g``) in place; see the module docstring."""
+    global _DGEMV
+    if _DGEMV is None:
+        _DGEMV = _blas_function("dgemv")
+    _kernel(_DGEMV, flat_p, flat_g, flat_m, flat_v, sizes, x, target, W, perms, batch_size,
+            step_sizes, root_bc2, beta1, beta2, eps, weight_decay)
+
+
+def _kernel_py(dgemv, flat_p, flat_g, flat_m, flat_v, sizes, x, target, W, perms, B,
+               step_sizes, root_bc2, b1, b2, eps, wd):  # pragma: no cover - compiled
+    K, A = target.shape
+    L = sizes.shape[0] - 1
+    full = B == K
+    offsets = np.empty(L + 1, np.int64)  # start of layer i's weights in the flat vectors
+    offsets[0] = 0
+    for i in range(L):
+        offsets[i + 1] = offsets[i] + sizes[i] * sizes[i + 1] + sizes[i + 1]
+    xb, tb, Wb = np.empty((B, x.shape[1])), np.empty((B, A)), np.empty((B, A, A))
+    # dgemv's arguments, by reference: trans 'T' (a row-major A x A is its
+    # column-major transpose), m = n = lda = A, incx = incy = 1, alpha 1, beta 0.
+    trans = np.array([84], dtype=np.uint8)
+    ints = np.array([A, A, A, 1], dtype=np.int32)
+    scalars = np.array([1.0, 0.0])
+    pos, which = 0, 0
+    perm = perms[0]
+    for step in range(step_sizes.shape[0]):
+        if full:
+            xb, tb, Wb = x, target, W
+        else:
+            if pos + B > K:  # a new epoch, as the NumPy loop draws it
+                which += 1
+                perm = perms[which]
+                pos = 0
+            for r in range(B):
+                j = perm[pos + r]
+                xb[r] = x[j]
+                tb[r] = target[j]
+                Wb[r] = W[j]
+            pos += B
+        # Forward: z = h W + b, ReLU on the hidden layers.
+        activations = [xb]
+        h = xb
+        for i in range(L):
+            a, n_in, n_out = offsets[i], sizes[i], sizes[i + 1]
+            weights = flat_p[a : a + n_in * n_out].reshape((n_in, n_out))
+            bias = flat_p[a + n_in * n_out : a + n_in * n_out + n_out]
+            z = np.dot(h, weights)
+            for r in range(z.shape[0]):
+                for c in range(n_out):
+                    v = z[r, c] + bias[c]
+                    if i < L - 1 and v < 0.0:  # np.maximum(v, 0): keeps -0.0 and NaN
+                        v = 0.0
+                    z[r, c] = v
+            activations.append(z)
+            h = z
+        rows = h.shape[0]
+        d = h - tb
+        g = np.empty((rows, A))
+        for r in range(rows):  # g_r = W_r d_r
+            dgemv(trans.ctypes.data, ints[0:].ctypes.data, ints[1:].ctypes.data, scalars[0:].ctypes.data,
+                  Wb[r].ctypes.data, ints[2:].ctypes.data, d[r].ctypes.data, ints[3:].ctypes.data,
+                  scalars[1:].ctypes.data, g[r].ctypes.data, ints[3:].ctypes.data)
+        g /= rows
+        # Backward: weight gradient h^T g, bias gradient the column sums in row order.
+        for i in range(L - 1, -1, -1):
+            a, n_in, n_out = offsets[i], sizes[i], sizes[i + 1]
+            if i < L - 1:
+                act = activations[i + 1]
+                for r in range(rows):
+                    for c in range(n_out):
+                        g[r, c] *= 1.0 if act[r, c] > 0.0 else 0.0
+            flat_g[a : a + n_in * n_out] = np.dot(activations[i].T, g).ravel()
+            grad_b = flat_g[a + n_in * n_out : a + n_in * n_out + n_out]
+            for c in range(n_out):
+                grad_b[c] = g[0, c]
+            for r in range(1, rows):
+                for c in range(n_out):
+                    grad_b[c] += g[r, c]
+            if i > 0:
+                weights = flat_p[a : a + n_in * n_out].reshape((n_in, n_out))
+                g = np.dot(g, weights.T)
+        # Adam with L2 weight decay, in the order of memgps.policies.gaussian.Adam.update.
+        step_size, bc2 = step_sizes[step], root_bc2[step]
+        for e in range(flat_p.shape[0]):
+            ge = flat_g[e]
+            if wd != 0.0:
+                ge = ge + wd * flat_p[e]
+            m = flat_m[e] * b1
+            m += (1.0 - b1) * ge
+            flat_m[e] = m
+            v = flat_v[e] * b2
+            v += (1.0 - b2) * (ge * ge)
+            flat_v[e] = v
+            denom = np.sqrt(v)
+            denom /= bc2
+            denom += eps
+            update = step_size * m
+            update /= denom
+            flat_p[e] -= update
+
+
+_kernel = numba.njit(cache=True, nogil=True)(_kernel_py) if numba is not None else None
