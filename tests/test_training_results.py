@@ -40,16 +40,19 @@ def test_short_peg_sort_memory_run_learns(tmp_path):
     assert all(r["policy_loss"] < r["policy_loss_start"] for r in rows[1:])
 
 
-def _sweep(tmp_path, task, methods, seeds):
-    rows = run_sweep(task=task, methods=methods, seeds=seeds, out_dir=tmp_path, workers=2)
+def _sweep(tmp_path, task, methods, seeds, overrides=None):
+    rows = run_sweep(task=task, methods=methods, seeds=seeds, out_dir=tmp_path, workers=2, overrides=overrides)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert len(summary) == len(methods) * len(seeds)
     return rows
 
 
+# The first issues' budgets: nav2d in 20 iterations (400 samples), peg_sort in
+# 200 samples. The tasks now default to 30 iterations (docs/robustness.md:
+# more runs stable to the end); these tests keep checking the budgets.
 @pytest.mark.slow
 def test_nav2d_memory_succeeds_and_feedforward_fails_on_every_seed(tmp_path):
-    rows = _sweep(tmp_path, "nav2d", ["memory", "feedforward"], range(5))
+    rows = _sweep(tmp_path, "nav2d", ["memory", "feedforward"], range(5), {"iterations": 20})
     for r in rows:
         assert r["status"] == "complete" and r["iterations"] == 20 and r["samples"] <= 400
     memory = [r for r in rows if r["method"] == "memory"]
@@ -60,7 +63,7 @@ def test_nav2d_memory_succeeds_and_feedforward_fails_on_every_seed(tmp_path):
 
 @pytest.mark.slow
 def test_peg_sort_memory_succeeds_and_feedforward_fails_on_every_seed(tmp_path):
-    rows = _sweep(tmp_path, "peg_sort", ["memory", "feedforward"], range(3))
+    rows = _sweep(tmp_path, "peg_sort", ["memory", "feedforward"], range(3), {"iterations": 20})
     for r in rows:
         assert r["status"] == "complete" and r["iterations"] <= 20 and r["samples"] <= 200
     memory = [r for r in rows if r["method"] == "memory"]
