@@ -157,6 +157,25 @@ class Adam:
         p -= upd
 
 
+def minibatch_schedule(rng: np.random.Generator, K: int, B: int, iterations: int):
+    """The rows of each of ``iterations`` Adam steps on ``K`` rows, ``B`` at a time.
+
+    An epoch takes ``K // B`` consecutive minibatches of one random order of
+    the rows (the last ``K mod B`` rows of that order sit the epoch out); the
+    next epoch draws a new order, when its first step comes. One order is
+    drawn for a full batch too (``B == K``), as every version has, which
+    keeps the generator's stream. Returns ``orders (E, K)``, and per step the
+    epoch ``(iterations,)`` and the first row's position in its order
+    ``(iterations,)`` (zeros for a full batch).
+    """
+    if B >= K:
+        return rng.permutation(K)[None], np.zeros(iterations, np.int64), np.zeros(iterations, np.int64)
+    steps, per_epoch = np.arange(iterations), K // B
+    epoch, start = steps // per_epoch, (steps % per_epoch) * B
+    n_orders = 1 + (int(epoch[-1]) if iterations else 0)
+    return np.stack([rng.permutation(K) for _ in range(n_orders)]), epoch, start
+
+
 class _FusedTraining:
     """The Adam steps of :meth:`GaussianMLPPolicy.fit` with less per-step
     overhead, the same arithmetic as :meth:`MLP.forward_backward`,
@@ -201,6 +220,10 @@ class _FusedTraining:
         def views(flat):
             return [flat[a:b].reshape(s) for a, b, s in zip(offsets[:-1], offsets[1:], shapes)]
 
+        # The layout the compiled steps read: layer i's weights start at
+        # layer_starts[i], its bias right after them; widths layer_sizes.
+        self.layer_starts = np.asarray(offsets[:-1:2], dtype=np.int64)
+        self.layer_sizes = np.array([shapes[0][0]] + [s[0] for s in shapes[1::2]], dtype=np.int64)
         self.flat_p, self.flat_g = np.empty(n), np.empty(n)
         self.flat_m, self.flat_v = np.empty(n), np.empty(n)
         self.p, self.g = views(self.flat_p), views(self.flat_g)
@@ -228,33 +251,23 @@ class _FusedTraining:
 
     def _run_compiled(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
         """The steps of :meth:`_run_numpy` in one compiled call
-        (:mod:`memgps.policies.mlp_kernel`), bit for bit: the minibatch
-        orders and Adam's step sizes are drawn here in the same sequence."""
-        K = x.shape[0]
-        perms = [rng.permutation(K)]
-        if B < K:
-            pos = 0
-            for _ in range(iterations):
-                if pos + B > K:
-                    perms.append(rng.permutation(K))
-                    pos = 0
-                pos += B
-        corrections = np.array([self.optimizer.advance() for _ in range(iterations)]).reshape(iterations, 2)
-        sizes = np.array([self.net.params[0].shape[0]] + [b.shape[0] for b in self.net.params[1::2]], dtype=np.int64)
+        (:mod:`memgps.policies.mlp_kernel`), bit for bit: the same minibatch
+        schedule, and Adam's step sizes counted here as each step would."""
+        orders, epoch, start = minibatch_schedule(rng, x.shape[0], B, iterations)
         opt = self.optimizer
+        step_size, root_bc2 = np.array([opt.advance() for _ in range(iterations)]).reshape(iterations, 2).T
         mlp_kernel.train(
-            self.flat_p, self.flat_g, self.flat_m, self.flat_v, sizes,
+            self.flat_p, self.flat_g, self.flat_m, self.flat_v, self.layer_starts, self.layer_sizes,
             np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(target, dtype=np.float64),
-            np.ascontiguousarray(W, dtype=np.float64), np.stack(perms), B,
-            np.ascontiguousarray(corrections[:, 0]), np.ascontiguousarray(corrections[:, 1]),
+            np.ascontiguousarray(W, dtype=np.float64), orders, epoch, start, B,
+            np.ascontiguousarray(step_size), np.ascontiguousarray(root_bc2),
             opt.betas[0], opt.betas[1], opt.eps, float(opt.weight_decay),
         )
 
     def _run_numpy(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
         K = x.shape[0]
         full = B == K
-        perm = rng.permutation(K)  # drawn for full batches too, as every version has
-        pos = 0
+        orders, epoch, start = minibatch_schedule(rng, K, B, iterations)
         gradient = self._gradient
         if self.fast:
             gradient = self._gradient_folded
@@ -266,18 +279,17 @@ class _FusedTraining:
                 W = np.ascontiguousarray(W.swapaxes(1, 2))
             x = np.concatenate([x, np.ones((K, 1))], axis=1)
             self._hidden = [np.ones((B, Wa.shape[1] + 1)) for Wa in self.p_aug[:-1]]  # last column stays 1
-        if not full:
-            xs, ts, Ws = x[perm], target[perm], W[perm]
-        for _ in range(iterations):
+        gathered = -1  # the epoch whose rows xs, ts, Ws hold
+        for step in range(iterations):
             if full:
                 xb, tb, Wb = x, target, W
             else:
-                if pos + B > K:
-                    perm = rng.permutation(K)
-                    pos = 0
+                if epoch[step] != gathered:
+                    gathered = epoch[step]
+                    perm = orders[gathered]
                     xs, ts, Ws = x[perm], target[perm], W[perm]
-                xb, tb, Wb = xs[pos : pos + B], ts[pos : pos + B], Ws[pos : pos + B]
-                pos += B
+                a = start[step]
+                xb, tb, Wb = xs[a : a + B], ts[a : a + B], Ws[a : a + B]
             gradient(xb, tb, Wb)
             self._adam_step()
 

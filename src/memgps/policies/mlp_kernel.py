@@ -14,7 +14,7 @@ Numba's ``np.dot``, which calls SciPy's BLAS ``dgemm``; each row's ``W_i d_i``
 through ``dgemv``, as NumPy's batched ``matmul`` does), and the elementwise
 work is written in the order NumPy evaluates it (no fused multiply-adds: Numba
 does not contract without ``fastmath``). On the project's machines the result
-is **bit for bit** that of the NumPy loop (``tests/test_mlp_kernel.py``),
+is **bit for bit** that of the NumPy loop (``tests/test_mlp_trainer.py``),
 2-2.5 times faster per training call on the peg task's network.
 
 It is used when Numba imports and ``MEMGPS_NUMBA`` is not ``0``; otherwise the
@@ -24,15 +24,18 @@ round-off rather than bit for bit.
 
 Shapes: ``flat_*`` ``(n,)`` the parameters, gradient and Adam moments, each
 layer's weights ``(in, out)`` (row-major) followed by its bias ``(out,)``;
-``sizes`` ``(L + 1,)`` the layer widths; ``x`` ``(K, in)``, ``target``
-``(K, A)``, ``W`` ``(K, A, A)``; ``perms`` ``(P, K)`` the minibatch orders, in
-the order the NumPy loop draws them; ``step_sizes``, ``root_bc2`` ``(iterations,)``
-Adam's bias-corrected step size and ``sqrt(1 - beta2^k)`` per step.
+``starts`` ``(L,)`` where each layer's weights begin, ``sizes`` ``(L + 1,)``
+the layer widths; ``x`` ``(K, in)``, ``target`` ``(K, A)``, ``W`` ``(K, A,
+A)``; ``orders`` ``(E, K)``, ``epoch`` and ``start`` ``(iterations,)`` the
+minibatch schedule (:func:`memgps.policies.gaussian.minibatch_schedule`);
+``step_sizes``, ``root_bc2`` ``(iterations,)`` Adam's bias-corrected step
+size and ``sqrt(1 - beta2^k)`` per step.
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 
 import numpy as np
@@ -48,6 +51,7 @@ def available() -> bool:
     return numba is not None and os.environ.get("MEMGPS_NUMBA", "1") != "0"
 
 
+@functools.cache
 def _blas_function(name: str):
     """SciPy's Fortran BLAS routine ``name`` as a ctypes function of 11 pointers."""
     from scipy.linalg import cython_blas
@@ -61,56 +65,38 @@ def _blas_function(name: str):
     return ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * 11)(address)
 
 
-_DGEMV = None
-
-
-def train(flat_p, flat_g, flat_m, flat_v, sizes, x, target, W, perms, batch_size, step_sizes, root_bc2,
-          beta1: float, beta2: float, eps: float, weight_decay: float) -> None:
+def train(flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, W, orders, epoch, start, batch_size,
+          step_sizes, root_bc2, beta1: float, beta2: float, eps: float, weight_decay: float) -> None:
     """``len(step_sizes)`` Adam steps, updating ``flat_p``, ``flat_m``,
     ``flat_v`` (and ``flat_g``) in place; see the module docstring."""
-    global _DGEMV
-    if _DGEMV is None:
-        _DGEMV = _blas_function("dgemv")
-    _kernel(_DGEMV, flat_p, flat_g, flat_m, flat_v, sizes, x, target, W, perms, batch_size,
-            step_sizes, root_bc2, beta1, beta2, eps, weight_decay)
+    _kernel(_blas_function("dgemv"), flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, W, orders,
+            epoch, start, batch_size, step_sizes, root_bc2, beta1, beta2, eps, weight_decay)
 
 
-def _kernel_py(dgemv, flat_p, flat_g, flat_m, flat_v, sizes, x, target, W, perms, B,
+def _kernel_py(dgemv, flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, W, orders, epoch, start, B,
                step_sizes, root_bc2, b1, b2, eps, wd):  # pragma: no cover - compiled
     K, A = target.shape
-    L = sizes.shape[0] - 1
+    L = starts.shape[0]
     full = B == K
-    offsets = np.empty(L + 1, np.int64)  # start of layer i's weights in the flat vectors
-    offsets[0] = 0
-    for i in range(L):
-        offsets[i + 1] = offsets[i] + sizes[i] * sizes[i + 1] + sizes[i + 1]
-    xb, tb, Wb = np.empty((B, x.shape[1])), np.empty((B, A)), np.empty((B, A, A))
+    xb, tb, Wb = (x, target, W) if full else (np.empty((B, x.shape[1])), np.empty((B, A)), np.empty((B, A, A)))
     # dgemv's arguments, by reference: trans 'T' (a row-major A x A is its
     # column-major transpose), m = n = lda = A, incx = incy = 1, alpha 1, beta 0.
     trans = np.array([84], dtype=np.uint8)
     ints = np.array([A, A, A, 1], dtype=np.int32)
     scalars = np.array([1.0, 0.0])
-    pos, which = 0, 0
-    perm = perms[0]
     for step in range(step_sizes.shape[0]):
-        if full:
-            xb, tb, Wb = x, target, W
-        else:
-            if pos + B > K:  # a new epoch, as the NumPy loop draws it
-                which += 1
-                perm = perms[which]
-                pos = 0
+        if not full:
+            order, first = orders[epoch[step]], start[step]
             for r in range(B):
-                j = perm[pos + r]
+                j = order[first + r]
                 xb[r] = x[j]
                 tb[r] = target[j]
                 Wb[r] = W[j]
-            pos += B
         # Forward: z = h W + b, ReLU on the hidden layers.
         activations = [xb]
         h = xb
         for i in range(L):
-            a, n_in, n_out = offsets[i], sizes[i], sizes[i + 1]
+            a, n_in, n_out = starts[i], sizes[i], sizes[i + 1]
             weights = flat_p[a : a + n_in * n_out].reshape((n_in, n_out))
             bias = flat_p[a + n_in * n_out : a + n_in * n_out + n_out]
             z = np.dot(h, weights)
@@ -126,13 +112,13 @@ def _kernel_py(dgemv, flat_p, flat_g, flat_m, flat_v, sizes, x, target, W, perms
         d = h - tb
         g = np.empty((rows, A))
         for r in range(rows):  # g_r = W_r d_r
-            dgemv(trans.ctypes.data, ints[0:].ctypes.data, ints[1:].ctypes.data, scalars[0:].ctypes.data,
+            dgemv(trans.ctypes.data, ints.ctypes.data, ints[1:].ctypes.data, scalars.ctypes.data,
                   Wb[r].ctypes.data, ints[2:].ctypes.data, d[r].ctypes.data, ints[3:].ctypes.data,
                   scalars[1:].ctypes.data, g[r].ctypes.data, ints[3:].ctypes.data)
         g /= rows
         # Backward: weight gradient h^T g, bias gradient the column sums in row order.
         for i in range(L - 1, -1, -1):
-            a, n_in, n_out = offsets[i], sizes[i], sizes[i + 1]
+            a, n_in, n_out = starts[i], sizes[i], sizes[i + 1]
             if i < L - 1:
                 act = activations[i + 1]
                 for r in range(rows):
