@@ -182,3 +182,26 @@ def test_the_compiled_training_steps_are_used_by_default():
 
     assert mlp_kernel.numba is not None
     assert mlp_kernel.available() == (os.environ.get("MEMGPS_NUMBA", "1") != "0")
+
+
+@pytest.mark.parametrize("K, B, iterations", [(1000, 128, 500), (800, 800, 300), (300, 50, 23), (150, 149, 17),
+                                              (100, 25, 8), (100, 25, 9), (100, 7, 0)])
+def test_minibatch_schedule_is_the_lazy_epoch_loop(K, B, iterations):
+    """The schedule drawn up front is the one a loop drawing a new order
+    whenever the next B rows would run past the end draws step by step: the
+    same orders, epochs, first rows and generator state afterwards."""
+    from memgps.policies.gaussian import minibatch_schedule
+
+    rng, lazy = np.random.default_rng(5), np.random.default_rng(5)
+    orders, epoch, start = minibatch_schedule(rng, K, B, iterations)
+    want_orders, want_epoch, want_start, pos = [lazy.permutation(K)], [], [], 0
+    for _ in range(iterations):
+        if B < K and pos + B > K:
+            want_orders.append(lazy.permutation(K))
+            pos = 0
+        want_epoch.append(len(want_orders) - 1)
+        want_start.append(pos if B < K else 0)
+        pos += B
+    np.testing.assert_array_equal(orders, np.stack(want_orders))
+    assert epoch.tolist() == want_epoch and start.tolist() == want_start
+    assert rng.integers(1 << 62) == lazy.integers(1 << 62)
