@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
+from memgps.core import compiled
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.initialization import constant_controller
 from memgps.core.lingauss import LinearGaussianController
@@ -349,6 +350,52 @@ def test_fuzz_the_kl_constrained_solver():
         signal.signal(signal.SIGALRM, previous)
     assert statuses == set(SolveStatus)  # the fuzz reaches every outcome
 
+
+
+def _solve_both_ways(monkeypatch, *args, **kwargs):
+    """``solve_kl_constrained`` with the compiled recursions and with the NumPy loops."""
+    out = []
+    for enabled in (True, False):
+        monkeypatch.setattr(compiled, "numba_enabled", lambda enabled=enabled: enabled)
+        out.append(solve_kl_constrained(*args, **kwargs))
+    return out
+
+
+def test_the_compiled_recursions_are_bit_for_bit_the_numpy_loops(monkeypatch):
+    """memgps.core.compiled makes NumPy's BLAS and LAPACK calls on NumPy's
+    operands: the fuzz problems (non-PD sweeps, overflow, huge and tiny
+    costs) and one of the peg task's size give the same controllers, etas
+    and reports either way, bit for bit."""
+    import warnings
+
+    rng = np.random.default_rng(99)
+    problems = [_fuzz_problem(rng) for _ in range(40)]
+    # The peg task's size with memory: dX = 33, dU = 14, T = 100, B = 2.
+    dyn, cost, ref = _problem(5, dX=33, dU=14, T=100, B=2)
+    problems.append((cost, dyn, ref, None, np.array([0.5, 2.0]), np.array([1.0, 10.0])))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for cost, dyn, ref, policy_term, target, eta0 in problems:
+            (fast, fast_rep), (slow, slow_rep) = _solve_both_ways(
+                monkeypatch, cost, dyn, ref, target, eta0, policy_term=policy_term
+            )
+            for field in ("K", "k", "covar", "chol", "precision"):
+                np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field))
+            assert fast_rep == slow_rep
+            marginals = []
+            for enabled in (True, False):
+                monkeypatch.setattr(compiled, "numba_enabled", lambda enabled=enabled: enabled)
+                marginals.append(forward_pass(fast, dyn))
+            np.testing.assert_array_equal(marginals[0].mean, marginals[1].mean)
+            np.testing.assert_array_equal(marginals[0].covar, marginals[1].covar)
+
+
+def test_the_compiled_recursions_run_by_default():
+    """Numba is a dependency: the core's recursions run compiled unless
+    ``MEMGPS_NUMBA=0`` (the speed of docs/benchmarks.md)."""
+    import os
+
+    assert compiled.numba_enabled() == (os.environ.get("MEMGPS_NUMBA", "1") != "0")
 
 NAN_FIELDS = [
     ("cost.C", lambda p: p[0].C), ("cost.c", lambda p: p[0].c),

@@ -1,4 +1,8 @@
-"""The numeric core of guided policy search: NumPy and SciPy only.
+"""The numeric core of guided policy search: NumPy and SciPy.
+
+The LQR's two recursions over time also run compiled by Numba when it is
+installed (:mod:`~memgps.core.compiled`: the same BLAS and LAPACK calls, bit
+for bit the NumPy loops, which are the fallback and run with ``MEMGPS_NUMBA=0``).
 
 Modules, in the order the algorithm uses them:
 
@@ -10,7 +14,8 @@ Modules, in the order the algorithm uses them:
 * :mod:`~memgps.core.lqr` -- KL-constrained LQR, the dual search on eta, step sizes;
 * :mod:`~memgps.core.memory` -- memory-state augmentation.
 
-Importing this package never imports torch or mujoco.
+Importing this package never imports torch or mujoco (nor Numba, which loads
+on the first compiled call).
 """
 
 from memgps.core.costs import (

@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack
 
+from memgps.core import compiled
 from memgps.core.dynamics import LinearGaussianDynamics, check_finite
 from memgps.core.lingauss import LinearGaussianController
 
@@ -136,20 +137,37 @@ def _state_marginals(
     The closed loop ``x_{t+1} = A_t x_t + a_t + noise`` with ``A_t = F_x + F_u K_t``,
     ``a_t = F_u k_t + f_t`` and noise covariance ``N_t = F_u Sigma_t F_u^T + W_t``
     is formed for all steps at once, so the recursion itself is a
-    ``dX x dX`` congruence and a product per step.
+    ``dX x dX`` congruence and a product per step; with Numba the whole
+    recursion runs in one compiled call instead, bit for bit
+    (:func:`memgps.core.compiled.state_marginals`).
     """
     K, k, Sig = controller.K, controller.k, controller.covar
     Fm, fv, W = dynamics.Fm, dynamics.fv, dynamics.covar
     T, dU, dX = K.shape[-3:]
-    Fx, Fu = Fm[..., :dX], Fm[..., dX:]
-    A = Fx + Fu @ K
-    a = Fu @ k[..., None] + fv[..., None]
-    noise = Fu @ Sig @ Fu.swapaxes(-1, -2) + W
-    lead = A.shape[:-3]
+    lead = np.broadcast_shapes(K.shape[:-3], Fm.shape[:-3])
     mean = np.empty(lead + (T, dX, 1))
     covar = np.empty(lead + (T, dX, dX))
     mean[..., 0, :, :] = np.asarray(dynamics.x0_mean, dtype=float)[..., None]
     covar[..., 0, :, :] = dynamics.x0_covar
+    if compiled.numba_enabled() and min(dX, dU) > 1:
+        # The same recursion in one compiled call, bit for bit (memgps.core.compiled;
+        # with a 1-wide state or action NumPy calls other BLAS routines).
+        rows = int(np.prod(lead, dtype=int))
+
+        def flat(x, *tail):
+            return np.ascontiguousarray(np.broadcast_to(x, lead + x.shape[-len(tail) - 1 :])).reshape(
+                (rows, T) + tail
+            )
+
+        compiled.state_marginals(
+            flat(Fm, dX, dX + dU), flat(fv, dX), flat(W, dX, dX), flat(K, dU, dX), flat(k, dU),
+            flat(Sig, dU, dU), mean.reshape(rows, T, dX), covar.reshape(rows, T, dX, dX),
+        )
+        return mean[..., 0], covar
+    Fx, Fu = Fm[..., :dX], Fm[..., dX:]
+    A = Fx + Fu @ K
+    a = Fu @ k[..., None] + fv[..., None]
+    noise = Fu @ Sig @ Fu.swapaxes(-1, -2) + W
     # Steps along the first axis: iterating yields the per-step views.
     A_t = np.moveaxis(A, -3, 0)
     a_t = np.moveaxis(a, -3, 0)
@@ -340,7 +358,10 @@ def _backward_homogeneous(
     Cholesky factor of the inverse itself, ``Q~_uu^{-1} = R R^T`` with
     ``R = J L^{-T} J``; then ``W = R^T Q~_ux``, the gains are ``R W`` and the
     value ``V~ = Q~_xx - W^T W``. A factorization that fails marks the
-    condition as failed (``Q_uu`` not positive definite).
+    condition as failed (``Q_uu`` not positive definite). With Numba the
+    sweep runs in one compiled call, bit for bit
+    (:func:`memgps.core.compiled.backward_sweep`); :func:`_backward_steps`
+    is the NumPy loop.
     """
     B, T, n, D1 = F.shape
     dU = D1 - n
@@ -348,6 +369,35 @@ def _backward_homogeneous(
     gains = np.empty((B, T, dU, n))  # Q_uu^{-1} [q_u, Q_ux]
     chol = np.empty((B, T, dU, dU))  # lower factor of Q~_uu^{-1}
     failed = np.zeros(B, dtype=bool)
+    eye = np.eye(dU)
+    if compiled.numba_enabled() and dU > 1:
+        # The same sweep in one compiled call, bit for bit (memgps.core.compiled;
+        # with a 1-wide action NumPy calls other BLAS routines).
+        compiled.backward_sweep(np.ascontiguousarray(F), np.ascontiguousarray(Cu), Q, gains, chol, failed)
+    else:
+        _backward_steps(F, Ft, Cu, Q, gains, chol, failed)
+    precision = _sym(Q[..., n:, n:])
+    if scale is not None:
+        chol *= np.sqrt(scale)[..., None, None]
+        precision /= scale[..., None, None]
+    covar = _sym(chol @ chol.swapaxes(-1, -2))
+    K = -gains[..., 1:]
+    k = -gains[..., 0]
+    failed |= ~(np.isfinite(gains).all(axis=(1, 2, 3)) & np.isfinite(covar).all(axis=(1, 2, 3)))
+    # A failed condition's later steps are meaningless: placeholders.
+    covar[failed] = eye
+    precision[failed] = eye
+    chol[failed] = eye
+    K[failed] = 0.0
+    k[failed] = 0.0
+    return LinearGaussianController(K, k, covar, chol, precision), failed
+
+
+def _backward_steps(F, Ft, Cu, Q, gains, chol, failed) -> None:
+    """The NumPy loop of :func:`_backward_homogeneous` (the compiled kernel's
+    fallback): fills ``Q``, ``gains``, ``chol`` and ``failed`` in place."""
+    B, T, n, D1 = F.shape
+    dU = D1 - n
     eye = np.eye(dU)
     potrf, trtri = lapack.dpotrf, lapack.dtrtri
     V = None
@@ -373,21 +423,6 @@ def _backward_homogeneous(
         V = Qt[:, :n, :n] - W.swapaxes(-1, -2) @ W
         V += V.swapaxes(-1, -2)  # overlapping operands: NumPy buffers them
         V *= 0.5
-    precision = _sym(Q[..., n:, n:])
-    if scale is not None:
-        chol *= np.sqrt(scale)[..., None, None]
-        precision /= scale[..., None, None]
-    covar = _sym(chol @ chol.swapaxes(-1, -2))
-    K = -gains[..., 1:]
-    k = -gains[..., 0]
-    failed |= ~(np.isfinite(gains).all(axis=(1, 2, 3)) & np.isfinite(covar).all(axis=(1, 2, 3)))
-    # A failed condition's later steps are meaningless: placeholders.
-    covar[failed] = eye
-    precision[failed] = eye
-    chol[failed] = eye
-    K[failed] = 0.0
-    k[failed] = 0.0
-    return LinearGaussianController(K, k, covar, chol, precision), failed
 
 
 # --------------------------------------------------------------------------- #

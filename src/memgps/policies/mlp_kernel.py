@@ -34,11 +34,9 @@ size and ``sqrt(1 - beta2^k)`` per step.
 
 from __future__ import annotations
 
-import ctypes
-import functools
-import os
-
 import numpy as np
+
+from memgps.core.compiled import fortran_routine, numba_enabled
 
 try:  # an optional speed-up: without Numba the NumPy loop runs, same results
     import numba
@@ -48,28 +46,14 @@ except ImportError:  # pragma: no cover - numba is a dependency; this is the fal
 
 def available() -> bool:
     """Whether :func:`train` can run (Numba imports and ``MEMGPS_NUMBA != 0``)."""
-    return numba is not None and os.environ.get("MEMGPS_NUMBA", "1") != "0"
-
-
-@functools.cache
-def _blas_function(name: str):
-    """SciPy's Fortran BLAS routine ``name`` as a ctypes function of 11 pointers."""
-    from scipy.linalg import cython_blas
-
-    capsule = cython_blas.__pyx_capi__[name]
-    get_name = ctypes.pythonapi.PyCapsule_GetName
-    get_name.restype, get_name.argtypes = ctypes.c_char_p, [ctypes.py_object]
-    get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
-    get_pointer.restype, get_pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
-    address = get_pointer(capsule, get_name(capsule))
-    return ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * 11)(address)
+    return numba_enabled()
 
 
 def train(flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, W, orders, epoch, start, batch_size,
           step_sizes, root_bc2, beta1: float, beta2: float, eps: float, weight_decay: float) -> None:
     """``len(step_sizes)`` Adam steps, updating ``flat_p``, ``flat_m``,
     ``flat_v`` (and ``flat_g``) in place; see the module docstring."""
-    _kernel(_blas_function("dgemv"), flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, W, orders,
+    _kernel(fortran_routine("blas", "dgemv", 11), flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, W, orders,
             epoch, start, batch_size, step_sizes, root_bc2, beta1, beta2, eps, weight_decay)
 
 
