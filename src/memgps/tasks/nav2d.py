@@ -28,8 +28,9 @@ trajectory-only algorithm solves it within a few iterations.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -207,6 +208,24 @@ def _draw(task: Nav2DTask, x: np.ndarray, size: int = 128) -> np.ndarray:
     dot(x[2:4], (40, 160, 40))
     dot(x[:2], (40, 40, 220), r=2)
     return img
+
+
+PAPER_OBSERVATION_HIDDEN_SIZES = [20]
+"""The MLP width that the paper's observation (``observe_phase = false``)
+gets by default instead of the paper's 1 x 10: its memory must carry both the
+start and when to turn back, and at 1 x 10 the network was the bottleneck
+(stable on 0.70 of tuning seeds 0-39 against 0.95 at 1 x 20 and 1 x 40;
+docs/robustness.md)."""
+
+
+def training_defaults(task_options: Mapping[str, Any], method: str) -> dict[str, Any]:
+    """RunConfig defaults that depend on nav2d's ``task_options``: with the
+    paper's observation (``observe_phase = false``) the memory and
+    feedforward policies are 1 x 20 networks (:data:`PAPER_OBSERVATION_HIDDEN_SIZES`;
+    the feedforward control gets the same network as memory)."""
+    if task_options.get("observe_phase", Nav2DTask.observe_phase) is False and method in ("memory", "feedforward"):
+        return {"policy": {"hidden_sizes": list(PAPER_OBSERVATION_HIDDEN_SIZES)}}
+    return {}
 
 
 def random_conditions(
