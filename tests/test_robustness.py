@@ -116,8 +116,8 @@ def test_paper_observation_drops_the_phase_flag():
         Nav2DTask(observe_phase="no")
 
 
-def test_the_paper_observation_gets_a_1x20_network_by_default():
-    """nav2d's ``observe_phase = false`` resolves to a 1 x 20 MLP for the memory
+def test_the_paper_observation_gets_a_1x40_network_by_default():
+    """nav2d's ``observe_phase = false`` resolves to a 1 x 40 MLP for the memory
     and feedforward methods (the width its memory needs, docs/robustness.md);
     the flag keeps the paper's 1 x 10, and the user's setting wins."""
     from memgps.experiments.config import resolve
@@ -125,8 +125,8 @@ def test_the_paper_observation_gets_a_1x20_network_by_default():
     paper = {"task": "nav2d", "task_options": {"observe_phase": False}}
     assert resolve({"task": "nav2d"}).policy.hidden_sizes == (10,)
     assert resolve({**paper, "task_options": {"observe_phase": True}}).policy.hidden_sizes == (10,)
-    assert resolve(paper).policy.hidden_sizes == (20,)
-    assert resolve({**paper, "method": "feedforward"}).policy.hidden_sizes == (20,)
+    assert resolve(paper).policy.hidden_sizes == (40,)
+    assert resolve({**paper, "method": "feedforward"}).policy.hidden_sizes == (40,)
     assert resolve({**paper, "policy": {"hidden_sizes": [10]}}).policy.hidden_sizes == (10,)
 
 

@@ -210,18 +210,18 @@ def _draw(task: Nav2DTask, x: np.ndarray, size: int = 128) -> np.ndarray:
     return img
 
 
-PAPER_OBSERVATION_HIDDEN_SIZES = [20]
+PAPER_OBSERVATION_HIDDEN_SIZES = [40]
 """The MLP width that the paper's observation (``observe_phase = false``)
 gets by default instead of the paper's 1 x 10: its memory must carry both the
 start and when to turn back, and at 1 x 10 the network was the bottleneck
-(stable on 0.70 of tuning seeds 0-39 against 0.95 at 1 x 20 and 1 x 40;
-docs/robustness.md)."""
+(stable on 0.70 of tuning seeds 0-39; at 1 x 20 on 0.91 of tuning seeds
+0-99, at 1 x 40 on 0.94; docs/robustness.md)."""
 
 
 def training_defaults(task_options: Mapping[str, Any], method: str) -> dict[str, Any]:
     """RunConfig defaults that depend on nav2d's ``task_options``: with the
     paper's observation (``observe_phase = false``) the memory and
-    feedforward policies are 1 x 20 networks (:data:`PAPER_OBSERVATION_HIDDEN_SIZES`;
+    feedforward policies are 1 x 40 networks (:data:`PAPER_OBSERVATION_HIDDEN_SIZES`;
     the feedforward control gets the same network as memory)."""
     if task_options.get("observe_phase", Nav2DTask.observe_phase) is False and method in ("memory", "feedforward"):
         return {"policy": {"hidden_sizes": list(PAPER_OBSERVATION_HIDDEN_SIZES)}}

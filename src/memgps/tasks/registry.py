@@ -159,7 +159,7 @@ register_task(
         factory="memgps.tasks.nav2d:Nav2DTask",
         description="2D navigation to a target and back to the unobserved start (needs memory)",
         random_conditions="memgps.tasks.nav2d:random_conditions",
-        # The paper's observation (observe_phase = false) gets a 1 x 20 network.
+        # The paper's observation (observe_phase = false) gets a 1 x 40 network.
         options_defaults="memgps.tasks.nav2d:training_defaults",
         # 30 iterations, not 20: with nu capped, runs no longer lose solved
         # conditions late, so the extra iterations turn late runs into
