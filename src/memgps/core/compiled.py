@@ -44,16 +44,40 @@ def numba_enabled() -> bool:
     """Whether the compiled kernels may run: Numba imports and ``MEMGPS_NUMBA != 0``."""
     if os.environ.get("MEMGPS_NUMBA", "1") == "0":
         return False
-    return _numba() is not None
+    return numba_module() is not None
+
+
+def compiled_for(*widths: int) -> bool:
+    """Whether the compiled kernels reproduce NumPy for these matrix widths:
+    :func:`numba_enabled`, and every width above 1 (with a 1-wide state or
+    action NumPy's ``matmul`` calls ``ddot`` rather than ``dgemv``/``dgemm``)."""
+    return numba_enabled() and min(widths) > 1
 
 
 @functools.cache
-def _numba():
+def numba_module():
+    """The ``numba`` module, imported on the first call; ``None`` without Numba."""
     try:  # an optional speed-up: without Numba the NumPy loops run, same results
         import numba
     except ImportError:  # pragma: no cover - numba is a dependency; this is the fallback
         return None
     return numba
+
+
+class compile_on_first_call:  # noqa: N801 - used as a decorator
+    """Decorate a function written for Numba's nopython mode: it is compiled on
+    its first call (``numba.njit(cache=True, nogil=True)``, so later processes
+    load it from the on-disk cache), and Numba is imported only then."""
+
+    def __init__(self, function):
+        self.function = function
+        functools.update_wrapper(self, function)
+        self._compiled = None
+
+    def __call__(self, *args):
+        if self._compiled is None:
+            self._compiled = numba_module().njit(cache=True, nogil=True)(self.function)
+        return self._compiled(*args)
 
 
 @functools.cache
@@ -88,7 +112,7 @@ def state_marginals(Fm: np.ndarray, fv: np.ndarray, W: np.ndarray, K: np.ndarray
         mean: ``(B, T, n)``; covar: ``(B, T, n, n)``, C-contiguous, step 0 set;
             written in place.
     """
-    _kernels()[0](fortran_routine("blas", "dgemv", 11), Fm, fv, W, K, k, Sig, mean, covar)
+    _state_marginals_kernel(fortran_routine("blas", "dgemv", 11), Fm, fv, W, K, k, Sig, mean, covar)
 
 
 def backward_sweep(F: np.ndarray, Cu: np.ndarray, Q: np.ndarray, gains: np.ndarray, chol: np.ndarray,
@@ -102,11 +126,12 @@ def backward_sweep(F: np.ndarray, Cu: np.ndarray, Q: np.ndarray, gains: np.ndarr
             outputs; failed: ``(B,)`` bool, set where a factorization failed
             (that step's factor is then the identity, as in the NumPy code).
     """
-    _kernels()[1](fortran_routine("lapack", "dpotrf", 5), fortran_routine("lapack", "dtrtri", 6),
+    _backward_sweep_kernel(fortran_routine("lapack", "dpotrf", 5), fortran_routine("lapack", "dtrtri", 6),
                   fortran_routine("blas", "dsyrk", 10), F, Cu, Q, gains, chol, failed)
 
 
-def _state_marginals_py(dgemv, Fm, fv, W, K, k, Sig, mean, covar):  # pragma: no cover - compiled
+@compile_on_first_call
+def _state_marginals_kernel(dgemv, Fm, fv, W, K, k, Sig, mean, covar):  # pragma: no cover - compiled
     B, T, n = Fm.shape[0], Fm.shape[1], Fm.shape[2]
     dU = K.shape[2]
     # y = M x as NumPy's matmul of a row-major matrix M (m, p) and a column
@@ -152,7 +177,8 @@ def _state_marginals_py(dgemv, Fm, fv, W, K, k, Sig, mean, covar):  # pragma: no
                     out[i, j] = (S[i, j] + S[j, i]) * 0.5
 
 
-def _backward_sweep_py(potrf, trtri, syrk, F, Cu, Q, gains, chol, failed):  # pragma: no cover - compiled
+@compile_on_first_call
+def _backward_sweep_kernel(potrf, trtri, syrk, F, Cu, Q, gains, chol, failed):  # pragma: no cover - compiled
     B, T, n, D1 = F.shape
     dU = D1 - n
     # Fortran arguments by reference. LAPACK: 'L'ower, 'N'on-unit diagonal,
@@ -222,9 +248,3 @@ def _backward_sweep_py(potrf, trtri, syrk, F, Cu, Q, gains, chol, failed):  # pr
                     V[i, j] = s
                     V[j, i] = s
 
-
-@functools.cache
-def _kernels():
-    numba = _numba()
-    jit = numba.njit(cache=True, nogil=True)
-    return jit(_state_marginals_py), jit(_backward_sweep_py)

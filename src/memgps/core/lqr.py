@@ -149,9 +149,8 @@ def _state_marginals(
     covar = np.empty(lead + (T, dX, dX))
     mean[..., 0, :, :] = np.asarray(dynamics.x0_mean, dtype=float)[..., None]
     covar[..., 0, :, :] = dynamics.x0_covar
-    if compiled.numba_enabled() and min(dX, dU) > 1:
-        # The same recursion in one compiled call, bit for bit (memgps.core.compiled;
-        # with a 1-wide state or action NumPy calls other BLAS routines).
+    if compiled.compiled_for(dX, dU):
+        # The same recursion in one compiled call, bit for bit (memgps.core.compiled).
         rows = int(np.prod(lead, dtype=int))
 
         def flat(x, *tail):
@@ -370,9 +369,8 @@ def _backward_homogeneous(
     chol = np.empty((B, T, dU, dU))  # lower factor of Q~_uu^{-1}
     failed = np.zeros(B, dtype=bool)
     eye = np.eye(dU)
-    if compiled.numba_enabled() and dU > 1:
-        # The same sweep in one compiled call, bit for bit (memgps.core.compiled;
-        # with a 1-wide action NumPy calls other BLAS routines).
+    if compiled.compiled_for(dU):  # n = dX + 1 >= 2
+        # The same sweep in one compiled call, bit for bit (memgps.core.compiled).
         compiled.backward_sweep(np.ascontiguousarray(F), np.ascontiguousarray(Cu), Q, gains, chol, failed)
     else:
         _backward_steps(F, Ft, Cu, Q, gains, chol, failed)

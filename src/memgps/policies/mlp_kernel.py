@@ -36,12 +36,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from memgps.core.compiled import fortran_routine, numba_enabled
+from memgps.core.compiled import compile_on_first_call, fortran_routine, numba_enabled, numba_module
 
-try:  # an optional speed-up: without Numba the NumPy loop runs, same results
-    import numba
-except ImportError:  # pragma: no cover - numba is a dependency; this is the fallback
-    numba = None
+numba = numba_module()  # the module, or None without Numba (then the NumPy loop runs)
 
 
 def available() -> bool:
@@ -57,7 +54,8 @@ def train(flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, W, orders, e
             epoch, start, batch_size, step_sizes, root_bc2, beta1, beta2, eps, weight_decay)
 
 
-def _kernel_py(dgemv, flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, W, orders, epoch, start, B,
+@compile_on_first_call
+def _kernel(dgemv, flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, W, orders, epoch, start, B,
                step_sizes, root_bc2, b1, b2, eps, wd):  # pragma: no cover - compiled
     K, A = target.shape
     L = starts.shape[0]
@@ -137,5 +135,3 @@ def _kernel_py(dgemv, flat_p, flat_g, flat_m, flat_v, starts, sizes, x, target, 
             update /= denom
             flat_p[e] -= update
 
-
-_kernel = numba.njit(cache=True, nogil=True)(_kernel_py) if numba is not None else None

@@ -223,7 +223,7 @@ def training_defaults(task_options: Mapping[str, Any], method: str) -> dict[str,
     paper's observation (``observe_phase = false``) the memory and
     feedforward policies are 1 x 40 networks (:data:`PAPER_OBSERVATION_HIDDEN_SIZES`;
     the feedforward control gets the same network as memory)."""
-    if task_options.get("observe_phase", Nav2DTask.observe_phase) is False and method in ("memory", "feedforward"):
+    if not task_options.get("observe_phase", Nav2DTask.observe_phase) and method in ("memory", "feedforward"):
         return {"policy": {"hidden_sizes": list(PAPER_OBSERVATION_HIDDEN_SIZES)}}
     return {}
 
