@@ -73,7 +73,9 @@ def scripted(task):
     references = {r: joint_reference(task, np.radians(r)) for r in set(right + wrong)}
     qref = np.stack([references[r] for r in right] + [references[r] for r in wrong])
     conditions = np.concatenate([np.arange(M), np.arange(M)])
-    return track_joints(task, qref, conditions), conditions
+    # stiff tracking (twice armhelpers' default kp): the heavy bottle, rolled,
+    # would otherwise lag the path by a centimetre and touch the mouth's walls
+    return track_joints(task, qref, conditions, kp=60.0), conditions
 
 
 # --------------------------------------------------------------------------- #
@@ -117,7 +119,8 @@ def test_only_the_object_collides_with_the_cubby(task):
 
 def test_what_fits_through_the_slot(task):
     """Cross-sections: the flat plate and the lying bottle fit the horizontal
-    slot only, the plate on edge and the upright bottle the vertical one."""
+    slot only, the plate on edge and the upright bottle the vertical one; the
+    mouth admits both, aligned with one of its arms."""
     g = task.geometry
     plate = (g.plate_size[1], g.plate_size[2])  # (across the tool axis, along the object axis)
     bottle = (2 * g.bottle_radius, g.bottle_length)
@@ -131,6 +134,22 @@ def test_what_fits_through_the_slot(task):
         for slot_name in slot:
             roll = cb.needs_roll(obj, slot_name)
             assert fits(section, roll, slot_name) and not fits(section, not roll, slot_name), (obj, slot_name)
+    # the mouth's cross admits either object in either orientation, aligned
+    # with an arm, but not rolled 45 degrees (the sections' corners outside it)
+    arm_long, arm_short = g.mouth_length, g.mouth_width
+    for section in (plate, bottle):
+        assert max(section) < arm_long and min(section) < arm_short
+
+    def inside_cross(points):
+        y, z = np.abs(points).T
+        return ((y <= 0.5 * arm_long) & (z <= 0.5 * arm_short)) | ((y <= 0.5 * arm_short) & (z <= 0.5 * arm_long))
+
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    for (w, h), rounded in ((plate, 0.0), (bottle, g.bottle_radius)):
+        # the section's outline rolled 45 degrees: corners (plate) or the tips' discs' far points (bottle)
+        half = np.array([[0.5 * w, 0.5 * h], [-0.5 * w, 0.5 * h]]) if not rounded else np.array([[0.0, 0.5 * h]])
+        rolled = half @ np.array([[c, s], [-s, c]])
+        assert not np.all(inside_cross(rolled)), (w, h)
     assert cb.needs_roll("plate", "vertical") and cb.needs_roll("bottle", "horizontal")
     assert not cb.needs_roll("plate", "horizontal") and not cb.needs_roll("bottle", "vertical")
 
@@ -268,6 +287,59 @@ def test_scripted_push_with_the_right_roll_succeeds_and_the_wrong_roll_fails(tas
     assert np.all(centre[M:, 0] < task.geometry.slot_center[0])
 
 
+def test_an_object_between_the_orientations_is_stopped_at_the_mouth_alike_in_both_slots(task):
+    """Rolled 45 degrees, halfway between the mouth's two arms, either object
+    is stopped in the mouth's entrance, and identically whichever slot is
+    behind it: contact there says nothing about the slot. (Without the mouth,
+    the slot's edges turned such an object into the slot's orientation, which
+    a feedforward policy learned to use.)"""
+    g = task.geometry
+    X = track_joints(task, np.stack([joint_reference(task, np.radians(45.0))] * M), np.arange(M), kp=60.0)
+    front = task.trace_points(X)[..., 0] + np.array([0.5 * g.plate_size[0]] * 2 + [g.bottle_radius] * 2)[:, None]
+    assert np.all(front.max(axis=1) < g.slot_center[0] - 0.03), front.max(axis=1)  # it never came near the slot
+    np.testing.assert_allclose(X[0], X[1], rtol=0, atol=1e-9)  # the plate: horizontal slot, vertical slot
+    np.testing.assert_allclose(X[2], X[3], rtol=0, atol=1e-9)  # the bottle
+    assert not np.any(task.success(X, np.arange(M)))
+
+
+def blocked_then_rolled(task: CubbyTask, slide: np.ndarray, roll: float) -> np.ndarray:
+    """(T, 7) joint angles: push the unrolled object to the slot wall (steps
+    10-40), slide it by ``slide`` (3,) along the mouth's arm (40-50), roll it
+    ``roll`` degrees while sliding back (50-70), then push on to the target
+    (70-90): the most a reactive policy could try once it feels the wrong slot."""
+    g = task.geometry
+    x0 = task.initial_state(0)
+    start = 0.5 * (x0[cb.BOTTOM] + x0[cb.TOP])
+    wall = np.array([g.slot_center[0] - 0.01, g.slot_center[1], g.slot_center[2]])
+    t = np.arange(task.horizon)
+    push, shift, turn, on = (min_jerk((t - a) / (b - a)) for a, b in ((10, 40), (40, 50), (50, 70), (70, 90)))
+    q = task.initial_qpos.copy()
+    qs = np.empty((task.horizon, 7))
+    for k in range(task.horizon):
+        theta = np.radians(turn[k] * roll)
+        axis = np.array([0.0, -np.sin(theta), np.cos(theta)])
+        centre = start + push[k] * (wall - start) + shift[k] * (1 - turn[k]) * slide + on[k] * (g.target_center() - wall)
+        q, err = solve_ik(task.model, np.concatenate([centre - g.point_offset * axis, centre + g.point_offset * axis]), q,
+                          cb.POINT_SITES)
+        qs[k] = q
+    return qs
+
+
+def test_an_object_in_the_wrong_arm_of_the_mouth_cannot_turn_into_the_slot(task):
+    """Pushed unrolled into the mouth where it needs the roll (the plate before
+    the vertical slot, the bottle before the horizontal one), the object is
+    stopped at the slot wall and cannot be rolled there, slid along its arm
+    or not, either way: it never passes the slot."""
+    cases = [(c, s * axis, r) for c, axis in ((1, np.array([0, 1.0, 0])), (2, np.array([0, 0, 1.0])))
+             for s in (0.0, 0.03, -0.03) for r in (90.0, -90.0)]
+    qref = np.stack([blocked_then_rolled(task, slide, roll) for _, slide, roll in cases])
+    conds = np.array([c for c, _, _ in cases])
+    X = track_joints(task, qref, conds, kp=60.0)
+    centre_x = task.trace_points(X)[..., 0]
+    assert np.all(centre_x.max(axis=1) < task.geometry.slot_center[0]), centre_x.max(axis=1)
+    assert not np.any(task.success(X, conds))
+
+
 def test_metric_at_the_targets_and_off_them(task):
     for c in range(M):
         X = np.zeros((1, 100, 26))
@@ -353,6 +425,10 @@ def test_bad_inputs(task):
         CubbyTask(geometry={"slot_center": [0.8, 0.0]})
     with pytest.raises(ValueError, match="bottle_roll must be"):
         CubbyTask(geometry={"bottle_roll": 45.0})
+    with pytest.raises(ValueError, match="mouth_depth must be >= 0"):
+        CubbyTask(geometry={"mouth_depth": -0.1})
+    with pytest.raises(ValueError, match="mouth_width < mouth_length"):
+        CubbyTask(geometry={"mouth_width": 0.3})
     with pytest.raises(ValueError, match="conditions must be"):
         CubbyTask(conditions=[["cup", "horizontal"]])
     with pytest.raises(ValueError):

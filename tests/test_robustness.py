@@ -103,6 +103,14 @@ def test_benchmark_keeps_every_set_option():
         ["--json", "x.json", "--set", "memory.action_cost=0.03", "--set", "memory.initial_action_var=0.01", "iterations=5"]
     )
     assert bench.parse_set(args.set) == {"memory": {"action_cost": 0.03, "initial_action_var": 0.01}, "iterations": 5}
+    # task_options too, which the config layering replaces whole: two items under it both count
+    args = bench.build_parser().parse_args(
+        ["--json", "x.json", "--set", "task_options.geometry={mouth_depth=0.1}", "task_options.initial_qpos=[0, 1]",
+         "task_options.geometry.mouth_width=0.2"]
+    )
+    assert bench.parse_set(args.set) == {
+        "task_options": {"geometry": {"mouth_depth": 0.1, "mouth_width": 0.2}, "initial_qpos": [0, 1]}
+    }
 
 
 def test_paper_observation_drops_the_phase_flag():

@@ -35,6 +35,19 @@ The model (the shared arm, ``assets/arm.xml``, with a scene built here)
       plate needs a 90 degree roll (about the tool axis, which the wrist roll
       provides) for the vertical slot, the bottle for the horizontal slot,
       none otherwise -- an XOR of the two cue bits.
+    * **The mouth**: in front of the front wall, a 0.10 m deep tunnel (from
+      x = 0.75 to 0.85) whose opening is a cross of two 0.28 x 0.11 m arms,
+      one horizontal, one vertical: the same in every condition. Either
+      object enters it aligned with one arm (to spare on each side: across
+      the arm 2.5 cm for the bottle, 4.75 cm for the plate; along it 2 cm
+      and 4 cm), is stopped at its entrance when rolled about 45 degrees
+      (whichever slot is behind), and cannot turn once inside (the arms are too narrow to turn
+      in and too short to turn the corner into the other). So the slot is
+      felt only at the tunnel's end, where a wrong roll can be fixed only by
+      backing out: the object must be rolled *before* the mouth, which needs
+      the cue. Without the mouth (``geometry.mouth_depth = 0``), the slot's
+      edges turned an object rolled halfway into the slot's orientation, and
+      a feedforward policy solved all four conditions on 6 of 20 seeds.
     * Collisions: only the object (contype 1, conaffinity 0) against the cubby
       (class ``collider``); the arm never collides (as in peg_sort), so the
       gripper may follow the object into the slot. Zero gravity, RK4,
@@ -64,8 +77,9 @@ Observation ``o`` (``dO = 28``), what the policy sees
 
 Start
     The same for every condition: gripper level, the object's centre at
-    (0.72, 0, -0.10), on the slot's axis 0.13 m in front of the cubby's face
-    (the plate's front edge 0.07 m before it), unrolled.
+    (0.60, 0, -0.10), on the slot's axis, 0.15 m in front of the mouth (the
+    plate's front edge 0.09 m before it), unrolled; the elbow is then 1.4 mrad
+    from its limit: the start is as far back as the arm allows.
 
 Target and cost (per condition; see :class:`CubbyCostConfig`)
     The object's centre at (0.95, 0, -0.10), 0.10 m behind the front face
@@ -74,14 +88,17 @@ Target and cost (per condition; see :class:`CubbyCostConfig`)
     ``[O* - 0.1 a, O* + 0.1 a]`` for the two points. The cost is peg_sort's in
     form: a running :class:`~memgps.core.costs.PointCost` (``logl2``) on the 6
     point coordinates, a final-only one, and an
-    :class:`~memgps.core.costs.ActionCost` ``1e-3 / PR2_GAINS``.
+    :class:`~memgps.core.costs.ActionCost` ``1e-3 / PR2_GAINS``; the points
+    are weighted 2 across the approach and 0.25 along it, so that the
+    teachers roll the object before they push it into the mouth.
 
 Metric
     At the last recorded state ``x_{T-1}``: the larger of the two points'
     distances to their targets. Success below **0.05 m**: both points within
     5 cm. A jammed object stays at least 0.13 m (bottle) or 0.16 m (plate)
-    from its target, and an object through the slot but with the wrong roll
-    (the other target) is 0.14 m off at both points.
+    from its target (more if stopped at the mouth), and an object through
+    the slot but with the wrong roll (the other target) is 0.14 m off at
+    both points.
 
 Initial teachers
     peg_sort's: the reference's ``init_lqr`` holding ``x0`` with gains
@@ -148,9 +165,11 @@ CUE_DIM = 2
 OBS_DIM = STATE_DIM + CUE_DIM
 CUE = slice(26, 28)  # of the observation; the state's layout is arm's
 
-DEFAULT_INITIAL_QPOS = np.array([0.0, 1.0569, 0.0, -1.9415, 0.0, 0.8846, 0.0])
-"""Gripper level and unrolled, the object's centre at about (0.72, 0, -0.10),
-0.13 m in front of the slot (the task reads the actual start off the model)"""
+DEFAULT_INITIAL_QPOS = np.array([0.0, 1.2563, 0.0, -2.3186, 0.0, 1.0623, 0.0])
+"""Gripper level and unrolled, the object's centre at about (0.60, 0, -0.10),
+0.15 m in front of the cubby's mouth: as far back as the elbow allows (its
+limit is -2.32), to leave room for the roll before the mouth (the task reads
+the actual start off the model)"""
 
 SUCCESS_TOLERANCE = 0.05
 """Both object points within this distance (m) of their targets at the end."""
@@ -191,6 +210,17 @@ class CubbyGeometry:
         plate_roll, bottle_roll: the target roll (degrees about +x, the tool
             axis) of each object where it must roll to pass the slot (+90
             or -90; +90 lays the object's axis along -y).
+        mouth_depth: the depth (along x) of the cubby's mouth, a tunnel in
+            front of the front wall whose opening is a cross: a horizontal
+            and a vertical arm, ``mouth_length`` x ``mouth_width`` each. The
+            object enters it in one of the two orientations or not at all,
+            the same in every condition, and cannot turn inside it, so the
+            slot is felt only at the tunnel's end (0: no mouth, the design
+            before 2026-12-15, which a reactive policy can solve).
+        mouth_length, mouth_width: the long and the short side of the
+            mouth's arms (the long side only 2 cm longer than the bottle on
+            each side, so that an object cannot turn the corner from one arm
+            into the other).
     """
 
     slot_center: tuple[float, float, float] = (0.85, 0.0, -0.10)
@@ -211,11 +241,22 @@ class CubbyGeometry:
     cubby_friction: float = 0.5
     plate_roll: float = 90.0
     bottle_roll: float = 90.0
+    mouth_depth: float = 0.10
+    mouth_length: float = 0.28
+    mouth_width: float = 0.11
 
     def __post_init__(self) -> None:
         for name in ("plate_roll", "bottle_roll"):
             if getattr(self, name) not in (90.0, -90.0):
                 raise ValueError(f"geometry.{name} must be +90 or -90 (degrees); got {getattr(self, name)!r}")
+        if self.mouth_depth < 0.0:
+            raise ValueError(f"geometry.mouth_depth must be >= 0 (0: no mouth); got {self.mouth_depth!r}")
+        if self.mouth_depth > 0.0 and not 0.0 < self.mouth_width < self.mouth_length < 2.0 * self.cubby_half_size:
+            raise ValueError(
+                "geometry needs 0 < mouth_width < mouth_length < 2 * cubby_half_size; got "
+                f"mouth_width={self.mouth_width!r}, mouth_length={self.mouth_length!r}, "
+                f"cubby_half_size={self.cubby_half_size!r}"
+            )
 
     def target_center(self) -> np.ndarray:
         """``O*``, the object centre's target (world)."""
@@ -301,6 +342,7 @@ def scene_mjcf(obj: str, slot: str, geometry: CubbyGeometry = GEOMETRY) -> ET.El
     for name, rgba in (
         ("cubby_front", "0.62 0.45 0.28 1"),
         ("cubby_shell", "0.75 0.6 0.42 0.18"),  # see-through, to show the inside
+        ("cubby_mouth", "0.5 0.36 0.22 0.3"),  # see-through too, to show the slot behind it
         ("stand", "0.4 0.3 0.2 1"),
         ("plate", "0.92 0.92 0.85 1"),
         ("bottle", "0.15 0.55 0.3 1"),
@@ -345,6 +387,17 @@ def scene_mjcf(obj: str, slot: str, geometry: CubbyGeometry = GEOMETRY) -> ET.El
         "top": ((ft + 0.5 * D, 0, H - 0.5 * wt), (0.5 * D, H - wt, 0.5 * wt), "cubby_shell"),
         "bottom": ((ft + 0.5 * D, 0, -H + 0.5 * wt), (0.5 * D, H - wt, 0.5 * wt), "cubby_shell"),
     }
+    if g.mouth_depth > 0.0:
+        # the mouth: a tunnel of depth md in front of the face, open in a cross
+        # (8 boxes around it), unchanged by the vertical cubby's 90 degree turn
+        md, mw, ml = g.mouth_depth, 0.5 * g.mouth_width, 0.5 * g.mouth_length
+        mx, corner, arm_end = -0.5 * md, 0.5 * (mw + H), 0.5 * (ml + H)
+        for sy in (1, -1):
+            for sz in (1, -1):
+                walls[f"mouth_corner_{'lr'[sy < 0]}{'ab'[sz < 0]}"] = (
+                    (mx, sy * corner, sz * corner), (0.5 * md, 0.5 * (H - mw), 0.5 * (H - mw)), "cubby_mouth")
+            walls[f"mouth_end_{'lr'[sy < 0]}"] = ((mx, sy * arm_end, 0), (0.5 * md, 0.5 * (H - ml), mw), "cubby_mouth")
+            walls[f"mouth_end_{'ab'[sy < 0]}"] = ((mx, 0, sy * arm_end), (0.5 * md, mw, 0.5 * (H - ml)), "cubby_mouth")
     for name, (pos, size, material) in walls.items():
         ET.SubElement(cubby, "geom", name=f"cubby_{name}", type="box", pos=_fmt(*pos), size=_fmt(*size),
                       material=material, friction=_fmt(g.cubby_friction, 0.005, 0.0001), **{"class": "collider"})
@@ -431,8 +484,19 @@ def cues(conditions: Sequence[tuple[str, str]] = CONDITIONS) -> np.ndarray:
 @dataclass(frozen=True)
 class CubbyCostConfig(PointsCostConfig):
     """Weights of the cubby cost: the fields and defaults of
-    :class:`~memgps.tasks.arm.PointsCostConfig` (peg_sort's form, every
-    coordinate of both points weighted 2)."""
+    :class:`~memgps.tasks.arm.PointsCostConfig` (peg_sort's form), but for
+    the point weights.
+
+    Attributes:
+        point_weights: ``wp`` on ``[p_bottom, p_top]`` (6,): 2 across the
+            approach (y, z), 0.25 along it (x). The object must be rolled
+            before it enters the mouth; with equal weights the teachers
+            advance as fast as they roll and jam at the mouth on the
+            conditions that need the roll (tuning seeds 0-4: 1 memory run in
+            5 stable at 1 along x, 4 in 5 at 0.5, 5 in 5 at 0.25).
+    """
+
+    point_weights: tuple[float, ...] = (0.25, 2.0, 2.0, 0.25, 2.0, 2.0)
 
 
 class CubbyTask(TwoPointArmTask):
