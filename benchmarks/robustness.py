@@ -63,25 +63,10 @@ def parse_set(items: list[str]) -> dict:
             value = tomllib.loads(f"v = {text}")["v"]
         except tomllib.TOMLDecodeError as exc:
             raise SystemExit(f"--set {item!r}: the value is not TOML ({exc})") from exc
-        # walk the dotted key into ``out`` (not registry.merge, which replaces
-        # task_options whole: two --set items under it must both count)
-        *parents, leaf = key.split(".")
-        table = out
-        for part in parents:
-            table = table.setdefault(part, {})
-            if not isinstance(table, dict):
-                raise SystemExit(f"--set {item!r}: {part!r} was set to a value, not a table")
-        if isinstance(table.get(leaf), dict) and isinstance(value, dict):
-            value = merge_tables(table[leaf], value)
-        table[leaf] = value
-    return out
-
-
-def merge_tables(base: dict, override: dict) -> dict:
-    """Recursive merge of two TOML tables, ``override`` winning."""
-    out = dict(base)
-    for key, value in override.items():
-        out[key] = merge_tables(out[key], value) if isinstance(out.get(key), dict) and isinstance(value, dict) else value
+        layer: dict = value
+        for part in reversed(key.split(".")):
+            layer = {part: layer}
+        out = merge(out, layer, whole=())  # one layer: items under task_options merge too
     return out
 
 

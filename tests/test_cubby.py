@@ -35,31 +35,43 @@ def roll_angle(states: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- #
 # Helpers: inverse kinematics and a scripted push through the slot
 # --------------------------------------------------------------------------- #
-def joint_reference(task: CubbyTask, final_roll: float, T: int | None = None) -> np.ndarray:
-    """(T, 7) joint angles rolling the object from its start roll to
-    ``final_roll`` (radians about +x) in the first 25 steps while pushing its
-    centre from the start to the target centre along x (steps 20 to 70)."""
-    T = T or task.horizon
+TRACKING_KP = 60.0
+"""Joint PD stiffness of the scripted pushes (twice armhelpers' default): the
+heavy bottle, rolled, would otherwise lag the path by a centimetre and touch
+the mouth's walls."""
+
+
+def ik_path(task: CubbyTask, centres: np.ndarray, rolls: np.ndarray) -> np.ndarray:
+    """(T, 7) joint angles putting the object's centre at ``centres`` (T, 3)
+    with its axis rolled ``rolls`` (T,) radians about +x (0: up), each step's
+    inverse kinematics started from the previous step's answer."""
     g = task.geometry
-    x0 = task.initial_state(0)
-    start = 0.5 * (x0[cb.BOTTOM] + x0[cb.TOP])
-    a0 = x0[cb.TOP] - x0[cb.BOTTOM]
-    roll0 = np.arctan2(-a0[1], a0[2])
-    goal = g.target_center()
-    t = np.arange(T)
-    a = min_jerk((t - 1) / 25.0)
-    b = min_jerk((t - 20) / 50.0)
-    qs = np.empty((T, 7))
+    qs = np.empty((len(centres), 7))
     q = task.initial_qpos.copy()
-    for k in range(T):
-        theta = roll0 + a[k] * (final_roll - roll0)
+    for k, (centre, theta) in enumerate(zip(centres, rolls)):
         axis = np.array([0.0, -np.sin(theta), np.cos(theta)])
-        centre = start + b[k] * (goal - start)
         q, err = solve_ik(task.model, np.concatenate([centre - g.point_offset * axis, centre + g.point_offset * axis]), q,
                           cb.POINT_SITES)
         assert err < 1e-6, f"the path is out of reach at step {k} (IK error {err:.2e})"
         qs[k] = q
     return qs
+
+
+def start_centre(task: CubbyTask) -> np.ndarray:
+    x0 = task.initial_state(0)
+    return 0.5 * (x0[cb.BOTTOM] + x0[cb.TOP])
+
+
+def joint_reference(task: CubbyTask, final_roll: float, T: int | None = None) -> np.ndarray:
+    """(T, 7) joint angles rolling the object from its start roll to
+    ``final_roll`` (radians about +x) in the first 25 steps while pushing its
+    centre from the start to the target centre along x (steps 20 to 70)."""
+    t = np.arange(T or task.horizon)
+    roll0 = np.radians(roll_angle(task.initial_state(0)))
+    start, goal = start_centre(task), task.geometry.target_center()
+    rolls = roll0 + min_jerk((t - 1) / 25.0) * (final_roll - roll0)
+    centres = start + min_jerk((t - 20) / 50.0)[:, None] * (goal - start)
+    return ik_path(task, centres, rolls)
 
 
 @pytest.fixture(scope="module")
@@ -73,9 +85,7 @@ def scripted(task):
     references = {r: joint_reference(task, np.radians(r)) for r in set(right + wrong)}
     qref = np.stack([references[r] for r in right] + [references[r] for r in wrong])
     conditions = np.concatenate([np.arange(M), np.arange(M)])
-    # stiff tracking (twice armhelpers' default kp): the heavy bottle, rolled,
-    # would otherwise lag the path by a centimetre and touch the mouth's walls
-    return track_joints(task, qref, conditions, kp=60.0), conditions
+    return track_joints(task, qref, conditions, kp=TRACKING_KP), conditions
 
 
 # --------------------------------------------------------------------------- #
@@ -145,11 +155,12 @@ def test_what_fits_through_the_slot(task):
         return ((y <= 0.5 * arm_long) & (z <= 0.5 * arm_short)) | ((y <= 0.5 * arm_short) & (z <= 0.5 * arm_long))
 
     c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
-    for (w, h), rounded in ((plate, 0.0), (bottle, g.bottle_radius)):
-        # the section's outline rolled 45 degrees: corners (plate) or the tips' discs' far points (bottle)
-        half = np.array([[0.5 * w, 0.5 * h], [-0.5 * w, 0.5 * h]]) if not rounded else np.array([[0.0, 0.5 * h]])
-        rolled = half @ np.array([[c, s], [-s, c]])
-        assert not np.all(inside_cross(rolled)), (w, h)
+    # points of each section's outline (y, z): the plate's corners, the bottle's tip
+    outlines = {"plate": [[0.5 * plate[0], 0.5 * plate[1]], [-0.5 * plate[0], 0.5 * plate[1]]],
+                "bottle": [[0.0, 0.5 * bottle[1]]]}
+    for name, points in outlines.items():
+        rolled = np.array(points) @ np.array([[c, s], [-s, c]])  # rolled 45 degrees
+        assert not np.all(inside_cross(rolled)), name
     assert cb.needs_roll("plate", "vertical") and cb.needs_roll("bottle", "horizontal")
     assert not cb.needs_roll("plate", "horizontal") and not cb.needs_roll("bottle", "vertical")
 
@@ -294,7 +305,7 @@ def test_an_object_between_the_orientations_is_stopped_at_the_mouth_alike_in_bot
     the slot's edges turned such an object into the slot's orientation, which
     a feedforward policy learned to use.)"""
     g = task.geometry
-    X = track_joints(task, np.stack([joint_reference(task, np.radians(45.0))] * M), np.arange(M), kp=60.0)
+    X = track_joints(task, np.stack([joint_reference(task, np.radians(45.0))] * M), np.arange(M), kp=TRACKING_KP)
     front = task.trace_points(X)[..., 0] + np.array([0.5 * g.plate_size[0]] * 2 + [g.bottle_radius] * 2)[:, None]
     assert np.all(front.max(axis=1) < g.slot_center[0] - 0.03), front.max(axis=1)  # it never came near the slot
     np.testing.assert_allclose(X[0], X[1], rtol=0, atol=1e-9)  # the plate: horizontal slot, vertical slot
@@ -308,21 +319,12 @@ def blocked_then_rolled(task: CubbyTask, slide: np.ndarray, roll: float) -> np.n
     ``roll`` degrees while sliding back (50-70), then push on to the target
     (70-90): the most a reactive policy could try once it feels the wrong slot."""
     g = task.geometry
-    x0 = task.initial_state(0)
-    start = 0.5 * (x0[cb.BOTTOM] + x0[cb.TOP])
+    start = start_centre(task)
     wall = np.array([g.slot_center[0] - 0.01, g.slot_center[1], g.slot_center[2]])
     t = np.arange(task.horizon)
-    push, shift, turn, on = (min_jerk((t - a) / (b - a)) for a, b in ((10, 40), (40, 50), (50, 70), (70, 90)))
-    q = task.initial_qpos.copy()
-    qs = np.empty((task.horizon, 7))
-    for k in range(task.horizon):
-        theta = np.radians(turn[k] * roll)
-        axis = np.array([0.0, -np.sin(theta), np.cos(theta)])
-        centre = start + push[k] * (wall - start) + shift[k] * (1 - turn[k]) * slide + on[k] * (g.target_center() - wall)
-        q, err = solve_ik(task.model, np.concatenate([centre - g.point_offset * axis, centre + g.point_offset * axis]), q,
-                          cb.POINT_SITES)
-        qs[k] = q
-    return qs
+    push, shift, turn, on = (min_jerk((t - a) / (b - a))[:, None] for a, b in ((10, 40), (40, 50), (50, 70), (70, 90)))
+    centres = start + push * (wall - start) + shift * (1 - turn) * slide + on * (g.target_center() - wall)
+    return ik_path(task, centres, np.radians(roll) * turn[:, 0])
 
 
 def test_an_object_in_the_wrong_arm_of_the_mouth_cannot_turn_into_the_slot(task):
@@ -334,7 +336,7 @@ def test_an_object_in_the_wrong_arm_of_the_mouth_cannot_turn_into_the_slot(task)
              for s in (0.0, 0.03, -0.03) for r in (90.0, -90.0)]
     qref = np.stack([blocked_then_rolled(task, slide, roll) for _, slide, roll in cases])
     conds = np.array([c for c, _, _ in cases])
-    X = track_joints(task, qref, conds, kp=60.0)
+    X = track_joints(task, qref, conds, kp=TRACKING_KP)
     centre_x = task.trace_points(X)[..., 0]
     assert np.all(centre_x.max(axis=1) < task.geometry.slot_center[0]), centre_x.max(axis=1)
     assert not np.any(task.success(X, conds))

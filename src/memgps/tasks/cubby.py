@@ -41,8 +41,9 @@ The model (the shared arm, ``assets/arm.xml``, with a scene built here)
       object enters it aligned with one arm (to spare on each side: across
       the arm 2.5 cm for the bottle, 4.75 cm for the plate; along it 2 cm
       and 4 cm), is stopped at its entrance when rolled about 45 degrees
-      (whichever slot is behind), and cannot turn once inside (the arms are too narrow to turn
-      in and too short to turn the corner into the other). So the slot is
+      (whichever slot is behind), and cannot turn once inside (the arms
+      are too narrow to turn in and too short to turn the corner into the
+      other). So the slot is
       felt only at the tunnel's end, where a wrong roll can be fixed only by
       backing out: the object must be rolled *before* the mouth, which needs
       the cue. Without the mouth (``geometry.mouth_depth = 0``), the slot's

@@ -7,7 +7,7 @@ where it gives them); a TOML file or command-line flags override them.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -76,13 +76,17 @@ def build_task(name: str, options: Mapping[str, Any] | None = None) -> Task:
     return get_task_spec(name).build(options)
 
 
-def merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
-    """Recursive dict merge: tables merge, other values (and ``task_options``,
-    which a task checks as a whole) replace."""
+def merge(
+    base: Mapping[str, Any], override: Mapping[str, Any], whole: Collection[str] = ("task_options",)
+) -> dict[str, Any]:
+    """Recursive dict merge: tables merge, other values replace, and so do the
+    tables named in ``whole`` (by default ``task_options``, which a task checks
+    as a whole, so that one layer's options never mix with another's; pass
+    ``whole=()`` to merge pieces of one layer)."""
     out = dict(base)
     for key, value in override.items():
-        if key in out and isinstance(out[key], Mapping) and isinstance(value, Mapping) and key != "task_options":
-            out[key] = merge(out[key], value)
+        if key in out and isinstance(out[key], Mapping) and isinstance(value, Mapping) and key not in whole:
+            out[key] = merge(out[key], value, whole)
         else:
             out[key] = value
     return out
