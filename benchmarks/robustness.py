@@ -49,7 +49,7 @@ import time
 import tomllib
 
 from memgps.experiments.robustness import CASES, DEFAULT_CASES, render_markdown, run_cases, write_results_section
-from memgps.tasks.registry import merge
+from memgps.settings import merge
 
 
 def parse_set(items: list[str]) -> dict:

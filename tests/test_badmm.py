@@ -11,7 +11,7 @@ from memgps.algorithms.badmm import policy_kl
 from memgps.algorithms.local_models import evaluate_costs, laplace_cost, layout_for
 from memgps.core.lingauss import LinearGaussianController
 from memgps.core.lqr import adapt_step_multiplier
-from memgps.experiments import runner
+from memgps.algorithms.registry import get_method
 from memgps.experiments.config import resolve
 from memgps.sampling import sample_teachers
 from memgps.tasks.registry import build_task
@@ -22,7 +22,7 @@ def make_algorithm(badmm=None, iterations=4, policy=None):
                    "badmm": badmm or {}, "policy": {"train_iterations": 20, **(policy or {})}})
     task = build_task(cfg.task, cfg.task_options)
     layout = layout_for(task, cfg.memory_dim)
-    algorithm, _ = runner.build_algorithm(cfg, task, layout)
+    algorithm = get_method(cfg.method).build(cfg, task, layout)
     return algorithm, task, layout
 
 

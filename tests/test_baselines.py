@@ -10,6 +10,8 @@ import torch
 from conftest import numbers
 
 import memgps
+from memgps.algorithms import local_models
+from memgps.algorithms.registry import get_method
 from memgps.algorithms.rwr import ess_temperature
 from memgps.experiments import runner
 from memgps.experiments.cli import main as cli_main
@@ -163,7 +165,7 @@ def test_short_run_writes_a_folder_whose_policy_reproduces_the_distance(tmp_path
     config = resolve({"task": "nav2d", "method": method, **FAST, **extra})
     results = runner.train(config, tmp_path, progress=False)
     assert results["status"] == "complete" and len(results["iterations"]) == 2
-    for name in ("config.toml", "progress.csv", "policy.pt", "checkpoint.npz", "distance_vs_samples.png",
+    for name in ("config.toml", "progress.csv", "policy.npz", "checkpoint.npz", "distance_vs_samples.png",
                  "trajectories.png"):
         assert (tmp_path / name).is_file(), name
     policy = memgps.load_policy(tmp_path)
@@ -182,19 +184,19 @@ def test_short_run_writes_a_folder_whose_policy_reproduces_the_distance(tmp_path
 def test_resume_gives_the_uninterrupted_numbers(tmp_path, monkeypatch, method):
     config = resolve({"task": "nav2d", "method": method, "iterations": 3, "policy": {"train_iterations": 10}})
     uninterrupted = runner.train(config, tmp_path / "a", progress=False, plots=False)
-    name = "sample_policy" if method == "rwr" else "sample_teachers"
-    real, calls = getattr(runner, name), {"n": 0}
+    algorithm = get_method(method).algorithm_class()
+    real, calls = algorithm.sample, {"n": 0}
 
-    def stop_in_the_third_iteration(*args, **kwargs):
+    def stop_in_the_third_iteration(self, rng):
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt
-        return real(*args, **kwargs)
+        return real(self, rng)
 
-    monkeypatch.setattr(runner, name, stop_in_the_third_iteration)
+    monkeypatch.setattr(algorithm, "sample", stop_in_the_third_iteration)
     with pytest.raises(KeyboardInterrupt):
         runner.train(config, tmp_path / "b", progress=False, plots=False)
-    monkeypatch.setattr(runner, name, real)
+    monkeypatch.setattr(algorithm, "sample", real)
     resumed = runner.resume(tmp_path / "b", progress=False, plots=False)
     assert numbers(resumed) == numbers(uninterrupted)
 
@@ -231,7 +233,7 @@ def test_reproduce_on_a_tiny_setting(tmp_path, toml_file, capsys):
     for e in entries.values():
         assert len(e["success_rate"]) == len(e["median_final_distance"]) == 4 and e["seeds"] == [0]
     assert summary["failed_runs"] == []
-    assert (out / "nav2d" / "lstm-seed0" / "policy.pt").is_file()
+    assert (out / "nav2d" / "lstm-seed0" / "policy.npz").is_file()
     capsys.readouterr()
     assert cli_main(args) == 0  # every run is complete: reused, nothing trains
     assert cli_main(["reproduce", "--out", str(out), "--report-only"]) == 0
@@ -258,7 +260,7 @@ def test_run_folders_from_before_the_new_settings_still_load_and_resume(tmp_path
 
     config = resolve({"task": "nav2d", "method": "memory", "iterations": 2, "policy": {"train_iterations": 10}})
     uninterrupted = runner.train(config, tmp_path / "a", progress=False, plots=False)
-    real, calls = runner.sample_teachers, {"n": 0}
+    real, calls = local_models.sample_teachers, {"n": 0}
 
     def stop_in_the_second_iteration(*args, **kwargs):
         calls["n"] += 1
@@ -266,10 +268,10 @@ def test_run_folders_from_before_the_new_settings_still_load_and_resume(tmp_path
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(runner, "sample_teachers", stop_in_the_second_iteration)
+    monkeypatch.setattr(local_models, "sample_teachers", stop_in_the_second_iteration)
     with pytest.raises(KeyboardInterrupt):
         runner.train(config, tmp_path / "b", progress=False, plots=False)
-    monkeypatch.setattr(runner, "sample_teachers", real)
+    monkeypatch.setattr(local_models, "sample_teachers", real)
     # What a run folder of the previous version holds: no rwr table, no recurrent settings.
     old = tmp_path / "b"
     text = (old / "config.toml").read_text()

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import memgps
+from memgps.algorithms import local_models
 from memgps.experiments import runner
 from memgps.experiments.cli import main as cli_main
 from memgps.experiments.config import ConfigError, RunConfig, load_config, resolve
@@ -37,7 +38,7 @@ def test_short_memory_run_writes_a_valid_folder(tmp_path):
     assert final["all_success"] == all(final["success"])
     assert on_disk["wall_s"] > 0
     assert set(on_disk["timing_s"]) >= {"sampling", "dynamics", "trajopt", "policy_training"}
-    for name in ("config.toml", "progress.csv", "policy.pt", "final_rollouts.npz",
+    for name in ("config.toml", "progress.csv", "policy.npz", "final_rollouts.npz",
                  "distance_vs_samples.png", "trajectories.png", "cost_vs_samples.png"):
         assert (tmp_path / name).is_file(), name
     assert load_config(tmp_path / "config.toml") == fast_config()
@@ -69,7 +70,7 @@ def test_same_seed_same_numbers_and_another_seed_differs(tmp_path):
 
 def test_interrupted_run_leaves_valid_results(tmp_path, monkeypatch):
     calls = {"n": 0}
-    real = runner.sample_teachers
+    real = local_models.sample_teachers
 
     def interrupt_on_third(*args, **kwargs):
         calls["n"] += 1
@@ -77,7 +78,7 @@ def test_interrupted_run_leaves_valid_results(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(runner, "sample_teachers", interrupt_on_third)
+    monkeypatch.setattr(local_models, "sample_teachers", interrupt_on_third)
     with pytest.raises(KeyboardInterrupt):
         runner.train(fast_config(iterations=5), tmp_path, progress=False)
     results = json.loads((tmp_path / "results.json").read_text())
@@ -99,11 +100,11 @@ def test_feedforward_and_trajopt_runs(tmp_path):
 
 
 def test_config_errors_name_the_field():
-    with pytest.raises(ConfigError, match="unknown setting 'policy.hiden_sizes'; did you mean 'hidden_sizes'"):
+    with pytest.raises(ConfigError, match="policy.hiden_sizes is not a known key; did you mean 'hidden_sizes'"):
         resolve({"policy": {"hiden_sizes": [10]}})
-    with pytest.raises(ConfigError, match="trajopt.kl_step must be a number"):
+    with pytest.raises(ConfigError, match="trajopt.kl_step must be a finite number; got 'big'"):
         resolve({"trajopt": {"kl_step": "big"}})
-    with pytest.raises(ConfigError, match="kl_step must be > 0"):
+    with pytest.raises(ConfigError, match=r"trajopt.kl_step must be a finite number > 0; got -1.0"):
         resolve({"trajopt": {"kl_step": -1.0}})
     with pytest.raises(ConfigError, match="method must be one of"):
         resolve({"method": "gru"})

@@ -69,7 +69,8 @@ def test_weight_clip_zero_only_rescales():
 
 
 # --------------------------------------------------------------------------- #
-# The fused training loop of GaussianMLPPolicy.fit against the plain one
+# GaussianMLPPolicy.fit's training steps (compiled, or the NumPy reference
+# loop) against the plain loop drawing its minibatches lazily
 # --------------------------------------------------------------------------- #
 def plain_fit_steps(policy, x, target, W, B, iterations):
     """What ``fit`` did step by step: one gather per minibatch, then
@@ -97,8 +98,9 @@ def plain_fit_steps(policy, x, target, W, B, iterations):
 )
 def test_fit_is_bit_identical_to_the_plain_adam_loop(hidden, batch_size, weight_decay, compiled, monkeypatch):
     """Two training calls (warm-started network and optimizer), once by ``fit``
-    (its compiled steps, or its NumPy loop) and once by the plain loop in its
-    place: equal weights, moments, losses and generator state, bit for bit."""
+    (its compiled steps, or its NumPy reference loop) and once by the plain
+    loop in its place: equal weights, moments, losses and generator state,
+    bit for bit."""
     import memgps.policies.gaussian as gaussian
     from memgps.policies import GaussianMLPPolicy, PolicyConfig, mlp_kernel
 
@@ -115,16 +117,11 @@ def test_fit_is_bit_identical_to_the_plain_adam_loop(hidden, batch_size, weight_
     fast, plain = GaussianMLPPolicy(dO, dU, 2, cfg, seed=5), GaussianMLPPolicy(dO, dU, 2, cfg, seed=5)
     reports = [fast.fit(obs, tm, prec, w), fast.fit(obs + 0.1, tm, prec, w)]
 
-    class Plain:
-        def __init__(self, net, optimizer, fast=False):
-            assert not fast
-            self.net, self.optimizer = net, optimizer
+    def oracle(net, optimizer, x, target, W, B, iterations, rng):
+        assert net is plain.net and rng is plain._rng
+        plain_fit_steps(plain, x, target, W, B, iterations)
 
-        def run(self, x, target, W, B, iterations, rng):
-            assert rng is plain._rng
-            plain_fit_steps(plain, x, target, W, B, iterations)
-
-    monkeypatch.setattr(gaussian, "_FusedTraining", Plain)
+    monkeypatch.setattr(gaussian, "adam_steps", oracle)
     want = [plain.fit(obs, tm, prec, w), plain.fit(obs + 0.1, tm, prec, w)]
     assert reports == want
     for a, b in zip(fast.net.params + fast.optimizer.m + fast.optimizer.v,
@@ -132,45 +129,6 @@ def test_fit_is_bit_identical_to_the_plain_adam_loop(hidden, batch_size, weight_
         np.testing.assert_array_equal(a, b)
     assert fast.optimizer.steps == plain.optimizer.steps == 46
     assert fast._rng.integers(1 << 62) == plain._rng.integers(1 << 62)
-
-
-@pytest.mark.parametrize("batch_size", [0, 64])
-def test_fast_gradient_trains_the_same_network_up_to_round_off(batch_size):
-    """policy.fast_gradient reassociates sums only: on rows in groups sharing
-    a precision and weight (as BADMM's are), a few warm-started training calls
-    give the default's weights to round-off, and the groups are found."""
-    import memgps.policies.gaussian as gaussian
-    from memgps.policies import GaussianMLPPolicy, PolicyConfig
-
-    rng = np.random.default_rng(4)
-    S, T, dO, dU = 5, 40, 6, 4  # 5 samples of 40 steps: rows (s, t) share P_t and w_t
-    obs = rng.normal(size=(S, T, dO))
-    tm = rng.normal(size=(S, T, dU))
-    A = rng.normal(size=(T, dU, dU))
-    prec = np.broadcast_to(A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(dU), (S, T, dU, dU))
-    w = np.broadcast_to(rng.uniform(0.1, 2.0, size=T), (S, T))
-    policies = []
-    for fast in (False, True):
-        cfg = PolicyConfig(hidden_sizes=(12, 8), batch_size=batch_size, train_iterations=40, fast_gradient=fast)
-        p = GaussianMLPPolicy(dO, dU, 2, cfg, seed=1)
-        reports = [p.fit(obs, tm, prec, w), p.fit(obs * 1.1, tm, prec, w)]
-        policies.append((p, reports))
-    (slow, r_slow), (fast, r_fast) = policies
-    for a, b in zip(slow.net.params, fast.net.params, strict=True):
-        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
-    assert [r.loss_end for r in r_fast] == pytest.approx([r.loss_end for r in r_slow], rel=1e-10)
-
-    x = rng.normal(size=(S * T, dO))
-    W = prec.reshape(-1, dU, dU) * w.reshape(-1)[:, None, None]
-    t = tm.reshape(-1, dU)
-    fused = gaussian._FusedTraining(slow.net, slow.optimizer, fast=True)
-    xg, tg, Wg = fused._group_rows(x, t, W)
-    assert fused.groups is not None and fused.groups[1] == S
-    fused._hidden = [np.ones((S * T, n + 1)) for n in (12, 8)]
-    fused._gradient_folded(np.concatenate([xg, np.ones((S * T, 1))], axis=1), tg, Wg)
-    _, want = slow.net.forward_backward(x, lambda out: _loss_and_grad(out, t, W))
-    for a, b in zip(fused.g, want, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
 
 def test_the_compiled_training_steps_are_used_by_default():

@@ -1,6 +1,7 @@
 """Run folders: one writer, no mixed runs, every stop recorded, readable
 errors for damaged files, safe policy loading, and the CLI's messages."""
 
+import dataclasses
 import errno
 import os
 import shutil
@@ -13,6 +14,7 @@ import torch
 from conftest import finish, finished_iterations, memgps_process, read_results, wait_for
 
 import memgps
+from memgps.algorithms import local_models
 from memgps.errors import RunFolderError
 from memgps.experiments import runner
 from memgps.experiments.cli import main as cli_main
@@ -28,7 +30,7 @@ def fast(**kw):
 
 
 def fail_on_call(monkeypatch, n, exc):
-    real, calls = runner.sample_teachers, {"n": 0}
+    real, calls = local_models.sample_teachers, {"n": 0}
 
     def wrapper(*args, **kwargs):
         calls["n"] += 1
@@ -36,7 +38,7 @@ def fail_on_call(monkeypatch, n, exc):
             raise exc
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(runner, "sample_teachers", wrapper)
+    monkeypatch.setattr(local_models, "sample_teachers", wrapper)
 
 
 # --------------------------------------------------------------------------- #
@@ -114,7 +116,7 @@ def test_overwrite_deletes_the_old_run_after_the_first_iteration(memory_run, mon
                      overwrite=True, progress=False, plots=False)
     assert not (memory_run / ".replaced").exists()
     assert read_results(memory_run)["method"] == "trajopt" and finished_iterations(memory_run) == 1
-    assert not (memory_run / "policy.pt").exists()  # the memory run's policy went with it
+    assert not (memory_run / "policy.npz").exists()  # the memory run's policy went with it
 
 
 def test_overwrite_killed_before_its_first_iteration_leaves_no_mixed_folder(memory_run):
@@ -135,7 +137,7 @@ def test_overwrite_killed_before_its_first_iteration_leaves_no_mixed_folder(memo
 def test_policy_of_another_run_is_refused(tmp_path, memory_run):
     other = tmp_path / "ff"
     runner.train(fast(method="feedforward", iterations=1), other, progress=False, plots=False)
-    (memory_run / "policy.pt").write_bytes((other / "policy.pt").read_bytes())
+    (memory_run / "policy.npz").write_bytes((other / "policy.npz").read_bytes())
     with pytest.raises(RunFolderError, match="does not belong to the run"):
         memgps.load_policy(memory_run)
 
@@ -252,7 +254,7 @@ def test_out_pointing_at_a_read_only_folder(tmp_path, capsys, monkeypatch):
 # Damaged run files: errors name the file
 # --------------------------------------------------------------------------- #
 @pytest.mark.parametrize("damage", ["empty", "truncated", "garbage"])
-@pytest.mark.parametrize("name", ["policy.pt", "config.toml", "results.json"])
+@pytest.mark.parametrize("name", ["policy.npz", "config.toml", "results.json"])
 def test_damaged_run_files_give_errors_naming_the_file(memory_run, capsys, name, damage):
     path = memory_run / name
     data = path.read_bytes()
@@ -261,7 +263,7 @@ def test_damaged_run_files_give_errors_naming_the_file(memory_run, capsys, name,
         memgps.load_policy(memory_run) if name != "results.json" else runner.load_results(memory_run)
     assert isinstance(info.value, ValueError) and name in str(info.value), info.value
     command = ["train", "--resume", str(memory_run)] if name == "config.toml" else ["plot", str(memory_run)]
-    if name != "policy.pt":
+    if name != "policy.npz":
         assert cli_main(command) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and name in err and "Traceback" not in err
@@ -272,42 +274,94 @@ class _Evil:
         return (os.system, (f"touch {_Evil.marker}",))
 
 
-def test_a_crafted_policy_file_does_not_run_code(memory_run, tmp_path):
-    _Evil.marker = tmp_path / "pwned"
-    state = torch.load(memory_run / "policy.pt", weights_only=True)
-    state["payload"] = _Evil()
-    torch.save(state, memory_run / "policy.pt")
-    with pytest.raises(RunFolderError, match="policy.pt"):
-        memgps.load_policy(memory_run)
-    assert not _Evil.marker.exists()
-
-
-def test_policy_file_holds_tensors_and_plain_data_only(memory_run):
-    state = torch.load(memory_run / "policy.pt", weights_only=True)
-
-    def plain(x):
-        if isinstance(x, dict):
-            return all(isinstance(k, str) and plain(v) for k, v in x.items())
-        if isinstance(x, (list, tuple)):
-            return all(plain(v) for v in x)
-        return torch.is_tensor(x) or x is None or isinstance(x, (bool, int, float, str))
-
-    assert plain(state)
-    assert isinstance(state["variance"], torch.Tensor) and not isinstance(state["variance"], np.ndarray)
-
-
-def test_policy_files_of_the_previous_format_still_load(memory_run, tmp_path):
-    # Format 1 held NumPy float64 arrays: allowed (array reconstruction only), nothing else is.
-    state = torch.load(memory_run / "policy.pt", weights_only=True)
+def legacy_policy_file(policy, path, layout: int = 3, payload=None) -> dict:
+    """Write ``policy`` (an MLP) as the ``torch.save`` file of an earlier
+    version: format 3 (weights as a list of tensors), 2 (an ``nn.Sequential``
+    state dict) or 1 (the same with NumPy arrays); returns what was saved."""
+    state = {
+        "format": layout, "obs_dim": policy.obs_dim, "action_dim": policy.action_dim,
+        "memory_dim": policy.memory_dim, "seed": policy.seed, "normalization_frozen": True, "updates": 3,
+        "config": {**dataclasses.asdict(policy.config), "hidden_sizes": list(policy.config.hidden_sizes),
+                   "fast_gradient": False},
+    }
+    tensor = torch.from_numpy if layout > 1 else (lambda a: a.copy())
     for key in ("variance", "obs_shift", "obs_scale"):
-        state[key] = state[key].numpy()
-    state.pop("format")
-    torch.save(state, memory_run / "policy.pt")
+        state[key] = tensor(getattr(policy, key).copy())
+    if layout == 3:
+        state["params"] = [torch.from_numpy(p.copy()) for p in policy.net.params]
+    else:
+        state["net"] = {f"{2 * i}.{name}": torch.from_numpy(a.T.copy() if name == "weight" else a.copy())
+                        for i in range(len(policy.net.params) // 2)
+                        for name, a in (("weight", policy.net.params[2 * i]), ("bias", policy.net.params[2 * i + 1]))}
+    if layout == 1:
+        state.pop("format")
+    if payload is not None:
+        state["payload"] = payload
+    torch.save(state, path)
+    return state
+
+
+@pytest.mark.parametrize("layout", [1, 2, 3])
+def test_policy_files_of_earlier_versions_still_load(memory_run, layout):
+    current = memgps.load_policy(memory_run).network
+    (memory_run / "policy.npz").unlink()
+    legacy_policy_file(current, memory_run / "policy.pt", layout)
     policy = memgps.load_policy(memory_run)
-    np.testing.assert_array_equal(policy.network.variance, state["variance"])
+    obs = np.random.default_rng(0).normal(size=(7, current.obs_dim))
+    np.testing.assert_array_equal(policy.network.mean(obs), current.mean(obs))
+    np.testing.assert_array_equal(policy.network.variance, current.variance)
+
+
+@pytest.mark.parametrize("payload", ["object", "array"])
+def test_a_crafted_legacy_policy_file_does_not_run_code(memory_run, tmp_path, payload):
     _Evil.marker = tmp_path / "pwned"
-    state["payload"] = np.array([_Evil()], dtype=object)  # code hidden in an object array
-    torch.save(state, memory_run / "policy.pt")
-    with pytest.raises(RunFolderError, match="policy.pt"):
+    current = memgps.load_policy(memory_run).network
+    (memory_run / "policy.npz").unlink()
+    evil = _Evil() if payload == "object" else np.array([_Evil()], dtype=object)  # code hidden in an object array
+    legacy_policy_file(current, memory_run / "policy.pt", 1, payload=evil)
+    with pytest.raises(RunFolderError, match="policy.pt.*not a memgps policy file.*must not be loaded unsafely"):
         memgps.load_policy(memory_run)
     assert not _Evil.marker.exists()
+
+
+def test_a_policy_file_is_arrays_and_plain_data_only(memory_run, tmp_path):
+    """policy.npz opens without pickle (np.load's allow_pickle=False), every
+    member a numeric array; an object array put into it makes it unreadable
+    rather than run anything."""
+    with np.load(memory_run / "policy.npz", allow_pickle=False) as archive:
+        assert all(archive[name].dtype.kind in "biuf" for name in archive.files)
+    import zipfile
+
+    _Evil.marker = tmp_path / "pwned"
+    with zipfile.ZipFile(memory_run / "policy.npz", "a") as archive, archive.open("a99.npy", "w") as member:
+        np.lib.format.write_array(member, np.array([_Evil()], dtype=object), allow_pickle=True)
+    with pytest.raises(RunFolderError, match="policy.npz"):
+        memgps.load_policy(memory_run)
+    assert not _Evil.marker.exists()
+
+
+def test_numpy_policies_save_and_load_without_torch(tmp_path):
+    """Saving and loading an MLP or linear policy needs no torch (torch made
+    unimportable in a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    script = f"""
+import sys
+sys.modules["torch"] = None
+import numpy as np
+from memgps.policies import PolicyConfig
+from memgps.policies.files import load_policy_file, save_policy_file
+from memgps.policies.gaussian import GaussianMLPPolicy
+from memgps.policies.linear import LinearGaussianPolicy
+for policy in (GaussianMLPPolicy(5, 3, 1, PolicyConfig(hidden_sizes=(4,)), seed=2),
+               LinearGaussianPolicy(5, 3, 1, np.ones(3))):
+    path = {str(tmp_path)!r} + "/p.npz"
+    save_policy_file(policy, path)
+    back = load_policy_file(path)
+    obs = np.arange(10.0).reshape(2, 5)
+    assert (back.mean(obs) == policy.mean(obs)).all() and type(back) is type(policy)
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from conftest import finish, finished_iterations, memgps_process, numbers, read_results, wait_for
 
+from memgps.algorithms import local_models
+from memgps.algorithms.registry import get_method
 from memgps.algorithms.badmm import BADMMAlgorithm
 from memgps.algorithms.local_models import layout_for
 from memgps.core.dynamics import DynamicsPriorGMM, GMMPrior
@@ -174,7 +176,7 @@ def test_algorithm_state_continues_identically(tmp_path, method):
     layout = layout_for(task, cfg.memory_dim)
 
     def fresh():
-        return runner.build_algorithm(cfg, task, layout)[0]
+        return get_method(cfg.method).build(cfg, task, layout)
 
     a = fresh()
     rng = np.random.default_rng(0)
@@ -218,7 +220,7 @@ def uninterrupted(tmp_path_factory):
 
 
 def test_ctrl_c_then_resume_gives_the_uninterrupted_numbers(tmp_path, monkeypatch, uninterrupted):
-    stop_on_call(monkeypatch, runner, "sample_teachers", 3, KeyboardInterrupt)
+    stop_on_call(monkeypatch, local_models, "sample_teachers", 3, KeyboardInterrupt)
     with pytest.raises(KeyboardInterrupt):
         runner.train(resolve(FAST_NAV), tmp_path, progress=False, plots=False)
     assert read_results(tmp_path)["status"] == "interrupted"
@@ -251,7 +253,7 @@ def test_run_killed_in_its_first_iteration_resumes_from_scratch(tmp_path, uninte
 
 
 def test_resume_refuses_another_configuration_and_damaged_checkpoints(tmp_path, monkeypatch):
-    stop_on_call(monkeypatch, runner, "sample_teachers", 2, KeyboardInterrupt)
+    stop_on_call(monkeypatch, local_models, "sample_teachers", 2, KeyboardInterrupt)
     with pytest.raises(KeyboardInterrupt):
         runner.train(resolve(FAST_NAV), tmp_path, progress=False, plots=False)
     monkeypatch.undo()

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from conftest import finish, finished_iterations, memgps_process, numbers, read_results, wait_for
 
+from memgps.algorithms import local_models
 from memgps.experiments import runner
 from memgps.experiments.cli import main as cli_main
 from memgps.experiments.config import resolve
@@ -46,7 +47,7 @@ def test_plan_job_reuses_resumes_or_replaces(tmp_path, monkeypatch):
     (tmp_path / "done" / "config.toml").write_text("")  # damaged: run it again
     assert plan_job(tmp_path / "done", pointmass())[0] == "overwrite"
 
-    real, calls = runner.sample_teachers, {"n": 0}
+    real, calls = local_models.sample_teachers, {"n": 0}
 
     def interrupt_second(*args, **kwargs):
         calls["n"] += 1
@@ -54,7 +55,7 @@ def test_plan_job_reuses_resumes_or_replaces(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(runner, "sample_teachers", interrupt_second)
+    monkeypatch.setattr(local_models, "sample_teachers", interrupt_second)
     with pytest.raises(KeyboardInterrupt):
         runner.train(pointmass(), tmp_path / "stopped", progress=False, plots=False)
     assert plan_job(tmp_path / "stopped", pointmass())[0] == "resume"
@@ -62,7 +63,7 @@ def test_plan_job_reuses_resumes_or_replaces(tmp_path, monkeypatch):
 
 def test_rerunning_a_sweep_resumes_stopped_runs_and_reruns_changed_ones(tmp_path, monkeypatch):
     expected = runner.train(pointmass(), tmp_path / "reference", progress=False, plots=False)
-    real, calls = runner.sample_teachers, {"n": 0}
+    real, calls = local_models.sample_teachers, {"n": 0}
 
     def interrupt_second(*args, **kwargs):
         calls["n"] += 1
@@ -70,7 +71,7 @@ def test_rerunning_a_sweep_resumes_stopped_runs_and_reruns_changed_ones(tmp_path
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(runner, "sample_teachers", interrupt_second)
+    monkeypatch.setattr(local_models, "sample_teachers", interrupt_second)
     with pytest.raises(KeyboardInterrupt):
         runner.train(pointmass(), tmp_path / "stopped", progress=False, plots=False)
     monkeypatch.undo()

@@ -53,18 +53,18 @@ def one_line_error(capsys, argv) -> str:
     "toml, message",
     [
         ("[memory]\naction_cost = nan", "memory.action_cost must be a finite number; got nan"),
-        ("[memory]\naction_cost = -1.0", "action_cost must be >= 0"),
+        ("[memory]\naction_cost = -1.0", "memory.action_cost must be a finite number >= 0; got -1.0"),
         ("[memory]\ninitial_action_var = inf", "memory.initial_action_var must be a finite number; got inf"),
         ("[dynamics]\nregularization = nan", "dynamics.regularization must be a finite number; got nan"),
         ("[dynamics]\nregularization = -inf", "dynamics.regularization must be a finite number; got -inf"),
         ("[policy]\nlearning_rate = nan", "policy.learning_rate must be a finite number; got nan"),
-        ("[policy]\nlearning_rate = 0.0", "learning_rate must be > 0"),
+        ("[policy]\nlearning_rate = 0.0", "policy.learning_rate must be a finite number > 0; got 0.0"),
         ("[badmm]\nent_reg_schedule = [1e-3, nan]", "badmm.ent_reg_schedule[1] must be a finite number; got nan"),
         ("[badmm]\npolicy_dual_rate = inf", "badmm.policy_dual_rate must be a finite number; got inf"),
         ("[badmm]\npolicy_dual_rate = nan", "badmm.policy_dual_rate must be a finite number; got nan"),
         ("[trajopt]\nkl_step = inf", "trajopt.kl_step must be a finite number; got inf"),
-        ("[trajopt]\neta_min = 1.0\neta_max = 0.5", "eta_min < eta_max"),
-        ("seed = -1", "seed must be >= 0; got -1"),
+        ("[trajopt]\neta_min = 1.0\neta_max = 0.5", "trajopt.eta_max must be > eta_min (1.0); got 0.5"),
+        ("seed = -1", "seed must be an integer >= 0; got -1"),
         ('task = "pointmass"\n[task_options]\nhorizon = 0', "task 'pointmass': horizon must be an integer >= 2; got 0"),
         ('task = "pointmass"\n[task_options]\nhorizon = 1', "task 'pointmass': horizon must be an integer >= 2; got 1"),
         ('task = "pointmass"\n[task_options]\ndt = -0.05', "task 'pointmass': dt must be a finite number > 0"),
@@ -79,7 +79,7 @@ def test_bad_settings_are_one_line_errors_at_load(capsys, toml_file, toml, messa
 
 
 def test_negative_seed_flag(capsys):
-    assert "seed must be >= 0; got -1" in one_line_error(capsys, ["train", "--seed", "-1", "--out", "unused"])
+    assert "seed must be an integer >= 0; got -1" in one_line_error(capsys, ["train", "--seed", "-1", "--out", "unused"])
 
 
 def test_non_utf8_config_file(capsys, tmp_path):
@@ -106,13 +106,13 @@ def test_the_config_files_task_wins_over_the_default_and_the_flag_over_both(caps
 @pytest.mark.parametrize(
     "build, name",
     [
-        (lambda: MemoryConfig(action_cost=math.nan), "MemoryConfig.action_cost must be finite"),
-        (lambda: DynamicsConfig(regularization=math.nan), "DynamicsConfig.regularization must be finite"),
-        (lambda: BADMMConfig(policy_dual_rate=math.nan), "BADMMConfig.policy_dual_rate must be finite"),
-        (lambda: BADMMConfig(ent_reg_schedule=(1e-3, math.inf)), "BADMMConfig.ent_reg_schedule must be finite"),
-        (lambda: TrajOptConfig(kl_step=math.inf), "TrajOptConfig.kl_step must be finite"),
-        (lambda: TrajOptConfig(eta_min=2.0, eta_max=1.0), "eta_min < eta_max"),
-        (lambda: PolicyConfig(learning_rate=math.nan), "PolicyConfig.learning_rate must be finite"),
+        (lambda: MemoryConfig(action_cost=math.nan), "MemoryConfig.action_cost must be a finite number; got nan"),
+        (lambda: DynamicsConfig(regularization=math.nan), "DynamicsConfig.regularization must be a finite number"),
+        (lambda: BADMMConfig(policy_dual_rate=math.nan), "BADMMConfig.policy_dual_rate must be a finite number"),
+        (lambda: BADMMConfig(ent_reg_schedule=(1e-3, math.inf)), "BADMMConfig.ent_reg_schedule must be a finite number"),
+        (lambda: TrajOptConfig(kl_step=math.inf), "TrajOptConfig.kl_step must be a finite number"),
+        (lambda: TrajOptConfig(eta_min=2.0, eta_max=1.0), r"TrajOptConfig.eta_max must be > eta_min \(2.0\); got 1.0"),
+        (lambda: PolicyConfig(learning_rate=math.nan), "PolicyConfig.learning_rate must be a finite number; got nan"),
     ],
 )
 def test_settings_built_in_python_are_checked_too(build, name):

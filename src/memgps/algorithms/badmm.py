@@ -31,12 +31,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from memgps.algorithms.config import BADMMConfig, DynamicsConfig, TrajOptConfig
-from memgps.algorithms.local_models import DynamicsModels, evaluate_costs, kl_step, laplace_cost
+from memgps.algorithms.config import BADMMConfig, DynamicsConfig, SamplingConfig, TrajOptConfig
+from memgps.algorithms.local_models import (
+    DynamicsModels,
+    evaluate_costs,
+    initial_teachers,
+    kl_step,
+    laplace_cost,
+    teacher_samples,
+    trajopt_record,
+)
 from memgps.algorithms.policy_linearization import PolicyLinearization
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
 from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, adapt_step_multiplier, kl_penalty_term
+from memgps.core.memory import MemoryLayout
 from memgps.core.state import optional, record_from_state, record_state, value_from_state, value_state
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
@@ -66,6 +75,8 @@ class BADMMAlgorithm:
         config, trajopt, dynamics: settings.
         iterations: length of the run (for the ``ent_reg`` schedule).
         seed: seeds the GMM priors.
+        layout, sampling: the task's memory layout and how teachers are
+            sampled (for :meth:`sample`).
     """
 
     def __init__(
@@ -80,9 +91,13 @@ class BADMMAlgorithm:
         dynamics: DynamicsConfig,
         iterations: int,
         seed: int,
+        layout: MemoryLayout | None = None,
+        sampling: SamplingConfig = SamplingConfig(),
     ):
         M, T, dU, _ = initial_controllers.K.shape
         self.task = task
+        self.layout = layout
+        self.sampling = sampling
         self.policy = policy
         self.config = config
         self.trajopt = trajopt
@@ -101,6 +116,31 @@ class BADMMAlgorithm:
         self.delivered_policy = policy.clone() if config.policy_averaging > 0 else policy
         self._average_mass = 0.0
         self.clock = Stopwatch()
+
+    @classmethod
+    def build(cls, config, task: Task, layout: MemoryLayout, policy_kind: str) -> BADMMAlgorithm:
+        """The algorithm of the run ``config``, training a fresh network of
+        ``policy_kind`` (see :mod:`memgps.algorithms.registry`)."""
+        from memgps.policies import make_policy
+
+        policy = make_policy(policy_kind, layout, config.policy, config.seed, config.torch_threads)
+        return cls(task, policy, initial_teachers(task, layout, config.memory.initial_action_var),
+                   memory_action_cost=config.memory.action_cost, config=config.badmm, trajopt=config.trajopt,
+                   dynamics=config.dynamics, iterations=config.iterations, seed=config.seed, layout=layout,
+                   sampling=config.sampling)
+
+    def sample(self, rng) -> SampleBatch:
+        """This iteration's samples of the teachers."""
+        return teacher_samples(self.task, self.controllers, self.layout, self.sampling, rng)
+
+    def iteration_record(self, info: dict) -> dict:
+        """The iteration's fields in results.json: sample costs, the KL steps,
+        and BADMM's multipliers, policy weights and policy loss."""
+        record = {"sample_cost": np.asarray(info["sample_cost"]).tolist(), **trajopt_record(info)}
+        for key in ("policy_kl", "nu_mean", "nu_max", "lambda_norm", "eta", "policy_loss", "policy_loss_start", "ent_reg"):
+            if info.get(key) is not None:
+                record[key] = np.asarray(info[key]).tolist()
+        return record
 
     # -------------------------------------------------------------- state
     def state_dict(self) -> dict:

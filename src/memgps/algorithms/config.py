@@ -7,34 +7,10 @@ loads them from TOML and rejects unknown keys.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-
-def _finite(obj) -> None:
-    """Every float setting must be finite: NaN passes every comparison
-    (``nan < 0`` is false) and would only fail later, deep in a run."""
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        for v in value if isinstance(value, tuple) else (value,):
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ValueError(f"{type(obj).__name__}.{f.name} must be finite; got {value!r}")
-
-
-def _positive(obj, *names: str) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        if not value > 0:
-            raise ValueError(f"{type(obj).__name__}.{name} must be > 0; got {value!r}")
-
-
-def _non_negative(obj, *names: str) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        if not value >= 0:
-            raise ValueError(f"{type(obj).__name__}.{name} must be >= 0; got {value!r}")
+from memgps.settings import check_choice, check_finite, check_non_negative, check_positive, require
 
 
 @dataclass(frozen=True)
@@ -53,14 +29,10 @@ class SamplingConfig:
     renormalize_noise: bool = True
 
     def __post_init__(self) -> None:
-        _finite(self)
-        if self.samples_per_condition < 2:
-            raise ValueError(
-                f"SamplingConfig.samples_per_condition must be >= 2 (dynamics are fitted per condition); "
-                f"got {self.samples_per_condition}"
-            )
-        if self.smooth_noise_sigma < 0:
-            raise ValueError(f"SamplingConfig.smooth_noise_sigma must be >= 0; got {self.smooth_noise_sigma}")
+        check_finite(self)
+        require(self, "samples_per_condition", self.samples_per_condition >= 2,
+                ">= 2 (dynamics are fitted per condition)")
+        check_non_negative(self, "smooth_noise_sigma")
 
 
 @dataclass(frozen=True)
@@ -93,10 +65,10 @@ class DynamicsConfig:
     initial_state_var: float = 1e-6
 
     def __post_init__(self) -> None:
-        _finite(self)
-        _positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "prior_strength",
+        check_finite(self)
+        check_positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "prior_strength",
                   "max_em_iterations", "em_tol", "initial_state_var")
-        _non_negative(self, "regularization")
+        check_non_negative(self, "regularization")
 
 
 @dataclass(frozen=True)
@@ -124,16 +96,12 @@ class TrajOptConfig:
     eta_max: float = 1e16
 
     def __post_init__(self) -> None:
-        _finite(self)
-        _positive(self, "kl_step", "initial_step_mult", "min_step_mult", "max_step_mult", "initial_eta",
+        check_finite(self)
+        check_positive(self, "kl_step", "initial_step_mult", "min_step_mult", "max_step_mult", "initial_eta",
                   "eta_tol", "max_eta_iterations", "eta_min", "eta_max")
-        if not self.eta_min < self.eta_max:
-            raise ValueError(f"TrajOptConfig needs eta_min < eta_max; got {self.eta_min}, {self.eta_max}")
-        if not self.min_step_mult <= self.initial_step_mult <= self.max_step_mult:
-            raise ValueError(
-                "TrajOptConfig needs min_step_mult <= initial_step_mult <= max_step_mult; got "
-                f"{self.min_step_mult}, {self.initial_step_mult}, {self.max_step_mult}"
-            )
+        require(self, "eta_max", self.eta_min < self.eta_max, f"> eta_min ({self.eta_min})")
+        require(self, "initial_step_mult", self.min_step_mult <= self.initial_step_mult <= self.max_step_mult,
+                f"within [min_step_mult, max_step_mult] = [{self.min_step_mult}, {self.max_step_mult}]")
 
 
 @dataclass(frozen=True)
@@ -159,9 +127,9 @@ class MemoryConfig:
     noise_var: float = 1e-6
 
     def __post_init__(self) -> None:
-        _finite(self)
-        _non_negative(self, "dim", "action_cost")
-        _positive(self, "initial_action_var", "noise_var")
+        check_finite(self)
+        check_non_negative(self, "dim", "action_cost")
+        check_positive(self, "initial_action_var", "noise_var")
 
 
 @dataclass(frozen=True)
@@ -187,12 +155,11 @@ class PolicyPriorConfig:
     regularization: float = 1e-6
 
     def __post_init__(self) -> None:
-        if self.mode not in ("replace", "add"):
-            raise ValueError(f"PolicyPriorConfig.mode must be 'replace' or 'add'; got {self.mode!r}")
-        _finite(self)
-        _positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "strength",
+        check_choice(self, "mode", ("replace", "add"))
+        check_finite(self)
+        check_positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "strength",
                   "max_em_iterations", "em_tol")
-        _non_negative(self, "regularization")
+        check_non_negative(self, "regularization")
 
 
 @dataclass(frozen=True)
@@ -260,28 +227,16 @@ class BADMMConfig:
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
     def __post_init__(self) -> None:
-        _finite(self)
-        _positive(self, "inner_iterations", "init_policy_weight", "exp_step_increase", "exp_step_decrease",
+        check_finite(self)
+        check_positive(self, "inner_iterations", "init_policy_weight", "exp_step_increase", "exp_step_decrease",
                   "max_policy_weight")
-        _non_negative(self, "policy_dual_rate", "policy_weight_step", "exp_step_upper", "exp_step_lower")
-        if not 0.0 <= self.policy_averaging < 1.0:
-            raise ValueError(f"BADMMConfig.policy_averaging must be in [0, 1); got {self.policy_averaging}")
-        if self.policy_row_weights not in ("nu", "uniform"):
-            raise ValueError(
-                f"BADMMConfig.policy_row_weights must be 'nu' or 'uniform'; got {self.policy_row_weights!r}"
-            )
-        if self.policy_weight_update not in ("exp_step", "dual_gradient"):
-            raise ValueError(
-                f"BADMMConfig.policy_weight_update must be 'exp_step' or 'dual_gradient'; "
-                f"got {self.policy_weight_update!r}"
-            )
-        if self.target_mean_correction not in ("exact", "reference"):
-            raise ValueError(
-                f"BADMMConfig.target_mean_correction must be 'exact' or 'reference'; "
-                f"got {self.target_mean_correction!r}"
-            )
-        if not self.ent_reg_schedule or any(v < 0 for v in self.ent_reg_schedule):
-            raise ValueError(f"BADMMConfig.ent_reg_schedule must be non-empty and >= 0; got {self.ent_reg_schedule}")
+        check_non_negative(self, "policy_dual_rate", "policy_weight_step", "exp_step_upper", "exp_step_lower")
+        require(self, "policy_averaging", 0.0 <= self.policy_averaging < 1.0, "in [0, 1)")
+        check_choice(self, "policy_row_weights", ("nu", "uniform"))
+        check_choice(self, "policy_weight_update", ("exp_step", "dual_gradient"))
+        check_choice(self, "target_mean_correction", ("exact", "reference"))
+        require(self, "ent_reg_schedule", len(self.ent_reg_schedule) > 0 and all(v >= 0 for v in self.ent_reg_schedule),
+                "a non-empty list of numbers >= 0")
 
 
 @dataclass(frozen=True)
@@ -312,10 +267,8 @@ class RWRConfig:
     variance_floor: float = 1e-3
 
     def __post_init__(self) -> None:
-        _finite(self)
-        if self.policy not in ("linear", "mlp"):
-            raise ValueError(f"RWRConfig.policy must be 'linear' or 'mlp'; got {self.policy!r}")
-        if not 0.0 < self.ess_fraction < 1.0:
-            raise ValueError(f"RWRConfig.ess_fraction must be in (0, 1); got {self.ess_fraction}")
-        _non_negative(self, "ridge")
-        _positive(self, "variance_floor")
+        check_finite(self)
+        check_choice(self, "policy", ("linear", "mlp"))
+        require(self, "ess_fraction", 0.0 < self.ess_fraction < 1.0, "in (0, 1)")
+        check_non_negative(self, "ridge")
+        check_positive(self, "variance_floor")

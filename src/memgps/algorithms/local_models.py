@@ -21,8 +21,8 @@ from memgps.core.lqr import (
     forward_pass,
     solve_kl_constrained,
 )
-from memgps.core.memory import MEMORY_NOISE, MemoryLayout, augment_cost, augment_dynamics
-from memgps.sampling import SampleBatch
+from memgps.core.memory import MEMORY_NOISE, MemoryLayout, augment_cost, augment_dynamics, pad_controller
+from memgps.sampling import SampleBatch, sample_teachers
 from memgps.tasks.base import Task
 
 
@@ -151,3 +151,36 @@ def kl_step(
 
 def layout_for(task: Task, memory_dim: int, memory_noise: float = MEMORY_NOISE) -> MemoryLayout:
     return MemoryLayout(task.state_dim, task.obs_dim, task.action_dim, memory_dim, memory_noise)
+
+
+def initial_teachers(task: Task, layout: MemoryLayout, memory_action_var: float) -> LinearGaussianController:
+    """Each condition's initial physical teacher (``task.initial_controller``),
+    padded to the augmented system with memory writes of variance
+    ``memory_action_var``; ``(M, ...)``."""
+    return LinearGaussianController.stack(
+        [pad_controller(task.initial_controller(m), layout, memory_action_var) for m in range(task.num_conditions)]
+    )
+
+
+def teacher_samples(task: Task, controllers: LinearGaussianController, layout: MemoryLayout, sampling,
+                    rng: np.random.Generator) -> SampleBatch:
+    """One iteration's samples of the teachers (``sampling`` a
+    :class:`~memgps.algorithms.config.SamplingConfig`)."""
+    return sample_teachers(task, controllers, layout, sampling.samples_per_condition, rng,
+                           smooth_noise_sigma=sampling.smooth_noise_sigma, renormalize_noise=sampling.renormalize_noise)
+
+
+def trajopt_record(info: dict) -> dict:
+    """The KL-step fields of an iteration's record (results.json): the step
+    multipliers and a plain-data digest of the eta searches."""
+    reports = info["trajopt"]
+    return {
+        "step_mult": np.asarray(info["step_mult"]).tolist(),
+        "trajopt": {
+            "status": [r.status.value for r in reports],
+            "eta": [r.eta for r in reports],
+            "kl": [r.kl for r in reports],
+            "kl_target": [r.kl_target for r in reports],
+            "backward_passes": [r.backward_passes for r in reports],
+        },
+    }

@@ -36,8 +36,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from memgps.algorithms.config import RWRConfig
-from memgps.sampling import SampleBatch
+from memgps.algorithms.config import RWRConfig, SamplingConfig
+from memgps.algorithms.local_models import initial_teachers
+from memgps.core.memory import MemoryLayout
+from memgps.sampling import SampleBatch, sample_policy
 from memgps.tasks.base import Task
 from memgps.timing import Stopwatch
 
@@ -93,20 +95,57 @@ class RWRAlgorithm:
         config: RWR's settings.
         initial_variance: ``(dU+dH,)`` the policy's initial variance (the
             variance floor is a fraction of it).
+        layout, sampling: the task's memory layout and how the policy is
+            sampled (for :meth:`sample`).
     """
 
-    controllers = None  # no teachers: the runner samples the policy itself
+    controllers = None  # no teachers: the policy itself is sampled
 
     def __init__(
-        self, task: Task, policy, *, memory_action_cost: float, config: RWRConfig, initial_variance: np.ndarray
+        self, task: Task, policy, *, memory_action_cost: float, config: RWRConfig, initial_variance: np.ndarray,
+        layout: MemoryLayout | None = None, sampling: SamplingConfig = SamplingConfig(),
     ):
         self.task = task
-        self.policy = policy
+        self.policy = self.delivered_policy = policy
+        self.layout = layout
+        self.sampling = sampling
         self.config = config
         self.memory_action_cost = memory_action_cost
         self.min_variance = config.variance_floor * np.asarray(initial_variance, dtype=float)
         self.iteration_count = 0
         self.clock = Stopwatch()
+
+    @classmethod
+    def build(cls, config, task: Task, layout: MemoryLayout, policy_kind: str) -> RWRAlgorithm:
+        """RWR and its policy (``policy_kind`` ``"linear"`` or ``"mlp"``) for the
+        run ``config``, starting at zero mean with the initial teachers'
+        exploration variance (averaged over conditions and time) though it
+        has no teachers."""
+        teachers = initial_teachers(task, layout, config.memory.initial_action_var)
+        variance = np.diagonal(teachers.covar, axis1=-2, axis2=-1).mean(axis=(0, 1))
+        if policy_kind == "linear":
+            from memgps.policies.linear import LinearGaussianPolicy
+
+            policy = LinearGaussianPolicy(layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, variance,
+                                          config.policy.obs_std_floor)
+        else:
+            from memgps.policies import make_policy
+
+            policy = make_policy(policy_kind, layout, config.policy, config.seed, config.torch_threads)
+            policy.variance = variance.copy()
+        return cls(task, policy, memory_action_cost=config.memory.action_cost, config=config.rwr,
+                   initial_variance=variance, layout=layout, sampling=config.sampling)
+
+    def sample(self, rng) -> SampleBatch:
+        """This iteration's samples: the noisy policy itself, from every condition."""
+        s = self.sampling
+        return sample_policy(self.task, self.policy, self.layout, s.samples_per_condition, rng,
+                             smooth_noise_sigma=s.smooth_noise_sigma, renormalize_noise=s.renormalize_noise)
+
+    def iteration_record(self, info: dict) -> dict:
+        """The iteration's fields in results.json."""
+        keys = ("sample_cost", "rwr_beta", "rwr_ess", "policy_variance")
+        return {key: np.asarray(info[key]).tolist() for key in keys}
 
     # -------------------------------------------------------------- state
     def state_dict(self) -> dict:

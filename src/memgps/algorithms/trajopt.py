@@ -17,11 +17,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from memgps.algorithms.config import DynamicsConfig, TrajOptConfig
-from memgps.algorithms.local_models import DynamicsModels, evaluate_costs, kl_step, laplace_cost
+from memgps.algorithms.config import DynamicsConfig, SamplingConfig, TrajOptConfig
+from memgps.algorithms.local_models import (
+    DynamicsModels,
+    evaluate_costs,
+    initial_teachers,
+    kl_step,
+    laplace_cost,
+    teacher_samples,
+    trajopt_record,
+)
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
-from memgps.core.lqr import QuadraticTerm, TrajOptReport, adapt_step_multiplier
+from memgps.core.lqr import QuadraticTerm, adapt_step_multiplier
+from memgps.core.memory import MemoryLayout
 from memgps.core.state import optional, record_from_state, record_state, value_from_state, value_state
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
@@ -47,7 +56,11 @@ class TrajOptAlgorithm:
         trajopt: step settings.
         dynamics: fitting settings.
         seed: seeds the dynamics priors.
+        layout, sampling: the task's memory layout and how teachers are
+            sampled (for :meth:`sample`).
     """
+
+    delivered_policy = None  # no policy: a run evaluates the teachers' means
 
     def __init__(
         self,
@@ -58,9 +71,13 @@ class TrajOptAlgorithm:
         trajopt: TrajOptConfig,
         dynamics: DynamicsConfig,
         seed: int,
+        layout: MemoryLayout | None = None,
+        sampling: SamplingConfig = SamplingConfig(),
     ):
         M = initial_controllers.batch_shape[0]
         self.task = task
+        self.layout = layout
+        self.sampling = sampling
         self.config = trajopt
         self.memory_action_cost = memory_action_cost
         self.controllers = initial_controllers
@@ -69,6 +86,21 @@ class TrajOptAlgorithm:
         self.step_mult = np.full(M, trajopt.initial_step_mult)
         self.previous: LocalModel | None = None
         self.clock = Stopwatch()
+
+    @classmethod
+    def build(cls, config, task: Task, layout: MemoryLayout, policy_kind: None = None) -> TrajOptAlgorithm:
+        """The algorithm of the run ``config`` (see :mod:`memgps.algorithms.registry`)."""
+        return cls(task, initial_teachers(task, layout, config.memory.initial_action_var),
+                   memory_action_cost=config.memory.action_cost, trajopt=config.trajopt, dynamics=config.dynamics,
+                   seed=config.seed, layout=layout, sampling=config.sampling)
+
+    def sample(self, rng) -> SampleBatch:
+        """This iteration's samples of the teachers."""
+        return teacher_samples(self.task, self.controllers, self.layout, self.sampling, rng)
+
+    def iteration_record(self, info: dict) -> dict:
+        """The iteration's fields in results.json: sample costs and the KL steps."""
+        return {"sample_cost": np.asarray(info["sample_cost"]).tolist(), **trajopt_record(info)}
 
     def state_dict(self) -> dict:
         """Everything the next iteration needs, as a state tree (see :mod:`memgps.core.state`)."""
@@ -109,14 +141,3 @@ class TrajOptAlgorithm:
         self.step_mult = adapt_step_multiplier(
             previous, predicted, actual, self.step_mult, min_multiplier=c.min_step_mult, max_multiplier=c.max_step_mult
         )
-
-
-def summarize_reports(reports: list[TrajOptReport]) -> dict:
-    """Plain-data digest of the eta searches, for logs."""
-    return {
-        "status": [r.status.value for r in reports],
-        "eta": [r.eta for r in reports],
-        "kl": [r.kl for r in reports],
-        "kl_target": [r.kl_target for r in reports],
-        "backward_passes": [r.backward_passes for r in reports],
-    }

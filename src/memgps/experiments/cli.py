@@ -8,6 +8,7 @@
     memgps plot runs/nav2d-memory-seed0                          # redraw plots
     memgps config --task peg_sort --method memory                # the settings a run would use
     memgps tasks                                                 # what can be trained
+    memgps methods                                               # how it can be trained
     memgps train --task-file examples/reacher_cue.toml           # a task declared in a TOML file
 """
 
@@ -21,7 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from memgps.errors import RunFolderError
-from memgps.experiments.config import METHODS, ConfigError, resolve
+from memgps.algorithms.registry import METHODS
+from memgps.experiments.config import ConfigError, resolve
 from memgps.experiments.run_folder import RESULTS_FILE
 from memgps.experiments.signals import exit_code, signals_interrupt
 
@@ -181,6 +183,12 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_methods(args: argparse.Namespace) -> int:
+    for method in METHODS.values():
+        print(f"{method.name:12s} {method.description}")
+    return 0
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from memgps.experiments.sweep import parse_seeds, run_sweep, sweep_task
 
@@ -274,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train one method on one task")
     train.add_argument("--task", default=None, help=task_help)
     train.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
-    train.add_argument("--method", choices=METHODS, default=None, help="default: memory")
+    train.add_argument("--method", choices=list(METHODS), default=None, help="default: memory")
     train.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     train.add_argument("--out", help="run folder (default runs/TASK-METHOD-seedN)")
     train.add_argument(
@@ -293,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep = sub.add_parser("sweep", help="train several methods and seeds, in parallel, and compare")
     sweep.add_argument("--task", default=None, help=task_help)
     sweep.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
-    sweep.add_argument("--methods", nargs="+", choices=METHODS, default=["memory", "feedforward"])
+    sweep.add_argument("--methods", nargs="+", choices=list(METHODS), default=["memory", "feedforward"])
     sweep.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
     sweep.add_argument("--workers", type=int, default=2, help="parallel runs (local backend)")
     sweep.add_argument("--backend", choices=["local", "ray"], default="local", help="process pool or Ray")
@@ -335,7 +343,7 @@ def build_parser() -> argparse.ArgumentParser:
     config = sub.add_parser("config", help="print the resolved configuration of a run as TOML")
     config.add_argument("--task", default=None, help=task_help)
     config.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
-    config.add_argument("--method", choices=METHODS, default=None)
+    config.add_argument("--method", choices=list(METHODS), default=None)
     config.add_argument("--seed", type=int, default=None)
     config.add_argument("--describe", action="store_true", help="print the reference of every setting (markdown)")
     common(config)
@@ -343,6 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tasks = sub.add_parser("tasks", help="list the registered tasks")
     tasks.set_defaults(func=cmd_tasks)
+    methods = sub.add_parser("methods", help="list the registered training methods")
+    methods.set_defaults(func=cmd_methods)
     return parser
 
 

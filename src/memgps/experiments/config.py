@@ -3,10 +3,13 @@
 A run's settings resolve in this order, later ones winning:
 
 1. the dataclass defaults (:mod:`memgps.algorithms.config`, :class:`~memgps.policies.PolicyConfig`);
-2. the task's defaults for the method (the paper's settings for that task,
+2. the task's defaults (the paper's settings for that task,
    :func:`memgps.tasks.registry.task_defaults`);
-3. a TOML file (``memgps train --config FILE``);
-4. command-line flags (``--seed``, ``--iterations``, ...).
+3. the method's defaults (:mod:`memgps.algorithms.registry`);
+4. the task's defaults that depend on its options (a task file's
+   ``[training]`` table; nav2d's network for the paper's observation);
+5. a TOML file (``memgps train --config FILE``);
+6. command-line flags (``--seed``, ``--iterations``, ...).
 
 Unknown keys are errors that name the key, where it was found, and the
 closest valid key; values are checked by each dataclass. A run writes its
@@ -17,17 +20,16 @@ resolved configuration to ``config.toml`` in its folder, and
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import math
 import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import tomli_w
 
+from memgps.algorithms.registry import METHODS
 from memgps.algorithms.config import (
     BADMMConfig,
     DynamicsConfig,
@@ -37,18 +39,11 @@ from memgps.algorithms.config import (
     TrajOptConfig,
 )
 from memgps.errors import ConfigError
-from memgps.tomlfile import read_toml  # noqa: F401  (part of this module's API)
 from memgps.policies.config import PolicyConfig
-from memgps.tasks.registry import merge
+from memgps.settings import check_integer, merge, plain, read_dataclass, read_toml, require
 
 __all__ = ["RunConfig", "ConfigError", "resolve", "load_config", "save_config", "from_dict", "to_dict"]
 
-METHODS = ("memory", "feedforward", "lstm", "hybrid", "rwr", "trajopt")
-"""Every training method; see :attr:`RunConfig.method`."""
-BADMM_METHODS = ("memory", "feedforward", "lstm", "hybrid")
-"""The methods trained by BADMM guided policy search (with teachers)."""
-MEMORY_METHODS = ("memory", "rwr")
-"""The methods whose policy reads and writes memory states."""
 
 
 @dataclass(frozen=True)
@@ -57,14 +52,15 @@ class RunConfig:
 
     Attributes:
         task: registered task name (``memgps tasks`` lists them).
-        method: ``"memory"`` (BADMM GPS with memory states, the paper's
-            method), ``"feedforward"`` (the same without memory), ``"lstm"``
-            (the same BADMM loop training an LSTM policy on the physical
-            system by backpropagation through time), ``"hybrid"`` (a ReLU
-            and an LSTM branch side by side as the first layer, trained like
-            ``"lstm"``), ``"rwr"`` (reward-weighted regression of a policy with
-            memory states, no teachers; see ``rwr``) or ``"trajopt"``
-            (linear-Gaussian teachers alone, no policy).
+        method: a registered method (:mod:`memgps.algorithms.registry`;
+            ``memgps methods`` lists them): ``"memory"`` (BADMM GPS with
+            memory states, the paper's method), ``"feedforward"`` (the same
+            without memory), ``"lstm"`` (the same BADMM loop training an LSTM
+            policy on the physical system by backpropagation through time),
+            ``"hybrid"`` (a ReLU and an LSTM branch side by side as the first
+            layer, trained like ``"lstm"``), ``"rwr"`` (reward-weighted
+            regression of a policy with memory states, no teachers; see
+            ``rwr``) or ``"trajopt"`` (linear-Gaussian teachers alone, no policy).
         seed: seeds sampling, the GMMs and the network; the same seed gives
             the same numbers.
         iterations: outer iterations.
@@ -81,7 +77,7 @@ class RunConfig:
     """
 
     task: str = "nav2d"
-    method: Literal["memory", "feedforward", "lstm", "hybrid", "rwr", "trajopt"] = "memory"
+    method: str = "memory"
     seed: int = 0
     iterations: int = 20
     task_options: Mapping[str, Any] = field(default_factory=dict)
@@ -96,96 +92,27 @@ class RunConfig:
     blas_threads: int = 1
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {', '.join(METHODS)}; got {self.method!r}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0; got {self.seed}")
-        if self.iterations < 1:
-            raise ValueError(f"iterations must be >= 1; got {self.iterations}")
-        if self.torch_threads < 1:
-            raise ValueError(f"torch_threads must be >= 1; got {self.torch_threads}")
-        if self.blas_threads < 1:
-            raise ValueError(f"blas_threads must be >= 1; got {self.blas_threads}")
+        require(self, "method", self.method in METHODS, f"one of {', '.join(map(repr, METHODS))}")
+        check_integer(self, "seed", minimum=0)
+        check_integer(self, "iterations", minimum=1)
+        check_integer(self, "torch_threads", minimum=1)
+        check_integer(self, "blas_threads", minimum=1)
         object.__setattr__(self, "task_options", types.MappingProxyType(dict(self.task_options)))
 
     @property
     def memory_dim(self) -> int:
-        """Memory states the method uses: ``memory.dim`` for ``"memory"`` and ``"rwr"``, else 0."""
-        return self.memory.dim if self.method in MEMORY_METHODS else 0
+        """Memory states the method uses: ``memory.dim`` if its policy has memory
+        (``"memory"``, ``"rwr"``), else 0."""
+        return self.memory.dim if METHODS[self.method].memory else 0
 
 
 # --------------------------------------------------------------------------- #
 # dict <-> dataclass, strictly
 # --------------------------------------------------------------------------- #
-def _hints(cls) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
-
-
-def _convert(value: Any, hint: Any, where: str) -> Any:
-    origin = typing.get_origin(hint)
-    if dataclasses.is_dataclass(hint):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{where} must be a table of settings; got {value!r}")
-        return from_dict(hint, value, where)
-    if origin is Literal:
-        allowed = typing.get_args(hint)
-        if value not in allowed:
-            raise ConfigError(f"{where} must be one of {', '.join(map(repr, allowed))}; got {value!r}")
-        return value
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where} must be a list; got {value!r}")
-        args = typing.get_args(hint)
-        item = args[0] if args else Any
-        return tuple(_convert(v, item, f"{where}[{i}]") for i, v in enumerate(value))
-    if origin in (Mapping, dict) or hint in (dict, Mapping):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{where} must be a table; got {value!r}")
-        return dict(value)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false; got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer; got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number; got {value!r}")
-        if not math.isfinite(value):
-            raise ConfigError(f"{where} must be a finite number; got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string; got {value!r}")
-        return value
-    return value
-
-
 def from_dict(cls, data: Mapping[str, Any], where: str = ""):
     """Build dataclass ``cls`` from ``data``; unknown keys and bad values raise
-    :class:`ConfigError` naming the key."""
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = [k for k in data if k not in names]
-    if unknown:
-        key = unknown[0]
-        close = difflib.get_close_matches(key, names, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(sorted(names))}"
-        raise ConfigError(f"unknown setting {_join(where, key)!r}{hint}")
-    hints = _hints(cls)
-    kwargs = {k: _convert(v, hints[k], _join(where, k)) for k, v in data.items()}
-    try:
-        return cls(**kwargs)
-    except ConfigError:
-        raise
-    except (TypeError, ValueError) as exc:
-        prefix = f"in [{where}]: " if where else ""
-        raise ConfigError(f"{prefix}{exc}") from exc
-
-
-def _join(where: str, key: str) -> str:
-    return f"{where}.{key}" if where else key
+    :class:`ConfigError` naming the key (:func:`memgps.settings.read_dataclass`)."""
+    return read_dataclass(cls, data, where)
 
 
 def to_dict(obj) -> dict[str, Any]:
@@ -193,25 +120,8 @@ def to_dict(obj) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            out[f.name] = to_dict(value)
-        elif isinstance(value, Mapping):
-            out[f.name] = _plain(dict(value))
-        elif isinstance(value, tuple):
-            out[f.name] = _plain(list(value))
-        else:
-            out[f.name] = value
+        out[f.name] = to_dict(value) if dataclasses.is_dataclass(value) else plain(value)
     return out
-
-
-def _plain(value):
-    if isinstance(value, Mapping):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    return value
 
 
 def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None = None) -> RunConfig:
@@ -233,7 +143,17 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
         user = merge(user, layer)
     task = user.get("task", RunConfig.task)
     method = user.get("method", RunConfig.method)
-    data = merge(task_defaults(task, method, user.get("task_options")), user)
+    for key, value in (("task", task), ("method", method)):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be a string (a registered {key}'s name); got {value!r}")
+    options = user.get("task_options")
+    if options is not None and not isinstance(options, Mapping):
+        raise ConfigError(f"task_options must be a table of the task's options; got {options!r}")
+    task_layer, options_layer = task_defaults(task, options)
+    data: dict[str, Any] = {}
+    method_layer = METHODS[method].defaults if method in METHODS else {}  # else an error below
+    for layer in (task_layer, method_layer, options_layer, user):
+        data = merge(data, layer)
     data.setdefault("task", task)
     data.setdefault("method", method)
     config = from_dict(RunConfig, data)
@@ -263,7 +183,7 @@ def load_config(path: str | Path) -> RunConfig:
     both are errors rather than silent defaults, except for the settings
     added after run folders existed (:data:`ADDED_SETTINGS`).
     """
-    data = with_added_settings(read_toml(path, "run config"))
+    data = upgrade_settings(read_toml(path, "run config"), f"run config {str(path)!r}")
     missing = _missing_settings(RunConfig, data)
     if missing:
         raise ConfigError(
@@ -286,34 +206,54 @@ ADDED_SETTINGS: dict[str, Any] = {
     "policy.weight_clip": 2.0,
     "badmm.policy_averaging": 0.0,
     "badmm.policy_row_weights": "nu",
-    "policy.fast_gradient": False,
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only
 RWR reads ``rwr``): a ``config.toml`` (or checkpoint) written before they
 existed gets these, so older runs still load, plot and resume."""
 
+REMOVED_SETTINGS: dict[str, Any] = {
+    "policy.fast_gradient": False,
+}
+"""Settings that older run folders hold and this version no longer has, with
+the value that does what this version does: at that value the key is dropped
+when the run is read back; at any other, reading the run is an error (this
+version cannot continue it)."""
 
-def with_added_settings(data: Mapping[str, Any]) -> dict[str, Any]:
-    """``data`` (a run's plain config) with the :data:`ADDED_SETTINGS` it lacks."""
-    out = _plain(dict(data))
+
+def _parent(out: dict, key: str) -> tuple[dict | None, str]:
+    *tables, name = key.split(".")
+    node: Any = out
+    for table in tables:
+        node = node.get(table) if isinstance(node, dict) else None
+    return (node if isinstance(node, dict) else None), name
+
+
+def upgrade_settings(data: Mapping[str, Any], source: str = "run config") -> dict[str, Any]:
+    """``data`` (a run's plain config) with the :data:`ADDED_SETTINGS` it
+    lacks and without the :data:`REMOVED_SETTINGS` it has."""
+    out = plain(dict(data))
     for key, value in ADDED_SETTINGS.items():
-        *tables, name = key.split(".")
-        node = out
-        for table in tables:
-            node = node.get(table)
-            if not isinstance(node, dict):
-                break
-        else:
-            node.setdefault(name, _plain(value))
+        node, name = _parent(out, key)
+        if node is not None:
+            node.setdefault(name, plain(value))
+    for key, value in REMOVED_SETTINGS.items():
+        node, name = _parent(out, key)
+        if node is not None and name in node:
+            if node[name] != value:
+                raise ConfigError(
+                    f"{source} sets {key} = {node[name]!r}, a setting this version of memgps no longer has "
+                    f"(only {value!r} is what it does); that run cannot be continued or reproduced here"
+                )
+            del node[name]
     return out
 
 
 def _missing_settings(cls, data: Mapping[str, Any], where: str = "") -> list[str]:
-    hints = _hints(cls)
+    hints = typing.get_type_hints(cls)
     missing = []
     for f in dataclasses.fields(cls):
-        key = _join(where, f.name)
+        key = f"{where}.{f.name}" if where else f.name
         if f.name not in data:
             missing.append(key)
         elif dataclasses.is_dataclass(hints[f.name]) and isinstance(data[f.name], Mapping):
@@ -357,7 +297,7 @@ def describe_settings() -> str:
         docs = _attribute_docs(cls)
         defaults = to_dict(cls())
         for f in dataclasses.fields(cls):
-            hint = _hints(cls)[f.name]
+            hint = typing.get_type_hints(cls)[f.name]
             key = f"{prefix}{f.name}"
             if dataclasses.is_dataclass(hint):
                 walk(hint, key + ".")

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from memgps.errors import ConfigError
-from memgps.tasks.registry import merge
+from memgps.settings import merge
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,8 @@ from pathlib import Path
 
 from memgps.experiments.config import resolve
 from memgps.experiments.sweep import run_jobs
-from memgps.tasks.registry import merge, random_task_options
+from memgps.settings import merge
+from memgps.tasks.registry import random_task_options
 
 CASES = {
     # name: (task, method, task_options, random condition sets?, evaluation seeds, tuning seeds)

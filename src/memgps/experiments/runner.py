@@ -3,10 +3,10 @@
 The loop reads like the paper's algorithm::
 
     for iteration in range(config.iterations):
-        samples = collect_samples(...)        # run each teacher p_i(u|x) (RWR: the policy itself)
+        samples = algorithm.sample(rng)       # run each teacher p_i(u|x) (RWR: the policy itself)
         algorithm.iteration(samples)          # fit dynamics, optimize teachers, train policy
         evaluate(policy)                      # noise-free rollout from each condition
-        log(...)                              # results.json, progress.csv, policy.pt, checkpoint.npz
+        log(...)                              # results.json, progress.csv, policy.npz, checkpoint.npz
 
 A run folder holds
 
@@ -16,7 +16,8 @@ A run folder holds
   ``"status"`` is ``"running"``, ``"complete"``, ``"interrupted"`` (Ctrl-C,
   SIGTERM, SIGHUP) or ``"failed"`` (with ``"error"``);
 * ``progress.csv`` -- the same per-iteration distances as a table;
-* ``policy.pt`` -- the latest policy (every method but trajopt);
+* ``policy.npz`` -- the latest delivered policy (every method with a policy;
+  :mod:`memgps.policies.files`);
 * ``final_rollouts.npz`` -- the evaluation rollouts of the latest iteration;
 * ``checkpoint.npz`` -- everything the next iteration needs (the
   algorithm's state tree, the generators, the results so far), written last
@@ -34,6 +35,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import sys
 import time
 import traceback
 from collections.abc import Iterator
@@ -44,17 +46,17 @@ from typing import Any
 import numpy as np
 
 from memgps.algorithms.local_models import layout_for
-from memgps.algorithms.trajopt import TrajOptAlgorithm, summarize_reports
-from memgps.core.lingauss import LinearGaussianController
-from memgps.core.memory import MemoryLayout, pad_controller
+from memgps.algorithms.registry import get_method
+from memgps.core.memory import MemoryLayout
 from memgps.core.state import generator_state, load_tree, save_tree, set_generator_state, write_atomic
-from memgps.errors import RunFolderError
-from memgps.experiments.config import RunConfig, save_config, to_dict, with_added_settings
+from memgps.errors import ConfigError, RunFolderError
+from memgps.experiments.config import RunConfig, save_config, to_dict, upgrade_settings
 from memgps.experiments.diagnostics import iteration_diagnostics
 from memgps.experiments.evaluation import TrainedPolicy
 from memgps.experiments.run_folder import (  # noqa: F401  (file names and loaders are part of this module's API)
     CHECKPOINT_FILE,
     CONFIG_FILE,
+    LEGACY_POLICY_FILE,
     POLICY_FILE,
     PROGRESS_FILE,
     RESULTS_FILE,
@@ -64,113 +66,22 @@ from memgps.experiments.run_folder import (  # noqa: F401  (file names and loade
     load_run_config,
 )
 from memgps.experiments.signals import deferred_stop, signals_interrupt
-from memgps.sampling import SampleBatch, run_augmented, run_policy, sample_policy, sample_teachers
+from memgps.policies.files import load_policy_file, save_policy_file
+from memgps.sampling import run_augmented, run_policy
 from memgps.tasks.base import Task
 from memgps.tasks.registry import build_task
 
 CHECKPOINT_FORMAT = 1
 
 
-def initial_teachers(task: Task, layout: MemoryLayout, memory_action_var: float) -> LinearGaussianController:
-    """Each condition's initial physical teacher, padded to the augmented system."""
-    return LinearGaussianController.stack(
-        [pad_controller(task.initial_controller(m), layout, memory_action_var) for m in range(task.num_conditions)]
-    )
-
-
-def build_algorithm(config: RunConfig, task: Task, layout: MemoryLayout):
-    """The algorithm (and the network, ``None`` for trajopt) of a run."""
-    teachers = initial_teachers(task, layout, config.memory.initial_action_var)
-    if config.method == "trajopt":
-        algorithm = TrajOptAlgorithm(
-            task,
-            teachers,
-            memory_action_cost=config.memory.action_cost,
-            trajopt=config.trajopt,
-            dynamics=config.dynamics,
-            seed=config.seed,
-        )
-        return algorithm, None
-    import torch
-
-    from memgps.algorithms.badmm import BADMMAlgorithm
-
-    torch.set_num_threads(config.torch_threads)
-    torch.manual_seed(config.seed)
-    if config.method == "rwr":
-        return build_rwr(config, task, layout, teachers)
-    network = build_network(config, layout)
-    algorithm = BADMMAlgorithm(
-        task,
-        network,
-        teachers,
-        memory_action_cost=config.memory.action_cost,
-        config=config.badmm,
-        trajopt=config.trajopt,
-        dynamics=config.dynamics,
-        iterations=config.iterations,
-        seed=config.seed,
-    )
-    return algorithm, network
-
-
-def build_network(config: RunConfig, layout: MemoryLayout):
-    """The policy network BADMM trains: the MLP (``memory``, ``feedforward``)
-    or a recurrent network (``lstm``, ``hybrid``) on ``[o; h]``."""
-    if config.method in ("lstm", "hybrid"):
-        from memgps.policies.recurrent import GaussianRecurrentPolicy
-
-        return GaussianRecurrentPolicy(
-            layout.aug_obs_dim, layout.aug_action_dim, config.policy, seed=config.seed, architecture=config.method
-        )
-    from memgps.policies.gaussian import GaussianMLPPolicy
-
-    return GaussianMLPPolicy(layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, config.policy, seed=config.seed)
-
-
-def build_rwr(config: RunConfig, task: Task, layout: MemoryLayout, teachers: LinearGaussianController):
-    """RWR and its policy (linear or MLP, ``config.rwr.policy``), starting at
-    zero mean with the initial teachers' exploration variance (averaged over
-    conditions and time)."""
-    from memgps.algorithms.rwr import RWRAlgorithm
-
-    variance = np.diagonal(teachers.covar, axis1=-2, axis2=-1).mean(axis=(0, 1))
-    if config.rwr.policy == "linear":
-        from memgps.policies.linear import LinearGaussianPolicy
-
-        network = LinearGaussianPolicy(
-            layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, variance, config.policy.obs_std_floor
-        )
-    else:
-        network = build_network(config, layout)
-        network.variance = variance.copy()
-    algorithm = RWRAlgorithm(
-        task, network, memory_action_cost=config.memory.action_cost, config=config.rwr, initial_variance=variance
-    )
-    return algorithm, network
-
-
-def collect_samples(config: RunConfig, task: Task, layout: MemoryLayout, algorithm, network, rng) -> SampleBatch:
-    """One iteration's samples: the teachers' (GPS and trajopt), or the
-    noisy policy's own (RWR, which has no teachers)."""
-    sampling = config.sampling
-    if config.method == "rwr":
-        return sample_policy(
-            task, network, layout, sampling.samples_per_condition, rng,
-            smooth_noise_sigma=sampling.smooth_noise_sigma, renormalize_noise=sampling.renormalize_noise,
-        )
-    return sample_teachers(
-        task, algorithm.controllers, layout, sampling.samples_per_condition, rng,
-        smooth_noise_sigma=sampling.smooth_noise_sigma, renormalize_noise=sampling.renormalize_noise,
-    )
-
-
-def evaluate(config: RunConfig, task: Task, layout: MemoryLayout, algorithm, network) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-free rollout from each condition: of the network (a recurrent one
-    carrying its hidden state), or (trajopt) of the teachers' means. Returns
-    the augmented states ``(M, T, dX+dH)`` and observations ``(M, T, dO+dH)``."""
-    if network is not None:
-        X, _, O, _ = run_policy(task, network, layout)
+def evaluate(task: Task, layout: MemoryLayout, algorithm) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-free rollout from each condition: of the algorithm's delivered
+    policy (a recurrent one carrying its hidden state), or, without one, of
+    the teachers' means. Returns the augmented states ``(M, T, dX+dH)`` and
+    observations ``(M, T, dO+dH)``."""
+    policy = algorithm.delivered_policy
+    if policy is not None:
+        X, _, O, _ = run_policy(task, policy, layout)
         return X, O
     c = algorithm.controllers
     X, _, O, _ = run_augmented(task, np.arange(task.num_conditions), lambda t, x, o: c.act(t, x), layout)
@@ -251,7 +162,7 @@ class Run:
         self.plots = plots
         self.task: Task | None = None
         self.layout: MemoryLayout | None = None
-        self.algorithm = self.network = None
+        self.algorithm = None
         self.rng = np.random.default_rng(np.random.SeedSequence(config.seed).spawn(1)[0])
         self.results = _new_results(config)
         self.timing = {"sampling": 0.0, "evaluation": 0.0, "wall": 0.0}  # earlier sessions' wall time in "wall"
@@ -263,15 +174,9 @@ class Run:
         """Build the task, the algorithm and the network."""
         self.task = build_task(self.config.task, self.config.task_options)
         self.layout = layout_for(self.task, self.config.memory_dim, self.config.memory.noise_var)
-        self.algorithm, self.network = build_algorithm(self.config, self.task, self.layout)
+        self.algorithm = get_method(self.config.method).build(self.config, self.task, self.layout)
         self.results["conditions"] = self.task.condition_names()
         self.results["thresholds"] = self.task.thresholds(np.arange(self.task.num_conditions)).tolist()
-
-    @property
-    def delivered_policy(self):
-        """The policy the run evaluates and saves (``None`` for trajopt): the
-        algorithm's averaged network if it keeps one, else the network."""
-        return getattr(self.algorithm, "delivered_policy", self.network)
 
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, Any]:
@@ -307,22 +212,20 @@ class Run:
         return len(self.results["iterations"])
 
     def _iteration(self, iteration: int) -> None:
-        config, task, M = self.config, self.task, self.task.num_conditions
+        config, task, algorithm, M = self.config, self.task, self.algorithm, self.task.num_conditions
         t0 = time.perf_counter()
-        samples = collect_samples(config, task, self.layout, self.algorithm, self.network, self.rng)
+        samples = algorithm.sample(self.rng)
         t1 = time.perf_counter()
-        info = self.algorithm.iteration(samples)
+        info = algorithm.iteration(samples)
         t2 = time.perf_counter()
-        states, observations = evaluate(config, task, self.layout, self.algorithm, self.delivered_policy)
-        conditions = np.arange(M)
-        distance = task.distance(states[..., : task.state_dim], conditions)
+        states, observations = evaluate(task, self.layout, algorithm)
+        distance = task.distance(states[..., : task.state_dim], np.arange(M))
         success = distance < np.asarray(self.results["thresholds"])
+        policy, teachers = algorithm.delivered_policy, algorithm.controllers
         diagnostics = (
             {}
-            if self.network is None or self.algorithm.controllers is None
-            else iteration_diagnostics(
-                task, self.layout, self.algorithm.controllers, samples, self.delivered_policy.mean, states, observations
-            )
+            if policy is None or teachers is None
+            else iteration_diagnostics(task, self.layout, teachers, samples, policy.mean, states, observations)
         )
         t3 = time.perf_counter()
         # A stop signal waits until the iteration is recorded and checkpointed.
@@ -335,10 +238,7 @@ class Run:
                     "samples": (iteration + 1) * M * config.sampling.samples_per_condition,
                     "distance": distance.tolist(),
                     "success": success.tolist(),
-                    "sample_cost": np.asarray(info["sample_cost"]).tolist(),
-                    **_trajopt_fields(info),
-                    **_badmm_fields(info),
-                    **_rwr_fields(info),
+                    **algorithm.iteration_record(info),
                     **({"diagnostics": diagnostics} if diagnostics else {}),
                     "iteration_s": round(t3 - t0, 4),
                 }
@@ -390,8 +290,9 @@ class Run:
         folder, task = self.folder, self.task
         write_atomic(folder.file(RESULTS_FILE), json.dumps(self.results, indent=1))
         write_atomic(folder.file(PROGRESS_FILE), _progress_csv(self.results))
-        if self.network is not None:
-            self.delivered_policy.save(folder.file(POLICY_FILE))
+        if self.algorithm.delivered_policy is not None:
+            save_policy_file(self.algorithm.delivered_policy, folder.file(POLICY_FILE))
+            folder.file(LEGACY_POLICY_FILE).unlink(missing_ok=True)  # a resumed run's old policy.pt
         buf = io.BytesIO()
         np.savez(
             buf,
@@ -412,7 +313,7 @@ class Run:
             "config": to_dict(self.config),
             "results": self.results,
             "rng": generator_state(self.rng),
-            "torch_rng": _torch_rng_state(self.network),
+            "torch_rng": _torch_rng_state(),
             "timing": {
                 "sampling": self.timing["sampling"],
                 "evaluation": self.timing["evaluation"],
@@ -439,7 +340,10 @@ class Run:
         except ValueError as exc:
             raise RunFolderError(f"{exc}; the run cannot be resumed (replace it with --overwrite)") from exc
         saved = state.get("config")
-        saved = with_added_settings(saved) if isinstance(saved, dict) else saved
+        try:
+            saved = upgrade_settings(saved, str(path)) if isinstance(saved, dict) else saved
+        except ConfigError as exc:
+            raise RunFolderError(str(exc)) from exc
         if state.get("format") != CHECKPOINT_FORMAT or saved != _plain(to_dict(self.config)):
             raise RunFolderError(f"{path} was not written by this run's configuration; replace the run with --overwrite")
         try:
@@ -470,13 +374,11 @@ def _plain(data: Any) -> Any:
     return json.loads(json.dumps(data))
 
 
-def _torch_rng_state(network) -> np.ndarray | None:
-    """torch's global generator (policy code may draw from it, e.g. dropout)."""
-    if network is None:
-        return None
-    import torch
-
-    return torch.get_rng_state().numpy().copy()
+def _torch_rng_state() -> np.ndarray | None:
+    """torch's global generator, if torch is loaded (policy code may draw from
+    it, e.g. dropout)."""
+    torch = sys.modules.get("torch")
+    return None if torch is None else torch.get_rng_state().numpy().copy()
 
 
 def _new_results(config: RunConfig) -> dict[str, Any]:
@@ -492,26 +394,6 @@ def _new_results(config: RunConfig) -> dict[str, Any]:
         "wall_s": 0.0,
         "timing_s": {},
     }
-
-
-def _badmm_fields(info: dict) -> dict[str, Any]:
-    out = {}
-    for key in ("policy_kl", "nu_mean", "nu_max", "lambda_norm", "eta", "policy_loss", "policy_loss_start", "ent_reg"):
-        value = info.get(key)
-        if value is not None:
-            out[key] = np.asarray(value).tolist()
-    return out
-
-
-def _trajopt_fields(info: dict) -> dict[str, Any]:
-    if "trajopt" not in info:  # RWR has no teachers
-        return {}
-    return {"step_mult": np.asarray(info["step_mult"]).tolist(), "trajopt": summarize_reports(info["trajopt"])}
-
-
-def _rwr_fields(info: dict) -> dict[str, Any]:
-    keys = ("rwr_beta", "rwr_ess", "policy_variance")
-    return {key: np.asarray(info[key]).tolist() for key in keys if info.get(key) is not None}
 
 
 def _final(distance: np.ndarray, success: np.ndarray) -> dict[str, Any]:
@@ -546,13 +428,13 @@ def load_policy(run_dir: str | Path) -> TrainedPolicy:
     :func:`~memgps.experiments.evaluation.rollout_policy_in_env`."""
     run_dir = Path(run_dir)
     config = load_run_config(run_dir)
-    if config.method == "trajopt":
-        raise ValueError(f"{str(run_dir)!r} is a trajopt run: it trained linear-Gaussian teachers, no policy")
+    if get_method(config.method).policy_kind(config) is None:
+        raise ValueError(f"{str(run_dir)!r} is a {config.method} run: it trained linear-Gaussian teachers, no policy")
     policy_path = run_dir / POLICY_FILE
+    if not policy_path.is_file() and (run_dir / LEGACY_POLICY_FILE).is_file():
+        policy_path = run_dir / LEGACY_POLICY_FILE  # a run folder of an earlier version
     if not policy_path.is_file():
         raise RunFolderError(f"{policy_path} does not exist: the run has not finished an iteration")
-    from memgps.policies.files import load_policy_file
-
     try:
         network = load_policy_file(policy_path)
     except ValueError as exc:

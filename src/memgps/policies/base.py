@@ -18,8 +18,9 @@ ask which kind they have:
 * ``fit(obs, target_mean, target_precision, weights, ent_reg)`` on
   per-trajectory arrays ``(S, T, ...)``: the weighted Gaussian likelihood of
   the targets, summed over every step of each trajectory;
-* ``state_dict()`` / ``load_state_dict()`` for checkpoints and ``save(path)``
-  for ``policy.pt``;
+* ``state_dict()`` / ``load_state_dict()`` for checkpoints, and
+  ``file_state()`` / ``from_file_state(tree)`` for policy files (written and
+  read by :mod:`memgps.policies.files` only);
 * for the policies BADMM trains: ``get_parameters()`` /
   ``set_parameters(list)``, ``clone()`` and ``copy_from(other)``, with which
   it keeps the delivered policy, an average of the trained network over
@@ -30,7 +31,6 @@ This module imports neither torch nor anything above the policies layer.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -62,7 +62,7 @@ class GaussianPolicy(Protocol):
 
     def load_state_dict(self, state: dict) -> None: ...
 
-    def save(self, path: str | Path) -> None: ...
+    def file_state(self) -> dict: ...
 
     def get_parameters(self) -> list[np.ndarray]: ...
 

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+
+from memgps.settings import check_finite, check_integer, check_non_negative, check_positive, require
 
 
 @dataclass(frozen=True)
@@ -41,16 +42,6 @@ class PolicyConfig:
         weight_clip: row weights (BADMM's ``nu_t``) are scaled to mean 1 and
             clipped at this multiple of their median, so that a few large
             ``nu_t`` cannot dominate (the reference's rule, 2); 0 keeps them unclipped.
-        fast_gradient: feedforward MLP training: compute each Adam step's
-            gradient with the sums reassociated (off by default; the same
-            gradient up to round-off, not bit for bit, so a run's result
-            differs from the default's as a different seed's would): each
-            layer's bias folded into its weights (one product per layer and
-            per gradient), ``w_i P_i d_i`` as a row-vector product, and, in
-            full-batch steps, the residuals of the rows that share a
-            precision matrix and weight (BADMM's samples of one condition at
-            one time step) as one matrix product per group. About 1.6x faster
-            training on nav2d, 1.1-1.2x on peg_sort.
     """
 
     hidden_sizes: tuple[int, ...] = (40, 40)
@@ -66,29 +57,17 @@ class PolicyConfig:
     lstm_size: int = 0
     sequence_batch_size: int = 0
     max_grad_norm: float = 0.0
-    fast_gradient: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("init_var", "learning_rate", "weight_decay", "obs_std_floor", "memory_input_scale",
-                     "init_weight_std", "max_grad_norm"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"PolicyConfig.{name} must be finite; got {getattr(self, name)!r}")
-        if any(int(h) < 1 for h in self.hidden_sizes):
-            raise ValueError(f"PolicyConfig.hidden_sizes must be positive; got {self.hidden_sizes}")
-        for name in ("init_var", "learning_rate", "obs_std_floor", "memory_input_scale", "init_weight_std"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"PolicyConfig.{name} must be > 0; got {getattr(self, name)}")
-        if self.train_iterations < 1:
-            raise ValueError(f"PolicyConfig.train_iterations must be >= 1; got {self.train_iterations}")
-        if self.batch_size < 0:
-            raise ValueError(f"PolicyConfig.batch_size must be >= 0; got {self.batch_size}")
-        if not self.weight_decay >= 0:
-            raise ValueError(f"PolicyConfig.weight_decay must be >= 0; got {self.weight_decay}")
-        if not (self.weight_clip == 0 or self.weight_clip >= 1):
-            raise ValueError(f"PolicyConfig.weight_clip must be 0 (no clipping) or >= 1; got {self.weight_clip}")
-        for name in ("lstm_size", "sequence_batch_size", "max_grad_norm"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"PolicyConfig.{name} must be >= 0; got {getattr(self, name)}")
+        check_finite(self)
+        require(self, "hidden_sizes", all(int(h) >= 1 for h in self.hidden_sizes), "a list of positive widths")
+        check_positive(self, "init_var", "learning_rate", "obs_std_floor", "memory_input_scale", "init_weight_std")
+        check_integer(self, "train_iterations", minimum=1)
+        check_integer(self, "batch_size", minimum=0)
+        check_non_negative(self, "weight_decay", "max_grad_norm")
+        require(self, "weight_clip", self.weight_clip == 0 or self.weight_clip >= 1, "0 (no clipping) or >= 1")
+        check_integer(self, "lstm_size", minimum=0)
+        check_integer(self, "sequence_batch_size", minimum=0)
 
     @property
     def lstm_width(self) -> int:

@@ -27,13 +27,13 @@ dimensions are multiplied by a fixed ``memory_input_scale``.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 
 from memgps.core.state import generator_state, set_generator_state
 from memgps.policies import mlp_kernel
 from memgps.policies.config import PolicyConfig
+from memgps.policies.files import normalization_state, set_normalization_state
 
 
 @dataclass(frozen=True)
@@ -176,187 +176,57 @@ def minibatch_schedule(rng: np.random.Generator, K: int, B: int, iterations: int
     return np.stack([rng.permutation(K) for _ in range(n_orders)]), epoch, start
 
 
-class _FusedTraining:
-    """The Adam steps of :meth:`GaussianMLPPolicy.fit` with less per-step
-    overhead, the same arithmetic as :meth:`MLP.forward_backward`,
-    :func:`_loss_and_grad` and :meth:`Adam.step` (bit for bit: the same
-    matrix products on the same operands, and elementwise updates, which
-    round each entry the same way whether done per parameter or on one
-    concatenated vector).
+def adam_steps(net: MLP, optimizer: Adam, x, target, W, batch_size: int, iterations: int,
+               rng: np.random.Generator) -> None:
+    """``iterations`` Adam steps of ``net`` on the weighted loss
+    ``mean_batch 0.5 (net(x_i) - target_i)^T W_i (net(x_i) - target_i)``,
+    minibatches of ``batch_size`` rows drawn by :func:`minibatch_schedule`.
 
-    The weights, their gradients and Adam's moments live in one flat vector
-    each for the duration of the call (the parameters as views into it), so
-    each Adam step is a few operations on one vector instead of a few per
-    parameter; products write into preallocated buffers; the training loss,
-    which the steps do not use, is not computed; and a minibatch epoch's rows
-    are gathered once per epoch in the permuted order, each step then taking
-    a contiguous slice (the rows and their order are those of one gather per
-    step). At the end the network's parameters and the optimizer's moments
-    are written back in place.
+    The steps run compiled (:mod:`memgps.policies.mlp_kernel`, Numba) when
+    Numba is available and ``MEMGPS_NUMBA`` is not ``0``; otherwise they are
+    the reference loop, :meth:`MLP.forward_backward` and :meth:`Adam.step`
+    (:func:`reference_adam_steps`). The two give the same numbers bit for
+    bit (``tests/test_mlp_trainer.py``).
 
-    By default the steps run compiled, in one call
-    (:mod:`memgps.policies.mlp_kernel`, Numba), with the same products and
-    the same elementwise order, so the same numbers bit for bit; the NumPy
-    loop is the fallback (no Numba, or ``MEMGPS_NUMBA=0``) and the ``fast``
-    mode's path.
-
-    With ``fast`` (``PolicyConfig.fast_gradient``) the gradient's sums are
-    reassociated (same gradient up to round-off): each layer's bias is folded
-    into its weights (the input carries a column of ones), so a layer and its
-    gradient are one product each; ``W_i d_i`` is the row-vector product
-    ``d_i^T W_i^T``; and a full batch whose rows fall into groups of equal
-    size sharing a weighted precision ``W_i`` is reordered group by group,
-    each group's ``W d`` one matrix product.
+    Shapes: ``x (K, in)``, ``target (K, out)``, ``W (K, out, out)``.
     """
+    orders, epoch, start = minibatch_schedule(rng, x.shape[0], batch_size, iterations)
+    if not mlp_kernel.available():
+        reference_adam_steps(net, optimizer, x, target, W, batch_size, orders, epoch, start)
+        return
+    # The kernel works on one flat vector each for the parameters, their
+    # gradient and Adam's moments: layer i's weights (row-major) from
+    # starts[i], its bias right after them.
+    shapes = [p.shape for p in net.params]
+    sizes = np.array([shapes[0][0]] + [s[0] for s in shapes[1::2]], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum([int(np.prod(s)) for s in shapes])])
+    flat_p, flat_m, flat_v = (np.concatenate([a.ravel() for a in arrays]) for arrays in
+                              (net.params, optimizer.m, optimizer.v))
+    step_size, root_bc2 = np.array([optimizer.advance() for _ in range(iterations)]).reshape(iterations, 2).T
+    mlp_kernel.train(
+        flat_p, np.empty_like(flat_p), flat_m, flat_v, np.asarray(offsets[:-1:2], dtype=np.int64), sizes,
+        np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(target, dtype=np.float64),
+        np.ascontiguousarray(W, dtype=np.float64), orders, epoch, start, batch_size,
+        np.ascontiguousarray(step_size), np.ascontiguousarray(root_bc2),
+        optimizer.betas[0], optimizer.betas[1], optimizer.eps, float(optimizer.weight_decay),
+    )
+    for flat, arrays in ((flat_p, net.params), (flat_m, optimizer.m), (flat_v, optimizer.v)):
+        for a, lo, hi in zip(arrays, offsets[:-1], offsets[1:]):
+            a[...] = flat[lo:hi].reshape(a.shape)
 
-    def __init__(self, net: MLP, optimizer: Adam, fast: bool = False):
-        self.net, self.optimizer, self.fast = net, optimizer, fast
-        self.groups = None  # (unique W (U, A, A), rows per group) in fast full-batch mode
-        shapes = [p.shape for p in net.params]
-        sizes = [int(np.prod(s)) for s in shapes]
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
-        n = int(offsets[-1])
 
-        def views(flat):
-            return [flat[a:b].reshape(s) for a, b, s in zip(offsets[:-1], offsets[1:], shapes)]
-
-        # The layout the compiled steps read: layer i's weights start at
-        # layer_starts[i], its bias right after them; widths layer_sizes.
-        self.layer_starts = np.asarray(offsets[:-1:2], dtype=np.int64)
-        self.layer_sizes = np.array([shapes[0][0]] + [s[0] for s in shapes[1::2]], dtype=np.int64)
-        self.flat_p, self.flat_g = np.empty(n), np.empty(n)
-        self.flat_m, self.flat_v = np.empty(n), np.empty(n)
-        self.p, self.g = views(self.flat_p), views(self.flat_g)
-        self.m, self.v = views(self.flat_m), views(self.flat_v)
-        for mine, src in ((self.p, net.params), (self.m, optimizer.m), (self.v, optimizer.v)):
-            for a, b in zip(mine, src):
-                a[...] = b
-        if fast:
-            # Each layer's weights and bias are adjacent in the flat vector, so
-            # [W; b] is one (in + 1, out) view: with a column of ones appended
-            # to its input, a layer is one product, and so is its gradient.
-            aug = [(a, (s[0] + 1, s[1])) for a, s in zip(offsets[:-1:2], shapes[::2])]
-            self.p_aug = [self.flat_p[a : a + r * c].reshape(r, c) for a, (r, c) in aug]
-            self.g_aug = [self.flat_g[a : a + r * c].reshape(r, c) for a, (r, c) in aug]
-            self._hidden = None
-
-    def run(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
-        if not self.fast and mlp_kernel.available():
-            self._run_compiled(x, target, W, B, iterations, rng)
+def reference_adam_steps(net: MLP, optimizer: Adam, x, target, W, batch_size: int, orders, epoch, start) -> None:
+    """The Adam steps of :func:`adam_steps` in plain NumPy, step by step: the
+    minibatch's rows, :meth:`MLP.forward_backward`, :meth:`Adam.step`."""
+    full = batch_size >= x.shape[0]
+    for step in range(len(epoch)):
+        if full:
+            xb, tb, Wb = x, target, W
         else:
-            self._run_numpy(x, target, W, B, iterations, rng)
-        for dst, src in ((self.net.params, self.p), (self.optimizer.m, self.m), (self.optimizer.v, self.v)):
-            for a, b in zip(dst, src):
-                a[...] = b
-
-    def _run_compiled(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
-        """The steps of :meth:`_run_numpy` in one compiled call
-        (:mod:`memgps.policies.mlp_kernel`), bit for bit: the same minibatch
-        schedule, and Adam's step sizes counted here as each step would."""
-        orders, epoch, start = minibatch_schedule(rng, x.shape[0], B, iterations)
-        opt = self.optimizer
-        step_size, root_bc2 = np.array([opt.advance() for _ in range(iterations)]).reshape(iterations, 2).T
-        mlp_kernel.train(
-            self.flat_p, self.flat_g, self.flat_m, self.flat_v, self.layer_starts, self.layer_sizes,
-            np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(target, dtype=np.float64),
-            np.ascontiguousarray(W, dtype=np.float64), orders, epoch, start, B,
-            np.ascontiguousarray(step_size), np.ascontiguousarray(root_bc2),
-            opt.betas[0], opt.betas[1], opt.eps, float(opt.weight_decay),
-        )
-
-    def _run_numpy(self, x, target, W, B: int, iterations: int, rng: np.random.Generator) -> None:
-        K = x.shape[0]
-        full = B == K
-        orders, epoch, start = minibatch_schedule(rng, K, B, iterations)
-        gradient = self._gradient
-        if self.fast:
-            gradient = self._gradient_folded
-            if full:
-                x, target, W = self._group_rows(x, target, W)
-            if self.groups is None:
-                # W_i d_i as the row-vector product d_i^T W_i^T: the same sums,
-                # several times faster in NumPy's batched matmul at these sizes.
-                W = np.ascontiguousarray(W.swapaxes(1, 2))
-            x = np.concatenate([x, np.ones((K, 1))], axis=1)
-            self._hidden = [np.ones((B, Wa.shape[1] + 1)) for Wa in self.p_aug[:-1]]  # last column stays 1
-        gathered = -1  # the epoch whose rows xs, ts, Ws hold
-        for step in range(iterations):
-            if full:
-                xb, tb, Wb = x, target, W
-            else:
-                if epoch[step] != gathered:
-                    gathered = epoch[step]
-                    perm = orders[gathered]
-                    xs, ts, Ws = x[perm], target[perm], W[perm]
-                a = start[step]
-                xb, tb, Wb = xs[a : a + B], ts[a : a + B], Ws[a : a + B]
-            gradient(xb, tb, Wb)
-            self._adam_step()
-
-    def _group_rows(self, x, target, W):
-        """In fast full-batch mode: the rows reordered by groups of equal
-        ``W_i`` if all groups have the same size (else unchanged), setting
-        :attr:`groups`."""
-        K, A = target.shape
-        unique, inverse, counts = np.unique(W.reshape(K, A * A), axis=0, return_inverse=True, return_counts=True)
-        if len(unique) == K or not np.all(counts == counts[0]):
-            return x, target, W
-        order = np.argsort(inverse.ravel(), kind="stable")
-        self.groups = (np.ascontiguousarray(unique.reshape(-1, A, A).swapaxes(1, 2)), int(counts[0]))
-        return x[order], target[order], W[order]
-
-    def _gradient(self, x, target, W) -> None:
-        """The gradient of the weighted loss into ``flat_g``."""
-        p, grads = self.p, self.g
-        L = len(p) // 2
-        last = L - 1
-        activations = [x]
-        for i in range(L):
-            x = x @ p[2 * i]
-            x += p[2 * i + 1]
-            if i < last:
-                np.maximum(x, 0.0, out=x)
-            activations.append(x)
-        d = x - target
-        g = (W @ d[:, :, None])[:, :, 0]
-        g /= len(d)
-        for i in range(last, -1, -1):
-            if i < last:
-                g *= activations[i + 1] > 0.0
-            np.matmul(activations[i].T, g, out=grads[2 * i])
-            np.sum(g, axis=0, out=grads[2 * i + 1])
-            if i > 0:
-                g = g @ p[2 * i].T
-
-    def _gradient_folded(self, x, target, W) -> None:
-        """Fast mode: the gradient into ``flat_g`` with the biases folded into
-        the weights (``x`` carries a column of ones, see :meth:`__init__`)."""
-        p, g_aug, hidden = self.p_aug, self.g_aug, self._hidden
-        activations = [x]
-        for Wa, h in zip(p[:-1], hidden):
-            z = h[:, :-1]
-            np.matmul(x, Wa, out=z)
-            np.maximum(z, 0.0, out=z)
-            activations.append(h)
-            x = h
-        d = x @ p[-1]
-        d -= target
-        if self.groups is not None:
-            WT, n = self.groups  # (W d)^T = d^T W^T, group by group
-            K, A = d.shape
-            g = np.matmul(d.reshape(-1, n, A), WT).reshape(K, A)
-        else:  # W holds W_i^T (see run)
-            g = np.matmul(d[:, None, :], W)[:, 0, :]
-        g /= len(d)
-        for i in range(len(p) - 1, -1, -1):
-            np.matmul(activations[i].T, g, out=g_aug[i])
-            if i > 0:
-                g = g @ p[i][:-1].T
-                g *= activations[i][:, :-1] > 0.0
-
-    def _adam_step(self) -> None:
-        opt = self.optimizer
-        opt.update(self.flat_p, self.flat_g, self.flat_m, self.flat_v, *opt.advance())
+            rows = orders[epoch[step]][start[step] : start[step] + batch_size]
+            xb, tb, Wb = x[rows], target[rows], W[rows]
+        _, grads = net.forward_backward(xb, lambda out: _loss_and_grad(out, tb, Wb))
+        optimizer.step(net.params, grads)
 
 
 class GaussianMLPPolicy:
@@ -465,9 +335,7 @@ class GaussianMLPPolicy:
         W = np.asarray(target_precision, dtype=np.float64) * w[:, None, None]
         loss_start = weighted_loss(self.net(x), target, W)
         B = K if self.config.batch_size in (0, None) or self.config.batch_size >= K else self.config.batch_size
-        _FusedTraining(self.net, self.optimizer, self.config.fast_gradient).run(
-            x, target, W, B, self.config.train_iterations, self._rng
-        )
+        adam_steps(self.net, self.optimizer, x, target, W, B, self.config.train_iterations, self._rng)
         loss_end = weighted_loss(self.net(x), target, W)
 
         diag = np.einsum("kii->ki", np.asarray(target_precision, dtype=np.float64))
@@ -501,11 +369,7 @@ class GaussianMLPPolicy:
     def copy_from(self, other: GaussianMLPPolicy) -> None:
         """Take ``other``'s weights, variance and input normalization."""
         self._set_params(other.net.params)
-        self.variance = other.variance.copy()
-        self.obs_shift = other.obs_shift.copy()
-        self.obs_scale = other.obs_scale.copy()
-        self.normalization_frozen = other.normalization_frozen
-        self.updates = other.updates
+        set_normalization_state(self, normalization_state(other))
 
     # ------------------------------------------------------------- state
     def state_dict(self) -> dict:
@@ -521,11 +385,7 @@ class GaussianMLPPolicy:
                 "steps": self.optimizer.steps,
             },
             "generator": generator_state(self._rng),
-            "variance": self.variance.copy(),
-            "obs_shift": self.obs_shift.copy(),
-            "obs_scale": self.obs_scale.copy(),
-            "normalization_frozen": self.normalization_frozen,
-            "updates": self.updates,
+            **normalization_state(self),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -534,11 +394,7 @@ class GaussianMLPPolicy:
         self.optimizer.v = [np.array(v, dtype=np.float64) for v in state["adam"]["v"]]
         self.optimizer.steps = int(state["adam"]["steps"])
         set_generator_state(self._rng, state["generator"])
-        self.variance = np.array(state["variance"], dtype=np.float64)
-        self.obs_shift = np.array(state["obs_shift"], dtype=np.float64)
-        self.obs_scale = np.array(state["obs_scale"], dtype=np.float64)
-        self.normalization_frozen = bool(state["normalization_frozen"])
-        self.updates = int(state["updates"])
+        set_normalization_state(self, state)
 
     def _set_params(self, params) -> None:
         params = [np.array(p, dtype=np.float64) for p in params]
@@ -551,130 +407,29 @@ class GaussianMLPPolicy:
         for mine, new in zip(self.net.params, params):
             mine[...] = new
 
-    # -------------------------------------------------------- persistence
-    def state(self) -> dict:
-        """What ``policy.pt`` holds: the constructor's arguments, the weights
-        and the normalization, as tensors and plain data only, so that
-        :meth:`load` can use ``torch.load(weights_only=True)``. (Training
-        state, Adam's moments and the generator, lives in run checkpoints.)"""
-        import torch
-
+    # -------------------------------------------------------- policy files
+    def file_state(self) -> dict:
+        """This policy's part of a policy file (:mod:`memgps.policies.files`):
+        the constructor's arguments, the weights and the normalization."""
         return {
-            "format": POLICY_FILE_FORMAT,
+            "kind": "mlp",
             "obs_dim": self.obs_dim,
             "action_dim": self.action_dim,
             "memory_dim": self.memory_dim,
-            "config": _plain_config(self.config),
+            "config": asdict(self.config),
             "seed": self.seed,
-            "params": [torch.from_numpy(p.copy()) for p in self.net.params],
-            "variance": torch.from_numpy(self.variance.copy()),
-            "obs_shift": torch.from_numpy(self.obs_shift.copy()),
-            "obs_scale": torch.from_numpy(self.obs_scale.copy()),
-            "normalization_frozen": self.normalization_frozen,
-            "updates": self.updates,
+            "params": [p.copy() for p in self.net.params],
+            **normalization_state(self),
         }
 
     @classmethod
-    def from_state(cls, state: dict) -> GaussianMLPPolicy:
-        cfg = dict(state["config"])
-        cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
-        policy = cls(state["obs_dim"], state["action_dim"], state["memory_dim"], PolicyConfig(**cfg), state["seed"])
-        if "params" in state:
-            params = [_numpy(p) for p in state["params"]]
-        else:  # formats 1 and 2: a torch nn.Sequential state dict, weights (out, in)
-            net = state["net"]
-            names = sorted({k.rsplit(".", 1)[0] for k in net}, key=int)
-            params = [a for n in names for a in (_numpy(net[f"{n}.weight"]).T, _numpy(net[f"{n}.bias"]))]
-        policy._set_params(params)
-        policy.variance = _numpy(state["variance"])
-        policy.obs_shift = _numpy(state["obs_shift"])
-        policy.obs_scale = _numpy(state["obs_scale"])
-        policy.normalization_frozen = bool(state["normalization_frozen"])
-        policy.updates = int(state["updates"])
+    def from_file_state(cls, state: dict) -> GaussianMLPPolicy:
+        config = PolicyConfig(**{**state["config"], "hidden_sizes": tuple(state["config"]["hidden_sizes"])})
+        policy = cls(int(state["obs_dim"]), int(state["action_dim"]), int(state["memory_dim"]), config,
+                     int(state["seed"]))
+        policy._set_params(state["params"])
+        set_normalization_state(policy, state)
         return policy
-
-    def save(self, path: str | Path) -> None:
-        """Write the policy to ``path`` (atomically: a temporary file, then a rename)."""
-        save_policy_state(self.state(), path)
-
-    @classmethod
-    def load(cls, path: str | Path) -> GaussianMLPPolicy:
-        """Read a policy written by :meth:`save`.
-
-        Only tensors and plain data are unpickled (``weights_only=True``): a
-        crafted file cannot run code. Raises :class:`ValueError` naming the
-        file if it is empty, truncated, corrupt or not a memgps policy.
-        """
-        return policy_from_file(cls, path, read_policy_state(path))
-
-
-def read_policy_state(path: str | Path) -> dict:
-    """The content of a policy file, unpickling only tensors and plain data
-    (``weights_only=True``); :class:`ValueError` naming the file otherwise."""
-    import torch
-
-    path = Path(path)
-    try:
-        with torch.serialization.safe_globals(_numpy_array_globals()):
-            state = torch.load(path, weights_only=True)
-    except Exception as exc:  # torch raises many types (pickle, zip, EOF, runtime)
-        raise ValueError(f"{path} is not a readable memgps policy file ({_first_line(exc)})") from exc
-    if not isinstance(state, dict):
-        raise ValueError(f"{path} is not a memgps policy file (it holds a {type(state).__name__}, not a table)")
-    return state
-
-
-def policy_from_file(cls, path: str | Path, state: dict):
-    """``cls.from_state(state)``; errors name the file."""
-    try:
-        return cls.from_state(state)
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise ValueError(f"{path} is not a memgps policy file ({type(exc).__name__}: {_first_line(exc)})") from exc
-
-
-def save_policy_state(state: dict, path: str | Path) -> None:
-    """Write a policy file atomically (a temporary file, then a rename)."""
-    import torch
-
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
-
-
-POLICY_FILE_FORMAT = 3
-"""Version of :meth:`GaussianMLPPolicy.state`: 3, the weights as a list of
-``(in, out)`` / ``(out,)`` tensors; 2, a torch ``nn.Sequential`` state dict;
-1, the same with NumPy arrays. All three load."""
-
-
-def _numpy_array_globals() -> list:
-    """What format-1 policy files need besides tensors: NumPy's float64 array
-    reconstruction. These build arrays from bytes and run no other code, so
-    old run folders stay loadable without trusting arbitrary pickles."""
-    try:
-        from numpy._core.multiarray import _reconstruct
-    except ImportError:  # pragma: no cover - NumPy 1.x
-        from numpy.core.multiarray import _reconstruct
-    names = [_reconstruct, (_reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype]
-    return names + [np.dtypes.Float64DType] if hasattr(np, "dtypes") else names
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
-
-
-def _plain_config(config: PolicyConfig) -> dict:
-    cfg = asdict(config)
-    cfg["hidden_sizes"] = [int(h) for h in cfg["hidden_sizes"]]  # a list unpickles under weights_only
-    return cfg
-
-
-def _numpy(value) -> np.ndarray:
-    if hasattr(value, "detach"):  # a tensor
-        value = value.detach().cpu().numpy()
-    return np.array(value, dtype=np.float64)
 
 
 def _flatten_rows(obs, target_mean, target_precision, weights, action_dim: int):

@@ -11,17 +11,9 @@ what reward-weighted regression needs. NumPy only.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from memgps.policies.gaussian import (
-    POLICY_FILE_FORMAT,
-    _numpy,
-    policy_from_file,
-    read_policy_state,
-    save_policy_state,
-)
+from memgps.policies.files import normalization_state, set_normalization_state
 
 
 class LinearGaussianPolicy:
@@ -130,55 +122,31 @@ class LinearGaussianPolicy:
     # ------------------------------------------------------------- state
     def state_dict(self) -> dict:
         """The weights, variance and normalization, as a state tree."""
-        return {
-            "weights": self.weights.copy(),
-            "variance": self.variance.copy(),
-            "obs_shift": self.obs_shift.copy(),
-            "obs_scale": self.obs_scale.copy(),
-            "normalization_frozen": self.normalization_frozen,
-            "updates": self.updates,
-        }
+        return {"weights": self.weights.copy(), **normalization_state(self)}
 
     def load_state_dict(self, state: dict) -> None:
-        weights = _numpy(state["weights"])
+        weights = np.array(state["weights"], dtype=np.float64)
         if weights.shape != self.weights.shape:
             raise ValueError(f"weights have shape {weights.shape}; the policy's are {self.weights.shape}")
         self.weights = weights
-        self.variance = _numpy(state["variance"])
-        self.obs_shift = _numpy(state["obs_shift"])
-        self.obs_scale = _numpy(state["obs_scale"])
-        self.normalization_frozen = bool(state["normalization_frozen"])
-        self.updates = int(state["updates"])
+        set_normalization_state(self, state)
 
-    # -------------------------------------------------------- persistence
-    def state(self) -> dict:
-        """What ``policy.pt`` holds (tensors and plain data only)."""
-        import torch
-
+    # -------------------------------------------------------- policy files
+    def file_state(self) -> dict:
+        """This policy's part of a policy file (:mod:`memgps.policies.files`)."""
         return {
-            "format": POLICY_FILE_FORMAT,
             "kind": "linear",
             "obs_dim": self.obs_dim,
             "action_dim": self.action_dim,
             "memory_dim": self.memory_dim,
             "obs_std_floor": self.obs_std_floor,
-            "initial_variance": torch.from_numpy(self.initial_variance.copy()),
-            **{k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in self.state_dict().items()},
+            "initial_variance": self.initial_variance.copy(),
+            **self.state_dict(),
         }
 
     @classmethod
-    def from_state(cls, state: dict) -> LinearGaussianPolicy:
-        policy = cls(
-            state["obs_dim"], state["action_dim"], state["memory_dim"], _numpy(state["initial_variance"]),
-            state["obs_std_floor"],
-        )
+    def from_file_state(cls, state: dict) -> LinearGaussianPolicy:
+        policy = cls(int(state["obs_dim"]), int(state["action_dim"]), int(state["memory_dim"]),
+                     np.array(state["initial_variance"], dtype=np.float64), float(state["obs_std_floor"]))
         policy.load_state_dict(state)
         return policy
-
-    def save(self, path: str | Path) -> None:
-        """Write the policy to ``path`` atomically."""
-        save_policy_state(self.state(), path)
-
-    @classmethod
-    def load(cls, path: str | Path) -> LinearGaussianPolicy:
-        return policy_from_file(cls, path, read_policy_state(path))

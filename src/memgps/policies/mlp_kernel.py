@@ -1,26 +1,21 @@
 r"""The MLP's Adam steps as one compiled loop (Numba), the same arithmetic as NumPy.
 
-:class:`memgps.policies.gaussian._FusedTraining` runs ``iterations`` Adam steps
-on the weighted least-squares loss
+:func:`memgps.policies.gaussian.adam_steps` runs ``iterations`` Adam steps on
+the weighted least-squares loss
 
 .. math::
     \frac{1}{B}\sum_{i \in \text{batch}} \tfrac12 (\mu_\theta(x_i) - m_i)^\top W_i (\mu_\theta(x_i) - m_i).
 
-At these sizes (a 2 x 40 or 1 x 10 ReLU network, 128 to 1,000 rows) a NumPy
-step is some 30 array calls of a few microseconds of overhead each, which is
-most of its time. :func:`train` runs the same steps in one compiled call: the
-products are the same BLAS calls on the same operands (matrix products through
-Numba's ``np.dot``, which calls SciPy's BLAS ``dgemm``; each row's ``W_i d_i``
-through ``dgemv``, as NumPy's batched ``matmul`` does), and the elementwise
-work is written in the order NumPy evaluates it (no fused multiply-adds: Numba
-does not contract without ``fastmath``). On the project's machines the result
-is **bit for bit** that of the NumPy loop (``tests/test_mlp_trainer.py``),
-2-2.5 times faster per training call on the peg task's network.
-
-It is used when Numba imports and ``MEMGPS_NUMBA`` is not ``0``; otherwise the
-NumPy loop runs. NumPy and SciPy may link different BLAS libraries on other
-machines (e.g. Accelerate and OpenBLAS), and then the two paths agree to
-round-off rather than bit for bit.
+:func:`train` runs them in one compiled call, with the products of the NumPy
+reference loop (:meth:`memgps.policies.gaussian.MLP.forward_backward` and
+:meth:`~memgps.policies.gaussian.Adam.step`) as the same BLAS calls on the same
+operands (matrix products through Numba's ``np.dot``, which calls SciPy's
+BLAS ``dgemm``; each row's ``W_i d_i`` through ``dgemv``, as NumPy's batched
+``matmul`` does) and the elementwise work in the order NumPy evaluates it (no
+fused multiply-adds: Numba does not contract without ``fastmath``). So the
+result is that of the reference loop bit for bit (``tests/test_mlp_trainer.py``)
+where NumPy and SciPy link the same BLAS; where they link different ones
+(e.g. Accelerate and OpenBLAS) the two agree to round-off.
 
 Shapes: ``flat_*`` ``(n,)`` the parameters, gradient and Adam moments, each
 layer's weights ``(in, out)`` (row-major) followed by its bias ``(out,)``;

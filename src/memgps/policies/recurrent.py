@@ -40,7 +40,7 @@ its inputs and outputs are float64 arrays like the rest of memgps.
 
 from __future__ import annotations
 
-from pathlib import Path
+from dataclasses import asdict
 from typing import Literal
 
 import numpy as np
@@ -48,16 +48,8 @@ import torch
 
 from memgps.core.state import generator_state, set_generator_state
 from memgps.policies.config import PolicyConfig
-from memgps.policies.gaussian import (
-    POLICY_FILE_FORMAT,
-    TrainReport,
-    _numpy,
-    _plain_config,
-    normalize_weights,
-    policy_from_file,
-    read_policy_state,
-    save_policy_state,
-)
+from memgps.policies.files import normalization_state, set_normalization_state
+from memgps.policies.gaussian import TrainReport, normalize_weights
 
 Architecture = Literal["lstm", "hybrid"]
 ARCHITECTURES: tuple[str, ...] = ("lstm", "hybrid")
@@ -345,10 +337,7 @@ class GaussianRecurrentPolicy:
     def copy_from(self, other: GaussianRecurrentPolicy) -> None:
         """Take ``other``'s parameters, variance and input normalization."""
         self._set_params(other.get_parameters())
-        self._set_arrays(
-            {"variance": other.variance, "obs_shift": other.obs_shift, "obs_scale": other.obs_scale,
-             "normalization_frozen": other.normalization_frozen, "updates": other.updates}
-        )
+        set_normalization_state(self, normalization_state(other))
 
     # ------------------------------------------------------------- state
     def state_dict(self) -> dict:
@@ -359,25 +348,14 @@ class GaussianRecurrentPolicy:
             "params": [p.detach().numpy().copy() for p in self.net.parameters()],
             "adam": self._adam_state(),
             "generator": generator_state(self._rng),
-            "variance": self.variance.copy(),
-            "obs_shift": self.obs_shift.copy(),
-            "obs_scale": self.obs_scale.copy(),
-            "normalization_frozen": self.normalization_frozen,
-            "updates": self.updates,
+            **normalization_state(self),
         }
 
     def load_state_dict(self, state: dict) -> None:
         self._set_params(state["params"])
         self._load_adam_state(state["adam"])
         set_generator_state(self._rng, state["generator"])
-        self._set_arrays(state)
-
-    def _set_arrays(self, state: dict) -> None:
-        self.variance = _numpy(state["variance"])
-        self.obs_shift = _numpy(state["obs_shift"])
-        self.obs_scale = _numpy(state["obs_scale"])
-        self.normalization_frozen = bool(state["normalization_frozen"])
-        self.updates = int(state["updates"])
+        set_normalization_state(self, state)
 
     def _adam_state(self) -> dict:
         """Adam's per-parameter moments (empty lists before the first step)."""
@@ -395,15 +373,15 @@ class GaussianRecurrentPolicy:
         saved["state"] = {
             i: {
                 "step": torch.tensor(float(step)),
-                "exp_avg": self._tensor(_numpy(m)),
-                "exp_avg_sq": self._tensor(_numpy(v)),
+                "exp_avg": self._tensor(np.asarray(m, dtype=np.float64)),
+                "exp_avg_sq": self._tensor(np.asarray(v, dtype=np.float64)),
             }
             for i, (step, m, v) in enumerate(zip(adam["step"], adam["exp_avg"], adam["exp_avg_sq"], strict=True))
         }
         self.optimizer.load_state_dict(saved)
 
     def _set_params(self, params) -> None:
-        params = [_numpy(p) for p in params]
+        params = [np.asarray(p, dtype=np.float64) for p in params]
         mine = list(self.net.parameters())
         if [p.shape for p in params] != [tuple(p.shape) for p in mine]:
             raise ValueError(
@@ -414,44 +392,29 @@ class GaussianRecurrentPolicy:
             for p, new in zip(mine, params):
                 p.copy_(self._tensor(new))
 
-    # -------------------------------------------------------- persistence
-    def state(self) -> dict:
-        """What ``policy.pt`` holds (tensors and plain data only, loadable with
-        ``weights_only=True``): the constructor's arguments, the weights, the
-        variance and the normalization."""
+    # -------------------------------------------------------- policy files
+    def file_state(self) -> dict:
+        """This policy's part of a policy file (:mod:`memgps.policies.files`):
+        the constructor's arguments, the weights, the variance and the
+        normalization."""
         return {
-            "format": POLICY_FILE_FORMAT,
             "kind": self.architecture,
             "obs_dim": self.obs_dim,
             "action_dim": self.action_dim,
             "memory_dim": 0,
-            "config": _plain_config(self.config),
+            "config": asdict(self.config),
             "seed": self.seed,
-            "params": [p.detach().clone() for p in self.net.parameters()],
-            "variance": torch.from_numpy(self.variance.copy()),
-            "obs_shift": torch.from_numpy(self.obs_shift.copy()),
-            "obs_scale": torch.from_numpy(self.obs_scale.copy()),
-            "normalization_frozen": self.normalization_frozen,
-            "updates": self.updates,
+            "params": [p.detach().numpy().copy() for p in self.net.parameters()],
+            **normalization_state(self),
         }
 
     @classmethod
-    def from_state(cls, state: dict) -> GaussianRecurrentPolicy:
-        cfg = dict(state["config"])
-        cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
-        policy = cls(state["obs_dim"], state["action_dim"], PolicyConfig(**cfg), state["seed"], state["kind"])
+    def from_file_state(cls, state: dict) -> GaussianRecurrentPolicy:
+        config = PolicyConfig(**{**state["config"], "hidden_sizes": tuple(state["config"]["hidden_sizes"])})
+        policy = cls(int(state["obs_dim"]), int(state["action_dim"]), config, int(state["seed"]), state["kind"])
         policy._set_params(state["params"])
-        policy._set_arrays(state)
+        set_normalization_state(policy, state)
         return policy
-
-    def save(self, path: str | Path) -> None:
-        """Write the policy to ``path`` atomically."""
-        save_policy_state(self.state(), path)
-
-    @classmethod
-    def load(cls, path: str | Path) -> GaussianRecurrentPolicy:
-        """Read a policy written by :meth:`save` (``weights_only``; errors name the file)."""
-        return policy_from_file(cls, path, read_policy_state(path))
 
 
 def _array(tensor: torch.Tensor) -> np.ndarray:

@@ -132,7 +132,7 @@ from memgps.core.costs import ActionCost, Cost, CostSum, Penalty, PointCost, Ram
 from memgps.core.initialization import init_lqr, init_pd  # noqa: E402
 from memgps.core.lingauss import LinearGaussianController  # noqa: E402
 from memgps.errors import ConfigError  # noqa: E402
-from memgps.tomlfile import read_toml  # noqa: E402
+from memgps.settings import read_toml  # noqa: E402
 from memgps.tasks.base import Task  # noqa: E402
 from memgps.tasks.env import TaskEnv  # noqa: E402
 
@@ -830,19 +830,10 @@ def load_task_file(file: str | os.PathLike) -> MujocoTask:
     return MujocoTask(file)
 
 
-def training_defaults(task_options: Mapping[str, Any], method: str) -> dict[str, Any]:
-    """RunConfig overrides of a task file (its ``[training]`` table; a
-    ``[training.methods.NAME]`` table adds per-method ones)."""
+def training_defaults(task_options: Mapping[str, Any]) -> dict[str, Any]:
+    """RunConfig overrides of a task file (its ``[training]`` table)."""
     file = task_options.get("file")
-    if file is None:
-        return {}
-    data = dict(MujocoTask(file).training_defaults())
-    per_method = data.pop("methods", {})
-    if not isinstance(per_method, Mapping):
-        raise TaskFileError(f"task file {file!r}: training.methods must be a table of per-method tables")
-    from memgps.tasks.registry import merge
-
-    return merge(data, dict(per_method.get(method, {})))
+    return {} if file is None else dict(MujocoTask(file).training_defaults())
 
 
 # --------------------------------------------------------------------------- #

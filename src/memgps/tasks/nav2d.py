@@ -218,12 +218,12 @@ start and when to turn back, and at 1 x 10 the network was the bottleneck
 0-99, at 1 x 40 on 0.94; docs/robustness.md)."""
 
 
-def training_defaults(task_options: Mapping[str, Any], method: str) -> dict[str, Any]:
+def training_defaults(task_options: Mapping[str, Any]) -> dict[str, Any]:
     """RunConfig defaults that depend on nav2d's ``task_options``: with the
-    paper's observation (``observe_phase = false``) the memory and
-    feedforward policies are 1 x 40 networks (:data:`PAPER_OBSERVATION_HIDDEN_SIZES`;
-    the feedforward control gets the same network as memory)."""
-    if not task_options.get("observe_phase", Nav2DTask.observe_phase) and method in ("memory", "feedforward"):
+    paper's observation (``observe_phase = false``) the networks are 1 x 40
+    (:data:`PAPER_OBSERVATION_HIDDEN_SIZES`), for every method, so that the
+    controls get the memory policy's network."""
+    if not task_options.get("observe_phase", Nav2DTask.observe_phase):
         return {"policy": {"hidden_sizes": list(PAPER_OBSERVATION_HIDDEN_SIZES)}}
     return {}
 

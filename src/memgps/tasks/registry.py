@@ -7,7 +7,7 @@ where it gives them); a TOML file or command-line flags override them.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Collection, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,24 +26,22 @@ class TaskSpec:
         factory: ``"module:Class"`` of the :class:`~memgps.tasks.base.Task`.
         description: one line for ``memgps tasks``.
         defaults: overrides of :class:`~memgps.experiments.config.RunConfig`
-            for every method.
-        method_defaults: further overrides per method.
+            (for every method; a method's own defaults go above them).
         random_conditions: ``"module:function"``, ``function(rng) -> task_options``
             drawing a random condition set (``memgps sweep --random-conditions``).
         reproduce: whether ``memgps reproduce`` runs the task by default (the
             paper's tasks; not the point-mass demo). A newly registered task
             is included unless it says otherwise.
         options_defaults: ``"module:function"``,
-            ``function(task_options, method) -> overrides``: defaults that
-            depend on the task's options (a task file's ``[training]``
-            table), above :attr:`defaults` and :attr:`method_defaults`.
+            ``function(task_options) -> overrides``: defaults that depend on
+            the task's options (a task file's ``[training]`` table), above
+            :attr:`defaults` and the method's defaults.
     """
 
     name: str
     factory: str
     description: str
     defaults: Mapping[str, Any] = field(default_factory=dict)
-    method_defaults: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     random_conditions: str | None = None
     reproduce: bool = True
     options_defaults: str | None = None
@@ -76,46 +74,20 @@ def build_task(name: str, options: Mapping[str, Any] | None = None) -> Task:
     return get_task_spec(name).build(options)
 
 
-def merge(
-    base: Mapping[str, Any], override: Mapping[str, Any], whole: Collection[str] = ("task_options",)
-) -> dict[str, Any]:
-    """Recursive dict merge: tables merge, other values replace, and so do the
-    tables named in ``whole`` (by default ``task_options``, which a task checks
-    as a whole, so that one layer's options never mix with another's; pass
-    ``whole=()`` to merge pieces of one layer)."""
-    out = dict(base)
-    for key, value in override.items():
-        if key in out and isinstance(out[key], Mapping) and isinstance(value, Mapping) and key not in whole:
-            out[key] = merge(out[key], value, whole)
-        else:
-            out[key] = value
-    return out
-
-
-def task_defaults(name: str, method: str, task_options: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The task's RunConfig defaults for ``method`` (and, for tasks whose
-    defaults depend on them, its ``task_options``)."""
+def task_defaults(name: str, task_options: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The task's RunConfig defaults: those for any options, and those that
+    depend on ``task_options`` (which go above the method's defaults)."""
     spec = get_task_spec(name)
-    out = merge(dict(spec.defaults), dict(spec.method_defaults.get(method, {})))
+    extra: dict[str, Any] = {}
     if spec.options_defaults is not None:
         module, fn = spec.options_defaults.split(":")
-        out = merge(out, getattr(importlib.import_module(module), fn)(dict(task_options or {}), method))
-    return out
+        extra = getattr(importlib.import_module(module), fn)(dict(task_options or {}))
+    return dict(spec.defaults), extra
 
 
 def reproduction_tasks() -> list[str]:
     """The registered tasks ``memgps reproduce`` runs by default, in registration order."""
     return [name for name, spec in TASKS.items() if spec.reproduce]
-
-
-RWR_DEFAULTS = {"iterations": 50}
-"""RWR's iterations are cheap (no dynamics, no trajectory optimization), so it
-gets 2.5 times GPS's 20; the results figure compares methods at equal
-samples, so the longer run only extends its curve."""
-
-
-NAV2D_LSTM = {"policy": {"lstm_size": 20, "learning_rate": 1e-3, "train_iterations": 300}}
-"""nav2d's LSTM setting: the best of the tuning grid of docs/baselines.md."""
 
 
 ARM_DEFAULTS = {
@@ -173,14 +145,10 @@ register_task(
             "trajopt": {"kl_step": 0.5},
             "sampling": {"smooth_noise_sigma": 0.0},
             "memory": {"dim": 4, "action_cost": 0.03, "initial_action_var": 0.01},
-            "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0},
-        },
-        method_defaults={
-            # The best of the LSTM tuning grid (docs/baselines.md); the hybrid
-            # is trained like the LSTM, its LSTM branch as wide.
-            "lstm": NAV2D_LSTM,
-            "hybrid": NAV2D_LSTM,
-            "rwr": RWR_DEFAULTS,
+            # lstm_size: the LSTM and hybrid policies' recurrent layer (the
+            # MLP does not read it), the best of the tuning grid of
+            # docs/baselines.md.
+            "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0, "lstm_size": 20},
         },
     )
 )
@@ -192,9 +160,6 @@ register_task(
         description="7-DOF arm sorting a peg into the hole cued at the first step only (MuJoCo)",
         random_conditions="memgps.tasks.peg_sort:random_conditions",
         defaults={**ARM_DEFAULTS, "iterations": 30},  # 30 as nav2d's (docs/robustness.md)
-        method_defaults={
-            "rwr": RWR_DEFAULTS,
-        },
     )
 )
 
@@ -208,9 +173,6 @@ register_task(
         # peg_sort's settings on the same arm (chosen on seeds 0-19 only,
         # docs/tasks/cubby.md); 20 iterations, issue 10's sample budget.
         defaults={**ARM_DEFAULTS, "iterations": 20},
-        method_defaults={
-            "rwr": RWR_DEFAULTS,
-        },
     )
 )
 
@@ -224,7 +186,6 @@ register_task(
             "iterations": 15,
             "policy": {"hidden_sizes": [40, 40]},
         },
-        method_defaults={"rwr": RWR_DEFAULTS},
         options_defaults="memgps.tasks.mujoco_task:training_defaults",
     )
 )

@@ -1,0 +1,398 @@
+"""Reading settings strictly: TOML files, tables key by key, frozen dataclasses.
+
+Every way a setting reaches memgps goes through here: run configs
+(``--config``, ``config.toml``), task files, and task options. So one set of
+rules holds everywhere:
+
+* an unknown key is an error naming its full path (``time.horizn``) and the
+  closest known key;
+* a value of the wrong type, shape or range is an error naming the path and
+  what was expected (``conditions[2].qpos must have 4 entries; got 3``);
+* numbers must be finite (NaN passes every comparison and would only fail
+  deep in a run).
+
+The pieces:
+
+* :func:`read_toml` parses a file (errors name it);
+* :class:`Table` reads a table key by key with typed getters, and
+  :meth:`Table.done` rejects the keys nobody read;
+* :func:`read_dataclass` builds a frozen dataclass from a table, converting
+  each value by the field's type (nested dataclasses, ``Literal``, tuples,
+  numbers, strings, booleans);
+* the validators a dataclass calls in ``__post_init__`` (:func:`check_finite`,
+  :func:`check_positive`, :func:`check_non_negative`, :func:`check_integer`,
+  :func:`check_choice`, :func:`require`) raise :class:`SettingError`, which
+  names the field; :func:`read_dataclass` rewrites it with the field's path;
+* :func:`merge` layers tables of settings (defaults, a file, flags).
+
+At the bottom of the package: every layer may use it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+import types
+import typing
+from collections.abc import Collection, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from memgps.errors import ConfigError
+
+__all__ = [
+    "SettingError",
+    "Table",
+    "check_choice",
+    "check_finite",
+    "check_integer",
+    "check_non_negative",
+    "check_positive",
+    "close_match_hint",
+    "merge",
+    "plain",
+    "read_dataclass",
+    "read_toml",
+    "require",
+]
+
+
+# --------------------------------------------------------------------------- #
+# Files and layers
+# --------------------------------------------------------------------------- #
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """Parse a TOML file; every failure is a :class:`ConfigError` naming it
+    (``what`` says what the file is: "config file", "task file", ...)."""
+    path = Path(path)
+    if not path.is_file():
+        reason = "is a folder, not a file" if path.is_dir() else "does not exist"
+        raise ConfigError(f"{what} {str(path)!r} {reason}")
+    try:
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{what} {str(path)!r} is not UTF-8 text (byte {exc.start}); TOML files must be UTF-8") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} {str(path)!r} is not valid TOML: {exc}") from exc
+    except OSError as exc:
+        raise ConfigError(f"{what} {str(path)!r} cannot be read: {exc.strerror or exc}") from exc
+
+
+def merge(
+    base: Mapping[str, Any], override: Mapping[str, Any], whole: Collection[str] = ("task_options",)
+) -> dict[str, Any]:
+    """Recursive merge of settings tables: tables merge, other values replace,
+    and so do the tables named in ``whole`` (by default ``task_options``,
+    which a task checks as a whole, so that one layer's options never mix
+    with another's; pass ``whole=()`` to merge pieces of one layer)."""
+    out = dict(base)
+    for key, value in override.items():
+        if key in out and isinstance(out[key], Mapping) and isinstance(value, Mapping) and key not in whole:
+            out[key] = merge(out[key], value, whole)
+        else:
+            out[key] = value
+    return out
+
+
+def plain(value: Any) -> Any:
+    """Plain data (dicts, lists, scalars) of nested mappings, tuples and arrays."""
+    if isinstance(value, Mapping):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return value
+
+
+def close_match_hint(name: str, names: Collection[str]) -> str:
+    """``"; did you mean 'x'?"`` for the closest of ``names``, or ``""``."""
+    close = difflib.get_close_matches(name, list(names), n=1)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+# --------------------------------------------------------------------------- #
+# Validators (for __post_init__)
+# --------------------------------------------------------------------------- #
+class SettingError(ConfigError):
+    """A field of a settings dataclass has a bad value.
+
+    Attributes:
+        owner: the dataclass's name (``"MemoryConfig"``).
+        name: the field (``"action_cost"``).
+        reason: what is wrong (``"must be >= 0; got -1.0"``).
+    """
+
+    def __init__(self, owner: str, name: str, reason: str):
+        super().__init__(f"{owner}.{name} {reason}")
+        self.owner, self.name, self.reason = owner, name, reason
+
+
+def _owner(obj) -> str:
+    return type(obj).__name__
+
+
+def require(obj, name: str, ok: bool, expected: str) -> None:
+    """:class:`SettingError` ``"{Class}.{name} must be {expected}; got {value}"`` unless ``ok``."""
+    if not ok:
+        raise SettingError(_owner(obj), name, f"must be {expected}; got {getattr(obj, name)!r}")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def check_finite(obj) -> None:
+    """Every float field (and every float in a tuple field) of ``obj`` is finite."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        items = value if isinstance(value, tuple) else (value,)
+        if any(isinstance(v, (float, np.floating)) and not math.isfinite(v) for v in items):
+            raise SettingError(_owner(obj), f.name, f"must be a finite number; got {value!r}")
+
+
+def check_positive(obj, *names: str) -> None:
+    """The fields ``names`` are finite numbers ``> 0``."""
+    for name in names:
+        value = getattr(obj, name)
+        require(obj, name, _is_number(value) and math.isfinite(value) and value > 0, "a finite number > 0")
+
+
+def check_non_negative(obj, *names: str) -> None:
+    """The fields ``names`` are finite numbers ``>= 0``."""
+    for name in names:
+        value = getattr(obj, name)
+        require(obj, name, _is_number(value) and math.isfinite(value) and value >= 0, "a finite number >= 0")
+
+
+def check_integer(obj, name: str, minimum: int | None = None) -> None:
+    """The field ``name`` is an integer (not a bool), at least ``minimum``."""
+    value = getattr(obj, name)
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    ok = ok and (minimum is None or value >= minimum)
+    require(obj, name, ok, "an integer" + (f" >= {minimum}" if minimum is not None else ""))
+
+
+def check_choice(obj, name: str, choices: Sequence[Any]) -> None:
+    """The field ``name`` is one of ``choices``."""
+    require(obj, name, getattr(obj, name) in tuple(choices), f"one of {', '.join(map(repr, choices))}")
+
+
+# --------------------------------------------------------------------------- #
+# Tables, key by key
+# --------------------------------------------------------------------------- #
+def _join(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+class Table:
+    """A TOML table read key by key; :meth:`done` rejects the keys not read.
+
+    Args:
+        data: the table (a mapping; anything else is an error).
+        where: its path (``""`` at the top, ``"conditions[2]"`` below).
+        source: what the table comes from, to start every message with
+            (``"task file 'my.toml'"``; ``""`` for none).
+
+    Every error is a :class:`ConfigError` naming the key's full path and what
+    was expected.
+    """
+
+    def __init__(self, data: Any, where: str = "", source: str = ""):
+        self.where = where
+        self.source = source
+        if not isinstance(data, Mapping):
+            self.fail(where or "the file", f"must be a table; got {data!r}")
+        self.data = dict(data)
+        self.read: set[str] = set()
+
+    def path(self, key: str) -> str:
+        return _join(self.where, key)
+
+    def fail(self, key_path: str, message: str) -> typing.NoReturn:
+        prefix = f"{self.source}: " if self.source else ""
+        raise ConfigError(f"{prefix}{key_path} {message}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def get(self, key: str, default: Any = None, *, required: bool = False) -> Any:
+        self.read.add(key)
+        if key not in self.data:
+            if required:
+                typo = difflib.get_close_matches(key, [k for k in self.data if k not in self.read], n=1)
+                if typo:
+                    self.fail(self.path(typo[0]), f"is not a known key; did you mean {key!r}? ({self.path(key)} is missing)")
+                self.fail(self.path(key), "is missing")
+            return default
+        return self.data[key]
+
+    def table(self, key: str, *, required: bool = False) -> Table:
+        return Table(self.get(key, {}, required=required), self.path(key), self.source)
+
+    def tables(self, key: str, *, required: bool = False) -> list[Table]:
+        value = self.get(key, [], required=required)
+        if not isinstance(value, list) or not all(isinstance(v, Mapping) for v in value):
+            self.fail(self.path(key), f"must be an array of tables ([[{self.path(key)}]]); got {value!r}")
+        if required and not value:
+            self.fail(self.path(key), "must have at least one entry")
+        return [Table(v, f"{self.path(key)}[{i}]", self.source) for i, v in enumerate(value)]
+
+    def string(self, key: str, default: str | None = None, *, required: bool = False,
+               choices: Sequence[str] = ()) -> str | None:
+        value = self.get(key, default, required=required)
+        if value is None:
+            return None
+        if not isinstance(value, str):
+            self.fail(self.path(key), f"must be a string; got {value!r}")
+        if choices and value not in choices:
+            self.fail(self.path(key), f"must be one of {', '.join(map(repr, choices))}; got {value!r}")
+        return value
+
+    def strings(self, key: str, default: Sequence[str] | None = None, *, required: bool = False) -> list[str] | None:
+        value = self.get(key, default, required=required)
+        if value is None:
+            return None
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            self.fail(self.path(key), f"must be a list of strings; got {value!r}")
+        return list(value)
+
+    def boolean(self, key: str, default: bool | None = None, *, required: bool = False) -> bool | None:
+        value = self.get(key, default, required=required)
+        if value is not None and not isinstance(value, bool):
+            self.fail(self.path(key), f"must be true or false; got {value!r}")
+        return value
+
+    def number(self, key: str, default: float | None = None, *, required: bool = False,
+               minimum: float | None = None, strict: bool = False) -> float | None:
+        """A finite number (``>= minimum``, or ``> minimum`` with ``strict``)."""
+        value = self.get(key, default, required=required)
+        if value is None:
+            return None
+        if not _is_number(value) or not math.isfinite(value):
+            self.fail(self.path(key), f"must be a finite number; got {value!r}")
+        if minimum is not None and (value < minimum or (strict and value == minimum)):
+            self.fail(self.path(key), f"must be {'>' if strict else '>='} {minimum}; got {value!r}")
+        return float(value)
+
+    def integer(self, key: str, default: int | None = None, *, required: bool = False,
+                minimum: int | None = None) -> int | None:
+        value = self.get(key, default, required=required)
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(self.path(key), f"must be an integer; got {value!r}")
+        if minimum is not None and value < minimum:
+            self.fail(self.path(key), f"must be >= {minimum}; got {value!r}")
+        return int(value)
+
+    def vector(self, key: str, length: int | None = None, default: Any = None, *, required: bool = False,
+               scalar_ok: bool = False) -> np.ndarray | None:
+        """A list of finite numbers (of ``length``, if given; a single number
+        is broadcast if ``scalar_ok``)."""
+        value = self.get(key, default, required=required)
+        if value is None:
+            return None
+        return self.as_vector(value, self.path(key), length, scalar_ok)
+
+    def as_vector(self, value: Any, key_path: str, length: int | None = None, scalar_ok: bool = False) -> np.ndarray:
+        shape = f"{length} numbers" if length is not None else "a list of numbers"
+        if scalar_ok and _is_number(value):
+            if not math.isfinite(value):
+                self.fail(key_path, f"must be finite; got {value!r}")
+            return np.full(length, float(value)) if length is not None else np.array([float(value)])
+        ok = isinstance(value, (list, tuple)) and all(_is_number(v) for v in value)
+        if not ok or not all(math.isfinite(v) for v in value):
+            self.fail(key_path, f"must be {shape}{' or one number' if scalar_ok else ''}; got {value!r}")
+        if length is not None and len(value) != length:
+            self.fail(key_path, f"must have {length} entries; got {len(value)}")
+        return np.array(value, dtype=float)
+
+    def name(self, key_path: str, name: str, names: Sequence[str], what: str) -> None:
+        """Fail unless ``name`` is one of ``names`` (the ``what``s of a model: joints, sites, ...)."""
+        if name not in names:
+            plural = f"{what[:-1]}ies" if what.endswith("y") else f"{what}s"
+            self.fail(key_path, f"names {what} {name!r}, which the model does not have"
+                      f"{close_match_hint(name, names)}; its {plural}: {list(names)}")
+
+    def done(self) -> None:
+        """Fail on the first key that was never read (with the closest read key)."""
+        unknown = [k for k in self.data if k not in self.read]
+        if unknown:
+            key = unknown[0]
+            hint = close_match_hint(key, sorted(self.read)) or f"; valid keys here: {', '.join(sorted(self.read))}"
+            self.fail(self.path(key), f"is not a known key{hint}")
+
+
+# --------------------------------------------------------------------------- #
+# Dataclasses from tables
+# --------------------------------------------------------------------------- #
+def read_dataclass(cls, data: Any, where: str = "", source: str = ""):
+    """A ``cls`` (a frozen dataclass) from the table ``data``: unknown keys,
+    values of the wrong type and values its validators reject are
+    :class:`ConfigError` naming the key's path under ``where``. Fields not in
+    ``data`` keep their defaults."""
+    table = Table(data, where, source)
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.init and table.has(f.name):
+            kwargs[f.name] = _convert(table, table.get(f.name), hints[f.name], table.path(f.name))
+    table.done()
+    try:
+        return cls(**kwargs)
+    except SettingError as exc:
+        table.fail(table.path(exc.name), exc.reason)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:  # a check written without the validators above
+        if where:
+            table.fail(where, f"is not valid: {exc}")
+        raise ConfigError(f"{table.source}: {exc}" if table.source else str(exc)) from exc
+
+
+def _convert(table: Table, value: Any, hint: Any, where: str) -> Any:
+    """``value`` as the type ``hint`` names (see :func:`read_dataclass`)."""
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        return read_dataclass(hint, value, where, table.source)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if value is None or len(args) != 1:
+            return value
+        return _convert(table, value, args[0], where)
+    if origin is Literal:
+        allowed = typing.get_args(hint)
+        if value not in allowed:
+            table.fail(where, f"must be one of {', '.join(map(repr, allowed))}; got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            table.fail(where, f"must be a list; got {value!r}")
+        args = typing.get_args(hint)
+        item = args[0] if args else Any
+        return tuple(_convert(table, v, item, f"{where}[{i}]") for i, v in enumerate(value))
+    if origin in (Mapping, dict) or hint in (dict, Mapping):
+        if not isinstance(value, Mapping):
+            table.fail(where, f"must be a table; got {value!r}")
+        return dict(value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            table.fail(where, f"must be true or false; got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            table.fail(where, f"must be an integer; got {value!r}")
+        return value
+    if hint is float:
+        if not _is_number(value) or not math.isfinite(value):
+            table.fail(where, f"must be a finite number; got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            table.fail(where, f"must be a string; got {value!r}")
+        return value
+    return value
