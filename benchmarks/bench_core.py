@@ -49,7 +49,8 @@ from memgps.core.lingauss import LinearGaussianController
 from memgps.core.lqr import kl_penalty_term, solve_kl_constrained
 from memgps.core.memory import pad_controller
 from memgps.sampling import SampleBatch, sample_teachers
-from memgps.tasks.peg_sort import PegSortTask
+from memgps.tasks.mujoco_task import MujocoTask
+from memgps.tasks.registry import build_task
 
 MEMORY_DIM = 7
 N = 5
@@ -74,13 +75,13 @@ class RandomTanhPolicy:
 
 @dataclass
 class Problem:
-    task: PegSortTask
+    task: MujocoTask
     teachers: LinearGaussianController
     batches: list[SampleBatch]
 
 
 def make_problem(M: int, total_batches: int, seed: int) -> Problem:
-    task = PegSortTask()
+    task = build_task("peg_sort")
     layout = layout_for(task, MEMORY_DIM)
     conds = [m % task.num_conditions for m in range(M)]
     teachers = LinearGaussianController.stack(
@@ -104,7 +105,7 @@ def make_problem(M: int, total_batches: int, seed: int) -> Problem:
 class _MTask:
     """The peg task seen with M conditions (conditions m >= 2 reuse m % 2)."""
 
-    def __init__(self, task: PegSortTask, M: int):
+    def __init__(self, task: MujocoTask, M: int):
         self._task, self.num_conditions, self.horizon = task, M, task.horizon
 
     def cost(self, m: int):

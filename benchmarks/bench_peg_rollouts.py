@@ -4,7 +4,7 @@ Each rollout is one episode, ``T = 100`` control steps of 5 RK4 physics steps,
 under random Gaussian torques (``std = scale * PR2_GAINS``, clipped to the torque
 limits). Three ways of stepping are timed for each batch size ``B``:
 
-* ``rollout``: :func:`memgps.tasks.base.rollout` on :class:`PegSortTask` -- what the
+* ``rollout``: :func:`memgps.tasks.base.rollout` on the peg_sort task -- what the
   algorithms pay (batched physics + state, observation, Jacobian extras, the
   controller call, the recording);
 * ``physics``: the bare :class:`mujoco.batch.Batch` stepping loop (5 substeps per
@@ -33,7 +33,10 @@ import mujoco.batch
 import numpy as np
 
 from memgps.tasks.base import rollout
-from memgps.tasks.peg_sort import PR2_GAINS, SUBSTEPS, PegSortTask, default_nthread
+from memgps.tasks.arm import PR2_GAINS, SUBSTEPS
+from memgps.tasks.mujoco_physics import default_nthread
+from memgps.tasks.mujoco_task import MujocoTask
+from memgps.tasks.peg_sort import spec as peg_sort_spec
 
 
 def time_round_robin(cases: dict[str, Callable[[], None]], repeats: int) -> dict[str, list[float]]:
@@ -52,7 +55,7 @@ def time_round_robin(cases: dict[str, Callable[[], None]], repeats: int) -> dict
 
 def rollout_case(B: int, nthread: int, scale: float) -> Callable[[], None]:
     """:func:`rollout` as the algorithms call it (a fresh system per call)."""
-    task = PegSortTask(nthread=nthread)
+    task = MujocoTask(peg_sort_spec(), nthread=nthread)
     rng = np.random.default_rng(0)
     conditions = np.arange(B) % task.num_conditions  # 2 conditions x B/2 samples
     std = scale * PR2_GAINS
@@ -66,7 +69,7 @@ def rollout_case(B: int, nthread: int, scale: float) -> Callable[[], None]:
     return run
 
 
-def physics_case(task: PegSortTask, B: int, nthread: int, scale: float) -> Callable[[], None]:
+def physics_case(task: MujocoTask, B: int, nthread: int, scale: float) -> Callable[[], None]:
     """The bare batch stepping loop."""
     model = task.model
     batch = mujoco.batch.Batch(model, B, nthread=nthread)
@@ -77,7 +80,7 @@ def physics_case(task: PegSortTask, B: int, nthread: int, scale: float) -> Calla
 
     def run() -> None:
         batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
-        batch.qpos[:] = task.initial_qpos
+        batch.qpos[:] = task.initial_qpos[0]
         batch.forward(stage=mujoco.mjtStage.mjSTAGE_POS)
         for t in range(task.horizon - 1):
             ctrl[:] = U[t]
@@ -86,7 +89,7 @@ def physics_case(task: PegSortTask, B: int, nthread: int, scale: float) -> Calla
     return run
 
 
-def mjdata_case(task: PegSortTask, B: int, scale: float) -> Callable[[], None]:
+def mjdata_case(task: MujocoTask, B: int, scale: float) -> Callable[[], None]:
     """One plain MjData, copy after copy."""
     model = task.model
     data = mujoco.MjData(model)
@@ -96,7 +99,7 @@ def mjdata_case(task: PegSortTask, B: int, scale: float) -> Callable[[], None]:
     def run() -> None:
         for b in range(B):
             mujoco.mj_resetData(model, data)
-            data.qpos[:] = task.initial_qpos
+            data.qpos[:] = task.initial_qpos[0]
             for t in range(task.horizon - 1):
                 data.ctrl[:] = U[b, t]
                 mujoco.mj_step(model, data, nstep=SUBSTEPS)
@@ -105,11 +108,11 @@ def mjdata_case(task: PegSortTask, B: int, scale: float) -> Callable[[], None]:
     return run
 
 
-def calibrate(task: PegSortTask, n: int = 3000) -> float:
+def calibrate(task: MujocoTask, n: int = 3000) -> float:
     """Microseconds per plain mj_step (RK4, no contact) right now: this machine's
     speed, to compare runs (shared or virtual CPUs drift by 1.5x and more)."""
     data = mujoco.MjData(task.model)
-    data.qpos[:] = task.initial_qpos
+    data.qpos[:] = task.initial_qpos[0]
     mujoco.mj_step(task.model, data, nstep=100)
     t0 = time.perf_counter()
     mujoco.mj_step(task.model, data, nstep=n)
@@ -126,7 +129,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     threads = args.threads or [1, 2]
 
-    task = PegSortTask()
+    task = MujocoTask(peg_sort_spec())
     rows = []
     print(f"peg_sort: T={task.horizon}, {SUBSTEPS} RK4 substeps/step, torques ~ N(0, ({args.torque_scale} PR2_GAINS)^2)")
     step_us = calibrate(task)

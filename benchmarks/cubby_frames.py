@@ -19,9 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from memgps.tasks.cubby import CubbyEnv  # first: picks MUJOCO_GL before mujoco loads
+from memgps.tasks import mujoco_physics  # noqa: F401  (first: picks MUJOCO_GL before mujoco loads)
 
 from memgps.experiments.runner import load_policy  # noqa: E402
+from memgps.tasks.cubby import CONDITIONS  # noqa: E402
+from memgps.tasks.env import make_env  # noqa: E402
 
 
 def save_png(image: np.ndarray, path: Path) -> None:
@@ -36,10 +38,9 @@ def save_png(image: np.ndarray, path: Path) -> None:
 def render_episodes(run_dir: str, width: int, height: int) -> list[tuple[str, np.ndarray, np.ndarray, float, bool]]:
     """Per condition: its name, the first and last frames, the final distance and success."""
     policy = load_policy(run_dir)
-    env = CubbyEnv(render_mode="rgb_array", width=width, height=height)
-    task = env.unwrapped.task
+    env = make_env("cubby", render_mode="rgb_array", width=width, height=height)
     out = []
-    for c, (obj, slot) in enumerate(task.conditions):
+    for c, (obj, slot) in enumerate(CONDITIONS):
         obs, info = env.reset(seed=0, options={"condition": c})
         policy.reset()
         start = env.render()

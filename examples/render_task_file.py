@@ -14,7 +14,7 @@ from memgps.experiments.evaluation import rollout_policy_in_env
 
 run, task_file, out = sys.argv[1:4]
 policy = memgps.load_policy(run)
-env = gym.make("memgps/MujocoTask-v0", task_file=task_file, render_mode="rgb_array")
+env = gym.make("memgps/MujocoTask-v0", file=task_file, render_mode="rgb_array")
 task = env.unwrapped.task
 M = task.num_conditions
 fig, axes = plt.subplots(2, M, figsize=(3 * M, 6.3))

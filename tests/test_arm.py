@@ -1,4 +1,5 @@
-"""Tests of the shared arm: the MJCF builder, batched physics with model variants, GL setup."""
+"""Tests of the shared arm (its MJCF builder) and of the batched MuJoCo
+physics every MuJoCo task runs on (model variants, Jacobians, GL setup, threads)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import os
 import xml.etree.ElementTree as ET
 
 from memgps.tasks import arm  # first: it picks MUJOCO_GL before mujoco loads
+from memgps.tasks import mujoco_physics as mp  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
@@ -39,9 +41,16 @@ def build(mass: float = 1.0, half_x: float = 0.05) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(arm.build_mjcf(held_box_scene(mass, half_x), {"box": arm.GRIPPER_BODY}))
 
 
+def check_arm_model(model: mujoco.MjModel) -> None:
+    """The arm's layout: exactly its 7 hinges, in chain order, one actuator each."""
+    assert model.nq == model.nv == model.nu == 7
+    assert tuple(model.joint(j).name for j in range(model.njnt)) == arm.JOINT_NAMES
+    assert np.all(model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE)
+
+
 def test_the_arm_alone_compiles_with_its_documented_layout():
     m = mujoco.MjModel.from_xml_path(arm.ARM_XML)
-    arm.check_arm_model(m)
+    check_arm_model(m)
     assert tuple(m.actuator(i).name for i in range(m.nu)) == arm.JOINT_NAMES
     assert np.all(m.opt.gravity == 0.0) and m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)  # the arm never collides
@@ -49,7 +58,7 @@ def test_the_arm_alone_compiles_with_its_documented_layout():
 
 def test_build_mjcf_appends_the_scene_and_mounts_the_held_body():
     m = build()
-    arm.check_arm_model(m)
+    check_arm_model(m)
     assert m.body("box").parentid[0] == m.body(arm.GRIPPER_BODY).id
     assert m.body("wall").parentid[0] == 0
     assert m.names.decode().split("\x00")[0] == "test_scene"
@@ -88,7 +97,7 @@ def test_build_mjcf_rejects_what_it_cannot_merge(tmp_path):
 def test_divergence_warnings_are_contiguous():
     w = mujoco.mjtWarning
     ids = (w.mjWARN_BADQPOS.value, w.mjWARN_BADQVEL.value, w.mjWARN_BADQACC.value)
-    assert list(range(64)[arm._DIVERGENCE_WARNINGS]) == sorted(ids)
+    assert list(range(64)[mp._DIVERGENCE_WARNINGS]) == sorted(ids)
 
 
 @pytest.mark.parametrize("nthread", [1, 2])
@@ -99,7 +108,7 @@ def test_variants_step_like_one_mjdata_per_copy_on_its_own_model(nthread):
     models = [build(0.2, 0.05), build(3.0, 0.08)]
     B, T, n = 4, 30, 5
     variants = np.array([0, 1, 1, 0])
-    physics = arm.ArmPhysics(models, B, ("a", "b"), nthread=nthread)
+    physics = mp.BatchedMujoco(models, B, ("a", "b"), nthread=nthread)
     physics.reset(Q0, variants)
     rng = np.random.default_rng(0)
     U = 0.5 * arm.PR2_GAINS * rng.standard_normal((T, 7))  # the same torques for every copy
@@ -136,7 +145,7 @@ def test_a_site_off_the_chain_has_zero_jacobian_columns():
     scene = held_box_scene(1.0)
     ET.SubElement(scene.find("worldbody/body[@name='wall']"), "site", name="fixed", pos="0 0 0")
     m = mujoco.MjModel.from_xml_string(arm.build_mjcf(scene, {"box": arm.GRIPPER_BODY}))
-    physics = arm.ArmPhysics(m, 2, ("a", "fixed"))
+    physics = mp.BatchedMujoco(m, 2, ("a", "fixed"))
     physics.reset(Q0)
     J = physics.site_jacobians()
     assert np.abs(J[:, 0]).max() > 0.1
@@ -146,53 +155,46 @@ def test_a_site_off_the_chain_has_zero_jacobian_columns():
 def test_bad_physics_arguments():
     m = build()
     with pytest.raises(ValueError, match="no site 'c'"):
-        arm.ArmPhysics(m, 1, ("a", "c"))
+        mp.BatchedMujoco(m, 1, ("a", "c"))
     other = mujoco.MjModel.from_xml_path(arm.ARM_XML)
     with pytest.raises(ValueError, match="share the layout"):
-        arm.ArmPhysics([m, other], 1, ("a",))
-    physics = arm.ArmPhysics([m, build(2.0)], 2, ("a",))
+        mp.BatchedMujoco([m, other], 1, ("a",))
+    physics = mp.BatchedMujoco([m, build(2.0)], 2, ("a",))
     with pytest.raises(ValueError, match="variants"):
         physics.reset(Q0, np.array([0, 2]))
-    with pytest.raises(ValueError, match="one per condition"):
-        arm.PointsArmSystem([m, m], 1, sites=("a",), initial_qpos=Q0, cues=np.ones((3, 1)),
-                            points_key="p", camera="cam", substeps=5)
-    with pytest.raises(ValueError, match="initial_qpos"):
-        arm.PointsArmSystem(m, 1, sites=("a",), initial_qpos=Q0[:6], cues=np.ones((3, 1)),
-                            points_key="p", camera="cam", substeps=5)
 
 
 def test_default_gl_backend(monkeypatch):
     libs = {"EGL": "libEGL.so.1", "OpenGL": "libOpenGL.so.0", "GL": "libGL.so.1"}
-    monkeypatch.setattr(arm.sys, "platform", "linux")
-    monkeypatch.setattr(arm.ctypes.util, "find_library", lambda name: libs.get(name))
+    monkeypatch.setattr(mp.sys, "platform", "linux")
+    monkeypatch.setattr(mp.ctypes.util, "find_library", lambda name: libs.get(name))
     monkeypatch.delenv("MUJOCO_GL", raising=False)
-    assert arm._default_gl_backend() == "egl" and os.environ["MUJOCO_GL"] == "egl"
+    assert mp._default_gl_backend() == "egl" and os.environ["MUJOCO_GL"] == "egl"
     monkeypatch.setenv("MUJOCO_GL", "osmesa")  # a user's choice is kept
-    assert arm._default_gl_backend() is None and os.environ["MUJOCO_GL"] == "osmesa"
+    assert mp._default_gl_backend() is None and os.environ["MUJOCO_GL"] == "osmesa"
     monkeypatch.delenv("MUJOCO_GL")
     libs.pop("OpenGL"), libs.pop("GL")  # EGL without any GL library: leave it unset
-    assert arm._default_gl_backend() is None and "MUJOCO_GL" not in os.environ
-    monkeypatch.setattr(arm.sys, "platform", "darwin")
-    assert arm._default_gl_backend() is None
+    assert mp._default_gl_backend() is None and "MUJOCO_GL" not in os.environ
+    monkeypatch.setattr(mp.sys, "platform", "darwin")
+    assert mp._default_gl_backend() is None
 
 
 def test_simulation_threads_follow_the_batch_size_and_the_environment_cap(monkeypatch):
     from memgps.experiments.sweep import SIM_THREADS_ENV, worker_sim_threads
-    from memgps.tasks import arm
 
-    assert SIM_THREADS_ENV == arm.SIM_THREADS_ENV
-    monkeypatch.delenv(arm.SIM_THREADS_ENV, raising=False)
-    assert arm.default_nthread(2) == 1
-    uncapped = arm.default_nthread(1000)
+    assert SIM_THREADS_ENV == mp.SIM_THREADS_ENV
+    monkeypatch.delenv(mp.SIM_THREADS_ENV, raising=False)
+    assert mp.default_nthread(2) == 1
+    uncapped = mp.default_nthread(1000)
     assert uncapped >= 1
-    monkeypatch.setenv(arm.SIM_THREADS_ENV, "1")
-    assert arm.default_nthread(1000) == 1
-    monkeypatch.setenv(arm.SIM_THREADS_ENV, "0")
+    monkeypatch.setenv(mp.SIM_THREADS_ENV, "1")
+    assert mp.default_nthread(1000) == 1
+    monkeypatch.setenv(mp.SIM_THREADS_ENV, "0")
     with pytest.raises(ValueError, match="MEMGPS_SIM_THREADS must be >= 1"):
-        arm.default_nthread(10)
-    monkeypatch.setenv(arm.SIM_THREADS_ENV, "two")
+        mp.default_nthread(10)
+    monkeypatch.setenv(mp.SIM_THREADS_ENV, "two")
     with pytest.raises(ValueError, match="whole number"):
-        arm.default_nthread(10)
+        mp.default_nthread(10)
     # a sweep's workers split the CPUs between them
     assert worker_sim_threads(1) == uncapped  # all the CPUs
     assert worker_sim_threads(10**6) == 1

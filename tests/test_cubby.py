@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from memgps.tasks import cubby as cb  # first: it picks MUJOCO_GL before mujoco loads
+from memgps.tasks import arm, cubby as cb  # first: it picks MUJOCO_GL before mujoco loads
 
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
@@ -16,13 +16,25 @@ from conftest import strict_check_env  # noqa: E402
 from memgps.core.costs import ActionCost, CostSum, PointCost  # noqa: E402
 from memgps.tasks.arm import PR2_GAINS  # noqa: E402
 from memgps.tasks.base import rollout  # noqa: E402
-from memgps.tasks.cubby import CONDITIONS, CubbyEnv, CubbyTask  # noqa: E402
+from memgps.tasks.cubby import CONDITIONS  # noqa: E402
+from memgps.tasks.env import make_env  # noqa: E402
+from memgps.tasks.mujoco_task import MujocoTask  # noqa: E402
+from memgps.tasks.registry import build_task  # noqa: E402
 
 M = len(CONDITIONS)
 
 
+def CubbyTask(**options) -> MujocoTask:
+    """The cubby task with these task options."""
+    return build_task("cubby", options)
+
+
+def CubbyEnv(**kwargs):
+    return make_env("cubby", **kwargs)
+
+
 @pytest.fixture(scope="module")
-def task() -> CubbyTask:
+def task() -> MujocoTask:
     return CubbyTask()
 
 
@@ -41,13 +53,13 @@ heavy bottle, rolled, would otherwise lag the path by a centimetre and touch
 the mouth's walls."""
 
 
-def ik_path(task: CubbyTask, centres: np.ndarray, rolls: np.ndarray) -> np.ndarray:
+def ik_path(task: MujocoTask, centres: np.ndarray, rolls: np.ndarray) -> np.ndarray:
     """(T, 7) joint angles putting the object's centre at ``centres`` (T, 3)
     with its axis rolled ``rolls`` (T,) radians about +x (0: up), each step's
     inverse kinematics started from the previous step's answer."""
-    g = task.geometry
+    g = cb.GEOMETRY
     qs = np.empty((len(centres), 7))
-    q = task.initial_qpos.copy()
+    q = task.initial_qpos[0].copy()
     for k, (centre, theta) in enumerate(zip(centres, rolls)):
         axis = np.array([0.0, -np.sin(theta), np.cos(theta)])
         q, err = solve_ik(task.model, np.concatenate([centre - g.point_offset * axis, centre + g.point_offset * axis]), q,
@@ -57,18 +69,18 @@ def ik_path(task: CubbyTask, centres: np.ndarray, rolls: np.ndarray) -> np.ndarr
     return qs
 
 
-def start_centre(task: CubbyTask) -> np.ndarray:
+def start_centre(task: MujocoTask) -> np.ndarray:
     x0 = task.initial_state(0)
     return 0.5 * (x0[cb.BOTTOM] + x0[cb.TOP])
 
 
-def joint_reference(task: CubbyTask, final_roll: float, T: int | None = None) -> np.ndarray:
+def joint_reference(task: MujocoTask, final_roll: float, T: int | None = None) -> np.ndarray:
     """(T, 7) joint angles rolling the object from its start roll to
     ``final_roll`` (radians about +x) in the first 25 steps while pushing its
     centre from the start to the target centre along x (steps 20 to 70)."""
     t = np.arange(T or task.horizon)
     roll0 = np.radians(roll_angle(task.initial_state(0)))
-    start, goal = start_centre(task), task.geometry.target_center()
+    start, goal = start_centre(task), cb.GEOMETRY.target_center()
     rolls = roll0 + min_jerk((t - 1) / 25.0) * (final_roll - roll0)
     centres = start + min_jerk((t - 20) / 50.0)[:, None] * (goal - start)
     return ik_path(task, centres, rolls)
@@ -78,7 +90,7 @@ def joint_reference(task: CubbyTask, final_roll: float, T: int | None = None) ->
 def scripted(task):
     """Every condition pushed with the right roll (copies 0-3) and with the
     wrong one (copies 4-7): the states and the conditions."""
-    g = task.geometry
+    g = cb.GEOMETRY
     right = [g.target_roll(o, s) for o, s in CONDITIONS]
     # the wrong roll: the one the same object needs in the other slot
     wrong = [g.target_roll(o, "vertical" if s == "horizontal" else "horizontal") for o, s in CONDITIONS]
@@ -104,7 +116,7 @@ def test_conditions_share_one_layout_and_differ_where_they_should(task):
     kinds = [int(g.type[0]) for g in obj]
     assert kinds == [mujoco.mjtGeom.mjGEOM_BOX] * 2 + [mujoco.mjtGeom.mjGEOM_CAPSULE] * 2
     mass = [m.body("object").mass[0] for m in models]
-    assert mass[0] == pytest.approx(task.geometry.plate_mass) and mass[2] == pytest.approx(task.geometry.bottle_mass)
+    assert mass[0] == pytest.approx(cb.GEOMETRY.plate_mass) and mass[2] == pytest.approx(cb.GEOMETRY.bottle_mass)
     assert mass[2] > 2 * mass[0]
     # the vertical cubby is the horizontal one turned 90 degrees about x
     q_h, q_v = models[0].body("cubby").quat, models[1].body("cubby").quat
@@ -131,7 +143,7 @@ def test_what_fits_through_the_slot(task):
     """Cross-sections: the flat plate and the lying bottle fit the horizontal
     slot only, the plate on edge and the upright bottle the vertical one; the
     mouth admits both, aligned with one of its arms."""
-    g = task.geometry
+    g = cb.GEOMETRY
     plate = (g.plate_size[1], g.plate_size[2])  # (across the tool axis, along the object axis)
     bottle = (2 * g.bottle_radius, g.bottle_length)
     slot = {"horizontal": (g.slot_length, g.slot_width), "vertical": (g.slot_width, g.slot_length)}  # (y, z)
@@ -197,12 +209,12 @@ def test_cue_only_at_the_first_step(task):
 def test_state_layout_and_point_velocities(task):
     r = rollout(task, np.arange(M), gaussian_torques(0, M))
     X = r.states
-    np.testing.assert_array_equal(X[:, :, 14:20], r.extras["object_points"])
+    np.testing.assert_array_equal(X[:, :, 14:20], r.extras["points"])
     np.testing.assert_allclose(X[:, 1:, 20:26], np.diff(X[:, :, 14:20], axis=1) / task.dt, atol=1e-12)
     np.testing.assert_array_equal(X[:, 0, 20:26], 0.0)
-    assert r.extras["object_points_jacobian"].shape == (M, 100, 6, 26)
+    assert r.extras["points_jacobian"].shape == (M, 100, 6, 26)
     spacing = np.linalg.norm(X[:, :, cb.TOP] - X[:, :, cb.BOTTOM], axis=-1)
-    np.testing.assert_allclose(spacing, 2 * task.geometry.point_offset, atol=1e-9)  # rigidly held
+    np.testing.assert_allclose(spacing, 2 * cb.GEOMETRY.point_offset, atol=1e-9)  # rigidly held
 
 
 def test_determinism_and_mixed_batches(task):
@@ -211,7 +223,7 @@ def test_determinism_and_mixed_batches(task):
     b = rollout(task, conds, gaussian_torques(7, 6))
     c = rollout(task, conds, gaussian_torques(8, 6))
     np.testing.assert_array_equal(a.states, b.states)
-    np.testing.assert_array_equal(a.extras["object_points_jacobian"], b.extras["object_points_jacobian"])
+    np.testing.assert_array_equal(a.extras["points_jacobian"], b.extras["points_jacobian"])
     assert not np.array_equal(a.states, c.states)
     # a copy in a mixed batch steps exactly as alone, on its condition's model
     rng = np.random.default_rng(7)
@@ -226,7 +238,7 @@ def test_batched_equals_one_mjdata_per_copy(task, nthread):
     B, T = 4, 40
     rng = np.random.default_rng(11)
     U = 2.0 * PR2_GAINS * rng.standard_normal((B, T, 7))
-    system = cb.CubbySystem(task.models, B, task.initial_qpos, nthread=nthread)
+    system = MujocoTask(cb.spec(), nthread=nthread).make_system(B)
     conds = np.array([2, 0, 3, 1])
     system.reset(conds)
     X = np.empty((B, T, 26))
@@ -236,25 +248,25 @@ def test_batched_equals_one_mjdata_per_copy(task, nthread):
     for b in range(B):
         m = task.models[conds[b]]
         d = mujoco.MjData(m)
-        d.qpos[:] = task.initial_qpos
+        d.qpos[:] = task.initial_qpos[0]
         mujoco.mj_kinematics(m, d)
         for t in range(T):
             np.testing.assert_array_equal(X[b, t, :7], d.qpos)
             np.testing.assert_array_equal(X[b, t, 7:14], d.qvel)
             np.testing.assert_allclose(X[b, t, 14:20], np.concatenate([d.site(s).xpos for s in cb.POINT_SITES]), atol=1e-15)
             d.ctrl[:] = 0.0 if t == 0 else np.clip(U[b, t], task.action_low, task.action_high)
-            mujoco.mj_step(m, d, nstep=cb.SUBSTEPS)
+            mujoco.mj_step(m, d, nstep=arm.SUBSTEPS)
             mujoco.mj_kinematics(m, d)
 
 
 def test_jacobian_matches_mujoco(task):
     rng = np.random.default_rng(3)
     for c in range(M):
-        q = task.initial_qpos + 0.3 * rng.standard_normal(7)
+        q = task.initial_qpos[0] + 0.3 * rng.standard_normal(7)
         t = CubbyTask(initial_qpos=q)
         system = t.make_system(M)
         system.reset(np.arange(M))
-        J = system.extras()["object_points_jacobian"][c]
+        J = system.extras()["points_jacobian"][c]
         assert np.all(J[:, 7:] == 0.0)
         m = t.models[c]
         d = mujoco.MjData(m)
@@ -276,7 +288,7 @@ def test_upright_bottle_pushed_into_the_horizontal_slot_is_stopped(task, scripte
     X, conds = scripted
     k = M + CONDITIONS.index(("bottle", "horizontal"))  # the wrong-roll copy
     assert conds[k] == 2
-    g = task.geometry
+    g = cb.GEOMETRY
     centre = task.trace_points(X[k : k + 1])[0]
     face = g.slot_center[0]
     assert centre[:, 0].max() < face - g.bottle_radius + 0.005, "the upright bottle went through the horizontal slot"
@@ -295,7 +307,7 @@ def test_scripted_push_with_the_right_roll_succeeds_and_the_wrong_roll_fails(tas
     assert np.all(d[:M] < 0.02) and np.all(d[M:] > 0.1)
     # jammed in front of the face, not passed through the cubby's walls
     centre = task.trace_points(X)[:, -1]
-    assert np.all(centre[M:, 0] < task.geometry.slot_center[0])
+    assert np.all(centre[M:, 0] < cb.GEOMETRY.slot_center[0])
 
 
 def test_an_object_between_the_orientations_is_stopped_at_the_mouth_alike_in_both_slots(task):
@@ -304,7 +316,7 @@ def test_an_object_between_the_orientations_is_stopped_at_the_mouth_alike_in_bot
     behind it: contact there says nothing about the slot. (Without the mouth,
     the slot's edges turned such an object into the slot's orientation, which
     a feedforward policy learned to use.)"""
-    g = task.geometry
+    g = cb.GEOMETRY
     X = track_joints(task, np.stack([joint_reference(task, np.radians(45.0))] * M), np.arange(M), kp=TRACKING_KP)
     front = task.trace_points(X)[..., 0] + np.array([0.5 * g.plate_size[0]] * 2 + [g.bottle_radius] * 2)[:, None]
     assert np.all(front.max(axis=1) < g.slot_center[0] - 0.03), front.max(axis=1)  # it never came near the slot
@@ -313,12 +325,12 @@ def test_an_object_between_the_orientations_is_stopped_at_the_mouth_alike_in_bot
     assert not np.any(task.success(X, np.arange(M)))
 
 
-def blocked_then_rolled(task: CubbyTask, slide: np.ndarray, roll: float) -> np.ndarray:
+def blocked_then_rolled(task: MujocoTask, slide: np.ndarray, roll: float) -> np.ndarray:
     """(T, 7) joint angles: push the unrolled object to the slot wall (steps
     10-40), slide it by ``slide`` (3,) along the mouth's arm (40-50), roll it
     ``roll`` degrees while sliding back (50-70), then push on to the target
     (70-90): the most a reactive policy could try once it feels the wrong slot."""
-    g = task.geometry
+    g = cb.GEOMETRY
     start = start_centre(task)
     wall = np.array([g.slot_center[0] - 0.01, g.slot_center[1], g.slot_center[2]])
     t = np.arange(task.horizon)
@@ -338,25 +350,25 @@ def test_an_object_in_the_wrong_arm_of_the_mouth_cannot_turn_into_the_slot(task)
     conds = np.array([c for c, _, _ in cases])
     X = track_joints(task, qref, conds, kp=TRACKING_KP)
     centre_x = task.trace_points(X)[..., 0]
-    assert np.all(centre_x.max(axis=1) < task.geometry.slot_center[0]), centre_x.max(axis=1)
+    assert np.all(centre_x.max(axis=1) < cb.GEOMETRY.slot_center[0]), centre_x.max(axis=1)
     assert not np.any(task.success(X, conds))
 
 
 def test_metric_at_the_targets_and_off_them(task):
     for c in range(M):
         X = np.zeros((1, 100, 26))
-        X[0, -1, 14:20] = task.point_target(c)
+        X[0, -1, 14:20] = task.targets[c]
         X[0, :-1, 14:20] = 5.0  # only the last step counts
         assert task.distance(X, np.array([c]))[0] == pytest.approx(0.0, abs=1e-12)
         assert task.success(X, np.array([c]))[0]
         # the same pose judged against a condition that needs the other roll: both points 0.14 m off
         other = next(k for k in range(M) if cb.needs_roll(*CONDITIONS[k]) != cb.needs_roll(*CONDITIONS[c]))
-        assert task.distance(X, np.array([other]))[0] == pytest.approx(np.sqrt(2) * task.geometry.point_offset)
+        assert task.distance(X, np.array([other]))[0] == pytest.approx(np.sqrt(2) * cb.GEOMETRY.point_offset)
         assert not task.success(X, np.array([other]))[0]
     assert task.success_threshold == cb.SUCCESS_TOLERANCE
     # both points must be within the tolerance: one far point fails
     X = np.zeros((1, 100, 26))
-    X[0, -1, 14:20] = task.point_target(0) + np.array([0, 0, 0, 0.0, 0.06, 0.0])
+    X[0, -1, 14:20] = task.targets[0] + np.array([0, 0, 0, 0.0, 0.06, 0.0])
     assert task.distance(X, np.array([0]))[0] == pytest.approx(0.06)
 
 
@@ -385,12 +397,12 @@ def test_cost_structure(task):
         assert isinstance(cost, CostSum) and len(cost.terms) == 3
         running, final, action = cost.terms
         assert isinstance(running, PointCost) and isinstance(final, PointCost) and isinstance(action, ActionCost)
-        np.testing.assert_array_equal(running.target, task.point_target(c))
-        assert running.points_key == "object_points" and running.jacobian_key == "object_points_jacobian"
+        np.testing.assert_array_equal(running.target, task.targets[c])
+        assert running.points_key == "points" and running.jacobian_key == "points_jacobian"
         assert (final.ramp.kind, running.ramp.kind) == ("final_only", "constant")
-        np.testing.assert_allclose(action.weights, task.cost_config.action_weights)
+        np.testing.assert_allclose(action.weights, cb.CubbyCostConfig().action_weights)
     # the target centre is behind the front wall, inside the cubby
-    g = task.geometry
+    g = cb.GEOMETRY
     centre = g.target_center()
     assert centre[0] > g.slot_center[0] + g.front_thickness + 0.5 * g.plate_size[0]
 
@@ -409,9 +421,9 @@ def test_cost_gradient_matches_finite_differences(task):
             eps = 1e-6
             values = []
             for sgn in (1.0, -1.0):
-                pts = extras["object_points"].copy()
+                pts = extras["points"].copy()
                 pts[0, t] = site_positions(task.models[b], X[0, t, :7] + sgn * eps * dq, cb.POINT_SITES)
-                values.append(cost.evaluate(X, U, {**extras, "object_points": pts}).l[0, t])
+                values.append(cost.evaluate(X, U, {**extras, "points": pts}).l[0, t])
             fd = (values[0] - values[1]) / (2 * eps)
             np.testing.assert_allclose(e.lx[0, t, :7] @ dq, fd, rtol=1e-5, atol=1e-7)
 
@@ -421,17 +433,17 @@ def test_bad_inputs(task):
         CubbyTask(initial_qpos=np.zeros(6))
     with pytest.raises(ValueError, match="initial_action_var"):
         CubbyTask(initial_action_var=0.0)
-    with pytest.raises(ValueError, match="no field 'slot_hight'"):
+    with pytest.raises(ValueError, match="geometry.slot_hight is not a known key"):
         CubbyTask(geometry={"slot_hight": 0.1})
     with pytest.raises(ValueError, match="geometry.slot_center"):
         CubbyTask(geometry={"slot_center": [0.8, 0.0]})
-    with pytest.raises(ValueError, match="bottle_roll must be"):
+    with pytest.raises(ValueError, match="geometry.bottle_roll must be"):
         CubbyTask(geometry={"bottle_roll": 45.0})
-    with pytest.raises(ValueError, match="mouth_depth must be >= 0"):
+    with pytest.raises(ValueError, match="geometry.mouth_depth must be a finite number >= 0"):
         CubbyTask(geometry={"mouth_depth": -0.1})
-    with pytest.raises(ValueError, match="mouth_width < mouth_length"):
+    with pytest.raises(ValueError, match="geometry.mouth_width must be in .0, mouth_length."):
         CubbyTask(geometry={"mouth_width": 0.3})
-    with pytest.raises(ValueError, match="conditions must be"):
+    with pytest.raises(ValueError, match="task_options.conditions must be"):
         CubbyTask(conditions=[["cup", "horizontal"]])
     with pytest.raises(ValueError):
         task.initial_state(4)
@@ -476,7 +488,6 @@ def test_env_episode():
 def test_gym_make_after_register():
     import memgps  # noqa: F401  (registers the envs)
 
-    cb.register_envs()
     env = gym.make("memgps/Cubby-v0")
     obs, _ = env.reset(seed=1, options={"condition": 1})
     np.testing.assert_array_equal(obs[26:], [-1.0, 1.0])
@@ -540,8 +551,12 @@ def test_random_condition_sets_move_the_cubby_across_the_approach():
         assert np.linalg.norm(centre[1:] - np.array(cb.GEOMETRY.slot_center[1:])) <= 0.03 + 1e-4
         centres.append(centre)
     assert np.ptp(np.array(centres)[:, 1:], axis=0).min() > 0.01  # they do move
-    task = CubbyTask(**random_task_options("cubby", 0))
-    assert np.allclose(task.geometry.target_center(), np.array(task.geometry.slot_center) + [0.10, 0, 0])
+    options = random_task_options("cubby", 0)
+    task = CubbyTask(**options)
+    centre = np.array(options["geometry"]["slot_center"])
+    np.testing.assert_allclose(task.landmarks()["slot"][0], centre)
+    np.testing.assert_allclose(task.landmarks()["target"][0], centre + [0.10, 0, 0])
+    np.testing.assert_allclose(0.5 * (task.targets[:, :3] + task.targets[:, 3:]), np.broadcast_to(centre + [0.10, 0, 0], (M, 3)))
 
 
 # --------------------------------------------------------------------------- #

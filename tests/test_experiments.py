@@ -110,7 +110,7 @@ def test_config_errors_name_the_field():
         resolve({"method": "gru"})
     with pytest.raises(ConfigError, match="unknown task 'nav3d'"):
         resolve({"task": "nav3d"})
-    with pytest.raises(ConfigError, match="bad task_options for task 'nav2d'"):
+    with pytest.raises(ConfigError, match="task 'nav2d': task_options.startz is not a known key; did you mean 'starts'"):
         runner.build_task("nav2d", {"startz": [[1, 1]]})
 
 

@@ -4,6 +4,7 @@ Jacobians against mj_jacSite, the Gymnasium env, the CLI, a smoke run."""
 from __future__ import annotations
 
 from memgps.tasks import mujoco_task as mt  # first: it picks MUJOCO_GL before mujoco loads
+from memgps.tasks import task_file  # noqa: E402
 
 import re  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -13,9 +14,17 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from memgps.errors import ConfigError  # noqa: E402
 from memgps.experiments.cli import main  # noqa: E402
 from memgps.experiments.config import resolve  # noqa: E402
 from memgps.tasks.base import rollout  # noqa: E402
+
+ENV_ID = "memgps/MujocoTask-v0"
+
+
+def load(path) -> mt.MujocoTask:
+    """The task of a task file (what the registered task ``mujoco`` builds)."""
+    return task_file.build(task_file.TaskFileOptions(file=str(path)))
 
 ROOT = Path(__file__).resolve().parents[1]
 REACHER = ROOT / "examples" / "reacher_cue.toml"
@@ -23,7 +32,7 @@ REACHER = ROOT / "examples" / "reacher_cue.toml"
 
 @pytest.fixture(scope="module")
 def task() -> mt.MujocoTask:
-    return mt.MujocoTask(REACHER)
+    return load(REACHER)
 
 
 def variant(tmp_path: Path, old: str, new: str, count: int = 1) -> Path:
@@ -46,10 +55,10 @@ def variant(tmp_path: Path, old: str, new: str, count: int = 1) -> Path:
         ('body = "fingertip"', 'body = "fingertop"', r"model\.sites\[0\]\.body names body 'fingertop'"),
         ('joints = ["joint0", "joint1"]      #', 'joints = ["joint0", "joint9"]  #', r"model\.joints\[1\] names joint 'joint9'"),
         ('env = "Reacher-v5"', 'env = "Reacher-v55"', r"model\.env is 'Reacher-v55', not a registered Gymnasium env; did you mean"),
-        ("horizon = 40", "horizon = 1", r"time\.horizon must be >= 2"),
-        ("threshold = 0.02", "threshold = -1.0", r"metric\.threshold must be > 0"),
+        ("horizon = 40", "horizon = 1", r"time\.horizon must be an integer >= 2; got 1"),
+        ("threshold = 0.02", "threshold = -1.0", r"metric\.threshold must be a finite number > 0; got -1.0"),
         ('site = "tip"\nthreshold', 'site = "elbow"\nthreshold', r"metric\.site is 'elbow', not one of state\.sites"),
-        ("cue = [0.106, 0.106]", "cue = [0.106]", r"conditions\[\*\]\.cue must have the same length \(>= 1\) in every condition; got lengths \[1, 2, 2, 2\]"),
+        ("cue = [0.106, 0.106]", "cue = [0.106]", r"conditions\[\*\]\.cue must have the same length in every condition; got lengths \[1, 2, 2, 2\]"),
         ("qpos = [0.0, 0.0, 0.106, 0.106]", "qpos = [0.0, 0.106, 0.106]", r"conditions\[0\]\.qpos must have 4 entries"),
         ('cue = "first_step"', 'cue = "sometimes"', r"observation\.cue must be one of 'first_step', 'always'"),
         ('state = ["qpos"', 'state = ["qpso"', r"observation\.state\[0\] names state entry 'qpso'.*did you mean 'qpos'"),
@@ -63,20 +72,20 @@ def variant(tmp_path: Path, old: str, new: str, count: int = 1) -> Path:
     ],
 )
 def test_errors_name_the_key(tmp_path, old, new, message):
-    with pytest.raises(mt.TaskFileError, match=message):
-        mt.MujocoTask(variant(tmp_path, old, new))
+    with pytest.raises(ConfigError, match=message):
+        load(variant(tmp_path, old, new))
 
 
 def test_missing_sections_and_files(tmp_path):
     path = tmp_path / "t.toml"
     path.write_text('name = "x"\n')
-    with pytest.raises(mt.TaskFileError, match=r"model is missing"):
-        mt.MujocoTask(path)
-    with pytest.raises(mt.TaskFileError, match=r"does not exist"):
-        mt.MujocoTask(tmp_path / "nope.toml")
+    with pytest.raises(ConfigError, match=r"model is missing"):
+        load(path)
+    with pytest.raises(ConfigError, match=r"does not exist"):
+        load(tmp_path / "nope.toml")
     bad = variant(tmp_path, 'env = "Reacher-v5"', 'file = "missing.xml"')
-    with pytest.raises(mt.TaskFileError, match=r"model\.file is 'missing\.xml'; no such file"):
-        mt.MujocoTask(bad)
+    with pytest.raises(ConfigError, match=r"model\.file is 'missing\.xml'; no such file"):
+        load(bad)
 
 
 def test_cli_error_is_clear(tmp_path, capsys):
@@ -151,7 +160,7 @@ def test_cost_and_metric(task):
 def test_observation_selection_and_cue_always(tmp_path):
     path = variant(tmp_path, 'state = ["qpos", "qvel", "pos:tip", "vel:tip"]\ncue = "first_step"',
                    'state = ["pos:tip", "qvel:joint1"]\ncue = "always"')
-    task = mt.MujocoTask(path)
+    task = load(path)
     assert task.obs_dim == 4 + 2
     r = rollout(task, np.arange(4), lambda t, x, o: np.full((4, 2), 0.2))
     np.testing.assert_allclose(r.observations[:, :, :3], r.states[:, :, 4:7])
@@ -163,7 +172,7 @@ def test_model_edits_per_condition(tmp_path):
     """A per-condition body edit makes one model variant per condition."""
     path = variant(tmp_path, "targets = { tip = { body = \"target\" } }",
                    "body_pos = { target = [0.2, 0.0, 0.01] }\ntargets = { tip = { body = \"target\", offset = [0.0, 0.0, 0.0] } }")
-    task = mt.MujocoTask(path)
+    task = load(path)
     assert len(task.models) == 4
     np.testing.assert_allclose(task.models[0].body("target").pos, [0.2, 0.0, 0.01])
     # target = body pos + slide displacement (qpos - ref): (0.2 + 0.106 - 0.1, 0 + 0.106 + 0.1)
@@ -177,7 +186,7 @@ def test_model_edits_per_condition(tmp_path):
 def test_gymnasium_env(task):
     from gymnasium.utils.env_checker import check_env
 
-    env = gym.make(mt.ENV_ID, task_file=str(REACHER))
+    env = gym.make(ENV_ID, file=str(REACHER))
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=0, options={"condition": 2})
     assert obs.shape == (12,) and info["condition"] == 2
@@ -189,7 +198,7 @@ def test_gymnasium_env(task):
 
 
 def test_render(tmp_path):
-    env = gym.make(mt.ENV_ID, task_file=str(REACHER), render_mode="rgb_array")
+    env = gym.make(ENV_ID, file=str(REACHER), render_mode="rgb_array")
     env.reset(seed=0, options={"condition": 0})
     try:
         image = env.render()
@@ -224,9 +233,9 @@ PEG_FILE = ROOT / "examples" / "peg_sort.toml"
 
 def test_peg_sort_file_is_the_python_task():
     """Bit for bit: x_0, targets, teachers, rollouts, cost expansions, metric."""
-    from memgps.tasks.peg_sort import PegSortTask
+    from memgps.tasks.registry import build_task
 
-    a, b = PegSortTask(), mt.MujocoTask(PEG_FILE)
+    a, b = build_task("peg_sort"), load(PEG_FILE)
     assert (b.state_dim, b.obs_dim, b.action_dim, b.horizon, b.dt) == (a.state_dim, a.obs_dim, a.action_dim, a.horizon, a.dt)
     np.testing.assert_array_equal(a.action_low, b.action_low)
     rng = np.random.default_rng(0)
@@ -235,18 +244,16 @@ def test_peg_sort_file_is_the_python_task():
     rb = rollout(b, np.arange(2), lambda t, x, o: U[t])
     np.testing.assert_array_equal(ra.states, rb.states)
     np.testing.assert_array_equal(ra.observations, rb.observations)
-    np.testing.assert_array_equal(ra.extras["peg_points_jacobian"], rb.extras["points_jacobian"])
+    np.testing.assert_array_equal(ra.extras["points_jacobian"], rb.extras["points_jacobian"])
     np.testing.assert_array_equal(a.distance(ra.states, ra.conditions), b.distance(rb.states, rb.conditions))
     assert a.success_threshold == b.success_threshold
     for m in range(2):
         np.testing.assert_array_equal(a.initial_state(m), b.initial_state(m))
-        np.testing.assert_array_equal(a.point_target(m), b.targets[m])
+        np.testing.assert_array_equal(a.targets[m], b.targets[m])
         ka, kb = a.initial_controller(m), b.initial_controller(m)
         np.testing.assert_array_equal(ka.K, kb.K)
         np.testing.assert_array_equal(ka.k, kb.k)
-        ea = a.cost(m).evaluate(ra.states[m: m + 1], ra.actions[m: m + 1],
-                                {"peg_points": ra.extras["peg_points"][m: m + 1],
-                                 "peg_points_jacobian": ra.extras["peg_points_jacobian"][m: m + 1]})
+        ea = a.cost(m).evaluate(ra.states[m: m + 1], ra.actions[m: m + 1], {k: v[m: m + 1] for k, v in ra.extras.items()})
         eb = b.cost(m).evaluate(rb.states[m: m + 1], rb.actions[m: m + 1], {k: v[m: m + 1] for k, v in rb.extras.items()})
         for f in ("l", "lx", "lu", "lxx", "luu", "lux"):
             np.testing.assert_array_equal(getattr(ea, f), getattr(eb, f))

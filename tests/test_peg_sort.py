@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import warnings
 
-from memgps.tasks import peg_sort as ps  # first: it picks MUJOCO_GL before mujoco loads
+from memgps.tasks import arm, peg_sort as ps  # first: it picks MUJOCO_GL before mujoco loads
 
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
@@ -16,26 +16,31 @@ from conftest import strict_check_env  # noqa: E402
 
 from memgps.core.costs import ActionCost, CostSum, PointCost  # noqa: E402
 from memgps.tasks.base import rollout  # noqa: E402
-from memgps.tasks.peg_sort import (  # noqa: E402
-    HOLE_DEPTH,
-    PR2_GAINS,
-    PegSortCostConfig,
-    PegSortEnv,
-    PegSortTask,
-    register_envs,
-)
+from memgps.tasks.env import make_env  # noqa: E402
+from memgps.tasks.mujoco_task import MujocoTask  # noqa: E402
+from memgps.tasks.peg_sort import HOLE_DEPTH, PR2_GAINS, PegSortCostConfig  # noqa: E402
+from memgps.tasks.registry import build_task, register_envs  # noqa: E402
 
 MOVED_HOLES = np.array([[0.70, 0.30, -0.55], [0.80, -0.20, -0.50]])
 
 
-@pytest.fixture(scope="module")
-def task() -> PegSortTask:
-    return PegSortTask()
+def peg(**options) -> MujocoTask:
+    """The peg_sort task with these task options (the cue of each condition is its hole)."""
+    return build_task("peg_sort", options)
+
+
+def PegSortEnv(**kwargs):
+    return make_env("peg_sort", **kwargs)
 
 
 @pytest.fixture(scope="module")
-def moved_task() -> PegSortTask:
-    return PegSortTask(hole_positions=MOVED_HOLES)
+def task() -> MujocoTask:
+    return peg()
+
+
+@pytest.fixture(scope="module")
+def moved_task() -> MujocoTask:
+    return peg(hole_positions=MOVED_HOLES)
 
 
 # --------------------------------------------------------------------------- #
@@ -45,19 +50,19 @@ def vertical_peg(bottom: np.ndarray) -> np.ndarray:
     return np.concatenate([bottom, bottom + [0.0, 0.0, ps.PEG_LENGTH]])
 
 
-def joint_reference(task: PegSortTask, goal: np.ndarray, clearance: float = 0.06) -> np.ndarray:
+def joint_reference(task: MujocoTask, goal: np.ndarray, clearance: float = 0.06) -> np.ndarray:
     """(T, 7) joint angles moving the (vertical) peg bottom from its start over
     ``goal`` (at ``clearance`` above the socket rims) and then down to ``goal``."""
     T = task.horizon
     start = task.initial_state(0)[ps.BOTTOM]
-    rim = task.hole_positions[:, 2].max() + HOLE_DEPTH
+    rim = task.cues[:, 2].max() + HOLE_DEPTH
     above = np.array([goal[0], goal[1], max(rim + clearance, start[2])])
     t = np.arange(T)
     a = min_jerk((t - 1) / 45.0)[:, None]
     b = min_jerk((t - 50) / 35.0)[:, None]
     path = start + a * (above - start) + b * (goal - above)
     qs = np.empty((T, 7))
-    q = task.initial_qpos.copy()
+    q = task.initial_qpos[0].copy()
     for k in range(T):
         q, err = solve_ik(task.model, vertical_peg(path[k]), q, ps.PEG_SITES)
         assert err < 1e-6, f"goal {goal} is out of reach at step {k} (IK error {err:.2e})"
@@ -132,11 +137,11 @@ def test_jacobian_matches_mujoco_and_finite_differences(task):
     m = task.model
     d = mujoco.MjData(m)
     for _ in range(3):
-        q = task.initial_qpos + 0.3 * rng.standard_normal(7)
-        t = PegSortTask(initial_qpos=q)
+        q = task.initial_qpos[0] + 0.3 * rng.standard_normal(7)
+        t = peg(initial_qpos=q)
         system = t.make_system(1)
         system.reset(np.zeros(1, dtype=int))
-        J = system.extras()["peg_points_jacobian"][0]
+        J = system.extras()["points_jacobian"][0]
         assert J.shape == (6, 26)
         assert np.all(J[:, 7:] == 0.0)
         # against MuJoCo's site Jacobians
@@ -148,7 +153,7 @@ def test_jacobian_matches_mujoco_and_finite_differences(task):
             mujoco.mj_jacSite(m, d, jp, None, m.site(site).id)
             np.testing.assert_allclose(J[3 * k : 3 * k + 3, :7], jp, atol=1e-12)
         # the points move as the Jacobian predicts
-        p = system.extras()["peg_points"][0]
+        p = system.extras()["points"][0]
         np.testing.assert_allclose(p, site_positions(m, q, ps.PEG_SITES), atol=1e-12)
         dq = 1e-6 * rng.standard_normal(7)
         dp = site_positions(m, q + dq, ps.PEG_SITES) - site_positions(m, q, ps.PEG_SITES)
@@ -176,10 +181,10 @@ def test_state_layout_and_point_velocities(task):
     r = rollout(task, np.array([0, 1]), gaussian_torques(0, 2))
     X = r.states
     np.testing.assert_array_equal(X[:, 0], np.broadcast_to(task.initial_state(0), (2, 26)))
-    np.testing.assert_array_equal(X[:, :, 14:20], r.extras["peg_points"])
+    np.testing.assert_array_equal(X[:, :, 14:20], r.extras["points"])
     np.testing.assert_allclose(X[:, 1:, 20:26], np.diff(X[:, :, 14:20], axis=1) / task.dt, atol=1e-12)
     np.testing.assert_array_equal(X[:, 0, 20:26], 0.0)
-    assert r.extras["peg_points_jacobian"].shape == (2, 100, 6, 26)
+    assert r.extras["points_jacobian"].shape == (2, 100, 6, 26)
     np.testing.assert_allclose(np.linalg.norm(X[:, :, 17:20] - X[:, :, 14:17], axis=-1), ps.PEG_LENGTH, atol=1e-9)
 
 
@@ -187,7 +192,7 @@ def test_observation_cue_only_at_first_step(task):
     r = rollout(task, np.array([0, 1, 1]), gaussian_torques(1, 3))
     O = r.observations
     np.testing.assert_array_equal(O[:, :, :26], r.states)
-    np.testing.assert_array_equal(O[:, 0, 26:], task.hole_positions[[0, 1, 1]])
+    np.testing.assert_array_equal(O[:, 0, 26:], task.cues[[0, 1, 1]])
     np.testing.assert_array_equal(O[:, 1:, 26:], 0.0)
 
 
@@ -196,7 +201,7 @@ def test_determinism(task):
     b = rollout(task, np.array([0, 1, 0, 1]), gaussian_torques(7, 4))
     c = rollout(task, np.array([0, 1, 0, 1]), gaussian_torques(8, 4))
     np.testing.assert_array_equal(a.states, b.states)
-    np.testing.assert_array_equal(a.extras["peg_points_jacobian"], b.extras["peg_points_jacobian"])
+    np.testing.assert_array_equal(a.extras["points_jacobian"], b.extras["points_jacobian"])
     assert not np.array_equal(a.states, c.states)
 
 
@@ -207,7 +212,7 @@ def test_batched_equals_sequential_mjdata(task, nthread):
     rng = np.random.default_rng(11)
     U = 2.0 * PR2_GAINS * rng.standard_normal((B, T, 7))
     U[0] *= 40.0  # saturates: the clipping must agree as well
-    system = ps.PegSortSystem(task.model, B, task.initial_qpos, task.hole_positions, nthread=nthread)
+    system = MujocoTask(ps.spec(), nthread=nthread).make_system(B)
     system.reset(np.arange(B) % 2)
     X = np.empty((B, T, 26))
     for t in range(T):
@@ -216,7 +221,7 @@ def test_batched_equals_sequential_mjdata(task, nthread):
     m = task.model
     for b in range(B):
         d = mujoco.MjData(m)
-        d.qpos[:] = task.initial_qpos
+        d.qpos[:] = task.initial_qpos[0]
         mujoco.mj_kinematics(m, d)
         for t in range(T):
             np.testing.assert_array_equal(X[b, t, :7], d.qpos)
@@ -225,7 +230,7 @@ def test_batched_equals_sequential_mjdata(task, nthread):
                 X[b, t, 14:20], np.concatenate([d.site("peg_bottom").xpos, d.site("peg_top").xpos]), atol=1e-15
             )
             d.ctrl[:] = 0.0 if t == 0 else np.clip(U[b, t], task.action_low, task.action_high)
-            mujoco.mj_step(m, d, nstep=ps.SUBSTEPS)
+            mujoco.mj_step(m, d, nstep=arm.SUBSTEPS)
             mujoco.mj_kinematics(m, d)
     assert np.abs(X[:, -1, :7] - X[:, 0, :7]).max() > 0.05  # it did move
 
@@ -249,7 +254,7 @@ def test_bang_bang_torques_stay_stable(task):
 
 def test_divergence_is_reported(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo logs the divergence to ./MUJOCO_LOG.TXT
-    t = PegSortTask()
+    t = peg()
     t.model.actuator_ctrlrange[:] = [-1e5, 1e5]  # before the batch copies the model
     system = t.make_system(2)
     system.reset(np.array([0, 1]))
@@ -260,7 +265,7 @@ def test_divergence_is_reported(tmp_path, monkeypatch):
                 system.step(k, np.full((2, 7), 1e5) * (-1) ** k)
     system.reset(np.array([0, 1]))  # usable again
     system.step(0, np.zeros((2, 7)))
-    np.testing.assert_array_equal(system.state()[:, :7], np.broadcast_to(t.initial_qpos, (2, 7)))
+    np.testing.assert_array_equal(system.state()[:, :7], np.broadcast_to(t.initial_qpos[0], (2, 7)))
 
 
 def test_bad_inputs(task):
@@ -275,16 +280,16 @@ def test_bad_inputs(task):
     with pytest.raises(ValueError):
         system.step(1, np.full((2, 7), np.nan))
     with pytest.raises(ValueError):
-        PegSortTask(hole_positions=[[0.7, 0.2, -0.5]])
+        peg(hole_positions=[[0.7, 0.2, -0.5]])
     with pytest.raises(ValueError, match="overlap"):
-        PegSortTask(hole_positions=[[0.7, 0.1, -0.5], [0.7, -0.1, -0.5]])
-    with pytest.raises(ValueError):
-        PegSortTask(initial_qpos=np.zeros(6))
+        peg(hole_positions=[[0.7, 0.1, -0.5], [0.7, -0.1, -0.5]])
+    with pytest.raises(ValueError, match="initial_qpos must have 7 entries"):
+        peg(initial_qpos=np.zeros(6))
     with pytest.raises(ValueError):
         task.initial_state(2)
-    for bad in (0.0, float("inf"), True):  # the arm tasks' one check (arm.TwoPointArmTask)
-        with pytest.raises(ValueError, match="initial_action_var"):
-            PegSortTask(initial_action_var=bad)
+    for bad in (0.0, float("inf"), True):
+        with pytest.raises(ValueError, match="task_options.initial_action_var"):
+            peg(initial_action_var=bad)
     with pytest.raises(ValueError, match="offscreen"):
         PegSortEnv(render_mode="rgb_array", width=1920, height=1080)
 
@@ -293,21 +298,21 @@ def test_bad_inputs(task):
 # Hole positions, metric, and physical solvability
 # --------------------------------------------------------------------------- #
 def test_default_holes_and_reach(task):
-    np.testing.assert_allclose(task.hole_positions, [[0.75, 0.25, -0.52], [0.75, -0.25, -0.52]])
+    np.testing.assert_allclose(task.cues, [[0.75, 0.25, -0.52], [0.75, -0.25, -0.52]])
     start = task.initial_state(0)[ps.BOTTOM]
-    for h in task.hole_positions:
+    for h in task.cues:
         assert 0.3 <= np.linalg.norm(h - start) <= 0.5
     # the peg starts vertical, above the socket rims
     x0 = task.initial_state(0)
     np.testing.assert_allclose(x0[17:20] - x0[14:17], [0, 0, ps.PEG_LENGTH], atol=1e-3)
-    assert x0[16] > task.hole_positions[:, 2].max() + HOLE_DEPTH + 0.05
+    assert x0[16] > task.cues[:, 2].max() + HOLE_DEPTH + 0.05
 
 
 def test_hole_positions_move_the_geometry(moved_task):
     m = moved_task.model
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
-    np.testing.assert_allclose(moved_task.hole_positions, MOVED_HOLES)
+    np.testing.assert_allclose(moved_task.cues, MOVED_HOLES)
     for name, h in zip(ps.HOLE_BODIES, MOVED_HOLES):
         np.testing.assert_allclose(d.site(f"{name}_bottom").xpos, h, atol=1e-12)
         floor = d.geom(f"{name}_floor")
@@ -315,17 +320,17 @@ def test_hole_positions_move_the_geometry(moved_task):
     table_top = d.geom("table_top").xpos[2] + m.geom("table_top").size[2]
     assert table_top == pytest.approx(MOVED_HOLES[:, 2].min() - 2 * m.geom("hole_left_floor").size[2])
     # the cue and the cost follow the holes
-    np.testing.assert_array_equal(moved_task.make_system(1).hole_positions, MOVED_HOLES)
-    np.testing.assert_allclose(moved_task.point_target(1), np.concatenate([MOVED_HOLES[1], MOVED_HOLES[1] + [0, 0, 0.3]]))
+    np.testing.assert_array_equal(moved_task.make_system(1).cues, MOVED_HOLES)
+    np.testing.assert_allclose(moved_task.targets[1], np.concatenate([MOVED_HOLES[1], MOVED_HOLES[1] + [0, 0, 0.3]]))
 
 
 @pytest.mark.parametrize("which", ["default", "moved"])
 def test_metric_is_zero_with_peg_at_hole_bottom(task, moved_task, which):
     t0 = task if which == "default" else moved_task
     for c in range(2):
-        q, err = solve_ik(t0.model, t0.point_target(c), t0.initial_qpos, ps.PEG_SITES)
+        q, err = solve_ik(t0.model, t0.targets[c], t0.initial_qpos[0], ps.PEG_SITES)
         assert err < 1e-8
-        placed = PegSortTask(hole_positions=t0.hole_positions, initial_qpos=q)
+        placed = peg(hole_positions=t0.cues, initial_qpos=q)
         X = np.broadcast_to(placed.initial_state(c), (1, 100, 26))
         assert t0.distance(X, np.array([c]))[0] < 1e-8
         assert t0.success(X, np.array([c]))[0]
@@ -340,7 +345,7 @@ def test_hand_made_controller_inserts_the_peg(task, moved_task, which):
     """A joint PD tracking an IK path puts the peg into each hole: the task is
     physically solvable, and the holes are where the metric says."""
     t0 = task if which == "default" else moved_task
-    goals = t0.hole_positions + [0.0, 0.0, 0.005]
+    goals = t0.cues + [0.0, 0.0, 0.005]
     qref = np.stack([joint_reference(t0, g) for g in goals])
     X = track_joints(t0, qref, np.arange(len(qref)) % t0.num_conditions)
     conds = np.array([0, 1])
@@ -348,16 +353,16 @@ def test_hand_made_controller_inserts_the_peg(task, moved_task, which):
     assert np.all(dist < 0.02), dist
     assert np.all(t0.success(X, conds))
     bottom = X[:, -1, ps.BOTTOM]
-    inside = np.abs(bottom[:, :2] - t0.hole_positions[:, :2]).max(axis=1) < ps.HOLE_HALF_WIDTH
-    below_rim = bottom[:, 2] < t0.hole_positions[:, 2] + HOLE_DEPTH - 0.05
+    inside = np.abs(bottom[:, :2] - t0.cues[:, :2]).max(axis=1) < ps.HOLE_HALF_WIDTH
+    below_rim = bottom[:, 2] < t0.cues[:, 2] + HOLE_DEPTH - 0.05
     assert np.all(inside & below_rim)
-    assert np.all(bottom[:, 2] > t0.hole_positions[:, 2] - 0.005)  # resting on, not through, the floor
+    assert np.all(bottom[:, 2] > t0.cues[:, 2] - 0.005)  # resting on, not through, the floor
 
 
 def test_walls_and_table_are_solid(task):
     """Aimed at the hole bottom height but into a socket wall, or at the table
     between the sockets, the peg is stopped on top and the metric says failure."""
-    h = task.hole_positions
+    h = task.cues
     into_wall = h[0] + [0.0, 0.095, 0.0]  # under the outer wall of the left socket
     on_table = np.array([h[0, 0], 0.0, h[0, 2]])  # between the sockets, at the hole-bottom height
     qref = np.stack([joint_reference(task, into_wall), joint_reference(task, on_table)])
@@ -393,8 +398,8 @@ def test_initial_controller_holds_the_start_pose(task):
 
 def test_landmarks(task):
     marks = task.landmarks()
-    np.testing.assert_array_equal(marks["hole_left"], task.hole_positions[:1])
-    np.testing.assert_array_equal(marks["hole_right"], task.hole_positions[1:])
+    np.testing.assert_array_equal(marks["hole_left"], task.cues[:1])
+    np.testing.assert_array_equal(marks["hole_right"], task.cues[1:])
     np.testing.assert_allclose(marks["start"][0], task.initial_state(0)[14:17])
 
 
@@ -412,10 +417,11 @@ def test_cost_structure_defaults(task):
     assert (final.penalty.kind, final.penalty.l2, final.penalty.l1, final.penalty.alpha) == ("logl2", 0.0, 1.0, 1e-5)
     assert (final.ramp.kind, final.ramp.final_multiplier) == ("final_only", 10.0)
     np.testing.assert_allclose(action.weights, 1e-3 / PR2_GAINS)
-    assert running.points_key == "peg_points" and running.jacobian_key == "peg_points_jacobian"
+    assert running.points_key == "points" and running.jacobian_key == "points_jacobian"
     np.testing.assert_allclose(running.target, [0.75, 0.25, -0.52, 0.75, 0.25, -0.22])
     # overridable
-    t2 = PegSortTask(cost_config=PegSortCostConfig(l2=3.0, action_weights=(1.0,) * 7))
+    t2 = peg(cost_config=PegSortCostConfig(l2=3.0, action_weights=(1.0,) * 7))
+    assert peg(cost_config={"l2": 3.0}).cost(1).terms[0].penalty.l2 == 3.0  # a table in TOML
     assert t2.cost(1).terms[0].penalty.l2 == 3.0
     np.testing.assert_array_equal(t2.cost(1).terms[2].weights, np.ones(7))
 
@@ -437,9 +443,9 @@ def test_cost_on_rollout_is_finite_and_its_gradient_matches_finite_differences(t
             eps = 1e-6
             values = []
             for sgn in (1.0, -1.0):
-                pts = extras["peg_points"].copy()
+                pts = extras["points"].copy()
                 pts[0, t] = site_positions(m, X[0, t, :7] + sgn * eps * dq, ps.PEG_SITES)
-                values.append(cost.evaluate(X, U, {**extras, "peg_points": pts}).l[0, t])
+                values.append(cost.evaluate(X, U, {**extras, "points": pts}).l[0, t])
             fd = (values[0] - values[1]) / (2 * eps)
             np.testing.assert_allclose(e.lx[0, t, :7] @ dq, fd, rtol=1e-5, atol=1e-7)
 
@@ -447,7 +453,7 @@ def test_cost_on_rollout_is_finite_and_its_gradient_matches_finite_differences(t
 def test_distance_is_at_the_last_step(task):
     X = np.zeros((2, 100, 26))
     X[:, :, 14:17] = 5.0  # far away except at the end
-    X[:, -1, 14:17] = task.hole_positions + [0.0, 0.0, 0.05]
+    X[:, -1, 14:17] = task.cues + [0.0, 0.0, 0.05]
     np.testing.assert_allclose(task.distance(X, np.array([0, 1])), 0.05)
     assert task.success_threshold == HOLE_DEPTH
 
@@ -467,7 +473,7 @@ def test_env_episode_and_reward():
     env = PegSortEnv()
     obs, info = env.reset(seed=0, options={"condition": 1})
     assert obs.shape == (29,) and obs.dtype == np.float64
-    np.testing.assert_array_equal(obs[26:], env.unwrapped.task.hole_positions[1])
+    np.testing.assert_array_equal(obs[26:], env.unwrapped.task.cues[1])
     assert env.action_space.shape == (7,)
     np.testing.assert_array_equal(env.action_space.high, env.unwrapped.task.action_high)
     rng = np.random.default_rng(0)
@@ -520,9 +526,9 @@ def test_rgb_array_rendering_and_check_env():
     # project into the frame, and the pixels there have the right colours
     task = env.unwrapped.task
     m, d = task.model, mujoco.MjData(task.model)
-    d.qpos[:] = task.initial_qpos
+    d.qpos[:] = task.initial_qpos[0]
     mujoco.mj_forward(m, d)
-    h = task.hole_positions
+    h = task.cues
     rim = np.array([0.0975, 0.0, HOLE_DEPTH])  # on top of the +x wall
     peg_mid = d.body("peg").xpos
     keys = np.array([d.body("shoulder_lift_link").xpos, d.body("elbow_flex_link").xpos, peg_mid, h[0] + rim, h[1] + rim])

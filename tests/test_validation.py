@@ -65,12 +65,12 @@ def one_line_error(capsys, argv) -> str:
         ("[trajopt]\nkl_step = inf", "trajopt.kl_step must be a finite number; got inf"),
         ("[trajopt]\neta_min = 1.0\neta_max = 0.5", "trajopt.eta_max must be > eta_min (1.0); got 0.5"),
         ("seed = -1", "seed must be an integer >= 0; got -1"),
-        ('task = "pointmass"\n[task_options]\nhorizon = 0', "task 'pointmass': horizon must be an integer >= 2; got 0"),
-        ('task = "pointmass"\n[task_options]\nhorizon = 1', "task 'pointmass': horizon must be an integer >= 2; got 1"),
-        ('task = "pointmass"\n[task_options]\ndt = -0.05', "task 'pointmass': dt must be a finite number > 0"),
-        ("[task_options]\ndt = 0.0", "task 'nav2d': dt must be a finite number > 0; got 0.0"),
-        ("[task_options]\ndt = -1.0", "task 'nav2d': dt must be a finite number > 0; got -1.0"),
-        ("[task_options]\ndt = nan", "task 'nav2d': dt must be a finite number > 0; got nan"),
+        ('task = "pointmass"\n[task_options]\nhorizon = 0', "task 'pointmass': task_options.horizon must be an integer >= 2; got 0"),
+        ('task = "pointmass"\n[task_options]\nhorizon = 1', "task 'pointmass': task_options.horizon must be an integer >= 2; got 1"),
+        ('task = "pointmass"\n[task_options]\ndt = -0.05', "task 'pointmass': task_options.dt must be a finite number > 0"),
+        ("[task_options]\ndt = 0.0", "task 'nav2d': task_options.dt must be a finite number > 0; got 0.0"),
+        ("[task_options]\ndt = -1.0", "task 'nav2d': task_options.dt must be a finite number > 0; got -1.0"),
+        ("[task_options]\ndt = nan", "task 'nav2d': task_options.dt must be a finite number; got nan"),
     ],
 )
 def test_bad_settings_are_one_line_errors_at_load(capsys, toml_file, toml, message):

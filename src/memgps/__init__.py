@@ -52,22 +52,9 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'memgps' has no attribute {name!r}")
 
 
-def _register_envs() -> None:
-    import gymnasium
-
-    specs = {
-        "memgps/Nav2D-v0": "memgps.tasks.nav2d:Nav2DEnv",
-        "memgps/PegSort-v0": "memgps.tasks.peg_sort:PegSortEnv",
-        "memgps/PointMass-v0": "memgps.tasks.pointmass:PointMassEnv",
-        "memgps/Cubby-v0": "memgps.tasks.cubby:CubbyEnv",
-        "memgps/MujocoTask-v0": "memgps.tasks.mujoco_task:MujocoTaskEnv",  # gym.make(..., task_file=FILE)
-    }
-    for env_id, entry_point in specs.items():
-        if env_id not in gymnasium.registry:
-            gymnasium.register(env_id, entry_point=entry_point)
-
-
 try:  # Registration is by entry-point string: it imports neither torch nor mujoco.
+    from memgps.tasks.registry import register_envs as _register_envs
+
     _register_envs()
 except ImportError:  # pragma: no cover - gymnasium is a hard dependency
     pass

@@ -318,12 +318,14 @@ class Table:
             self.fail(key_path, f"names {what} {name!r}, which the model does not have"
                       f"{close_match_hint(name, names)}; its {plural}: {list(names)}")
 
-    def done(self) -> None:
-        """Fail on the first key that was never read (with the closest read key)."""
+    def done(self, known: Collection[str] = ()) -> None:
+        """Fail on the first key that was never read, naming the closest of
+        the keys read and ``known`` (the keys this table may have)."""
         unknown = [k for k in self.data if k not in self.read]
         if unknown:
             key = unknown[0]
-            hint = close_match_hint(key, sorted(self.read)) or f"; valid keys here: {', '.join(sorted(self.read))}"
+            valid = sorted(self.read | set(known))
+            hint = close_match_hint(key, valid) or f"; valid keys here: {', '.join(valid)}"
             self.fail(self.path(key), f"is not a known key{hint}")
 
 
@@ -332,21 +334,26 @@ class Table:
 # --------------------------------------------------------------------------- #
 def read_dataclass(cls, data: Any, where: str = "", source: str = ""):
     """A ``cls`` (a frozen dataclass) from the table ``data``: unknown keys,
-    values of the wrong type and values its validators reject are
-    :class:`ConfigError` naming the key's path under ``where``. Fields not in
-    ``data`` keep their defaults."""
+    missing required keys, values of the wrong type and values its
+    validators reject are :class:`ConfigError` naming the key's path under
+    ``where``. Fields not in ``data`` keep their defaults."""
     table = Table(data, where, source)
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for f in dataclasses.fields(cls):
-        if f.init and table.has(f.name):
-            kwargs[f.name] = _convert(table, table.get(f.name), hints[f.name], table.path(f.name))
-    table.done()
+        if not f.init:
+            continue
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        if table.has(f.name) or required:
+            kwargs[f.name] = _convert(table, table.get(f.name, required=required), hints[f.name], table.path(f.name))
+    table.done(known=[f.name for f in dataclasses.fields(cls) if f.init])
     try:
         return cls(**kwargs)
     except SettingError as exc:
         table.fail(table.path(exc.name), exc.reason)
-    except ConfigError:
+    except ConfigError as exc:  # a check of the whole table
+        if where:
+            table.fail(where, str(exc))
         raise
     except (TypeError, ValueError) as exc:  # a check written without the validators above
         if where:
@@ -354,16 +361,57 @@ def read_dataclass(cls, data: Any, where: str = "", source: str = ""):
         raise ConfigError(f"{table.source}: {exc}" if table.source else str(exc)) from exc
 
 
+def _fits(value: Any, hint: Any) -> bool:
+    """Whether ``value`` (plain TOML data) is of the kind ``hint`` converts."""
+    origin = typing.get_origin(hint)
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if dataclasses.is_dataclass(hint):
+        return isinstance(value, (Mapping, hint))
+    if origin in (Mapping, dict) or hint in (dict, Mapping):
+        return isinstance(value, Mapping)
+    if origin is tuple or hint is tuple:
+        return isinstance(value, (list, tuple))
+    if origin is Literal or hint is str:
+        return isinstance(value, str)
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return _is_number(value)
+    return hint is Any
+
+
+_KIND = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def _kind(hint: Any) -> str:
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint) or origin in (Mapping, dict):
+        return "a table"
+    if origin is tuple:
+        return "a list"
+    return _KIND.get(hint, "a string" if origin is Literal else str(hint))
+
+
 def _convert(table: Table, value: Any, hint: Any, where: str) -> Any:
-    """``value`` as the type ``hint`` names (see :func:`read_dataclass`)."""
+    """``value`` as the type ``hint`` names (see :func:`read_dataclass`); NumPy
+    arrays and scalars count as the lists and numbers they hold, and an
+    instance of a dataclass hint is taken as it is (options given in Python)."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        value = value.tolist()
     origin = typing.get_origin(hint)
     if dataclasses.is_dataclass(hint):
-        return read_dataclass(hint, value, where, table.source)
+        return value if isinstance(value, hint) else read_dataclass(hint, value, where, table.source)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(hint) if a is not type(None)]
-        if value is None or len(args) != 1:
-            return value
-        return _convert(table, value, args[0], where)
+        if value is None:
+            return None
+        for arg in args:
+            if _fits(value, arg):
+                return _convert(table, value, arg, where)
+        table.fail(where, f"must be {' or '.join(_kind(a) for a in args)}; got {value!r}")
     if origin is Literal:
         allowed = typing.get_args(hint)
         if value not in allowed:
@@ -373,12 +421,16 @@ def _convert(table: Table, value: Any, hint: Any, where: str) -> Any:
         if not isinstance(value, (list, tuple)):
             table.fail(where, f"must be a list; got {value!r}")
         args = typing.get_args(hint)
+        if args and args[-1] is not Ellipsis and len(value) != len(args):
+            table.fail(where, f"must have {len(args)} entries; got {len(value)}")
         item = args[0] if args else Any
         return tuple(_convert(table, v, item, f"{where}[{i}]") for i, v in enumerate(value))
     if origin in (Mapping, dict) or hint in (dict, Mapping):
         if not isinstance(value, Mapping):
             table.fail(where, f"must be a table; got {value!r}")
-        return dict(value)
+        args = typing.get_args(hint)
+        item = args[1] if len(args) == 2 else Any
+        return {k: _convert(table, v, item, _join(where, k)) for k, v in value.items()}
     if hint is bool:
         if not isinstance(value, bool):
             table.fail(where, f"must be true or false; got {value!r}")

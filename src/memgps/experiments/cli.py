@@ -223,7 +223,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from memgps.experiments.reproduce import QUICK_SEEDS, QUICK_TASKS, format_summary, report, run_reproduction, variants_named
     from memgps.experiments.sweep import parse_seeds
-    from memgps.tasks.registry import get_task_spec, reproduction_tasks
+    from memgps.tasks.registry import get_task_entry, reproduction_tasks
 
     out = Path(args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce"))
     if args.report_only:
@@ -236,7 +236,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             return 2
         tasks = args.tasks or list(QUICK_TASKS if args.quick else reproduction_tasks())
         for task in tasks:
-            get_task_spec(task)  # an unknown task is an error naming it, before anything runs
+            get_task_entry(task)  # an unknown task is an error naming it, before anything runs
         summary = run_reproduction(
             tasks=tasks,
             variants=variants_named(args.methods),

@@ -36,6 +36,7 @@ import numpy as np
 from memgps.core.costs import Cost
 from memgps.core.initialization import constant_controller
 from memgps.core.lingauss import LinearGaussianController
+from memgps.settings import require
 
 ActFn = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 """``act(t, x (B, dX), o (B, dO)) -> u (B, dU)``: the controller in a rollout."""
@@ -60,34 +61,21 @@ class Rollout:
     extras: Mapping[str, np.ndarray] = field(default_factory=dict)
 
 
-def as_points(value, name: str, count: int | None = None) -> np.ndarray:
-    """``value`` as planar points ``(n, 2)`` (``count=None``) or one point ``(2,)``
-    (``count=1``), with an error that names the argument."""
-    arr = np.asarray(value, dtype=float)
+def as_points(task, name: str, count: int | None = None) -> np.ndarray:
+    """The field ``name`` of ``task`` as planar points ``(n, 2)`` (``count=None``)
+    or one point ``(2,)`` (``count=1``); :class:`~memgps.settings.SettingError`
+    naming the field otherwise."""
+    value = getattr(task, name)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
     if count == 1:
-        if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-            raise ValueError(f"{name} must be a finite (x, y) position; got {value!r}")
-        return arr
-    if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 1 or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be a non-empty list of finite (x, y) positions; got shape {arr.shape}")
+        require(task, name, arr.shape == (2,) and bool(np.all(np.isfinite(arr))), "a finite (x, y) position")
+    else:
+        require(task, name, arr.ndim == 2 and arr.shape[1] == 2 and len(arr) >= 1 and bool(np.all(np.isfinite(arr))),
+                "a non-empty list of finite (x, y) positions")
     return arr
-
-
-def check_settings(task, *, horizon_min: int = 2, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = ()) -> None:
-    """Validate a task dataclass's scalar settings, with errors that name them:
-    ``horizon`` an integer ``>= horizon_min`` (dynamics are fitted between
-    consecutive steps), the ``positive`` ones finite and ``> 0``, the
-    ``non_negative`` ones finite and ``>= 0``."""
-    horizon = task.horizon
-    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < horizon_min:
-        raise ValueError(f"horizon must be an integer >= {horizon_min}; got {horizon!r}")
-    for names, ok, expected in ((positive, lambda v: v > 0, "> 0"), (non_negative, lambda v: v >= 0, ">= 0")):
-        for name in names:
-            value = getattr(task, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not (
-                np.isfinite(value) and ok(value)
-            ):
-                raise ValueError(f"{name} must be a finite number {expected}; got {value!r}")
 
 
 class BatchedSystem(ABC):

@@ -1,159 +1,57 @@
 r"""Bottle and plate cubby: push the held object through a slot (Zhang et al. 2016).
 
-The paper's second manipulation task. The arm of :mod:`memgps.tasks.arm` holds
-a flat plate or a tall bottle rigidly from the first step and must push it
-through the slot of a cubby -- horizontal or vertical -- and place it at a
-target pose behind the slot. Four conditions: {plate, bottle} x {horizontal,
-vertical}. The policy is told the object and the slot at the first step only.
+The paper's second manipulation task, on memgps's arm (:mod:`memgps.tasks.arm`):
+it holds a flat plate or a tall bottle rigidly from the first step and must
+push it through the slot of a cubby -- horizontal or vertical -- to a target
+pose behind it. Four conditions, {plate, bottle} x {horizontal, vertical}; the
+policy is told the object and the slot at the first step only.
 
-The model (the shared arm, ``assets/arm.xml``, with a scene built here)
-    * **Objects**, held at the same place (their centre ``O`` 0.22 m along the
-      tool axis from the wrist, 0.06 m beyond the tool point) with their axis
-      along the gripper's z: the **plate**, a 0.12 x 0.20 x 0.015 m slab
-      (depth along the tool axis x width x thickness) of 0.35 kg lying flat
-      when the gripper is level, its axis its normal; the **bottle**, a capsule
-      of radius 0.03 and 0.24 m tip to tip, 1.0 kg, standing upright.
-    * **Points**: the sites ``object_bottom`` / ``object_top`` at ``O -/+ 0.10``
-      along the object's axis: on the bottle's axis, on the plate's normal.
-      They sit at the same place in the gripper's frame for both objects, so
-      the state does not say which object is held; only the dynamics do (the
-      bottle is 2.9 times heavier) and the contacts with the cubby.
-    * **Cubby**: a closed box whose front wall (0.03 m thick, its front face at
-      x = 0.85) has a 0.34 x 0.13 m slot centred at (0.85, 0, -0.10). It is
-      open nowhere else, so the only way to the target is through the slot.
-      The interior is 0.30 deep and 0.40 x 0.40 across. The horizontal slot's
-      long side is along y; the vertical cubby is the same body turned 90
-      degrees about x.
-    * **What fits**: the object's cross-section (in the y-z plane) must pass
-      the slot. The flat plate (0.20 x 0.015) and the lying bottle (0.24 x
-      0.06) fit only the horizontal slot, the plate on edge and the upright
-      bottle only the vertical one: the 0.13 m short side is narrower than the
-      plate's width and the bottle's length, and leaves 5.75 cm (plate) and
-      3.5 cm (bottle) on each side when the object is aligned. A roll error of
-      about 36 degrees (plate) or 18 degrees (bottle) jams it.
-    * **So the roll required depends on both** the object and the slot: the
-      plate needs a 90 degree roll (about the tool axis, which the wrist roll
-      provides) for the vertical slot, the bottle for the horizontal slot,
-      none otherwise -- an XOR of the two cue bits.
-    * **The mouth**: in front of the front wall, a 0.10 m deep tunnel (from
-      x = 0.75 to 0.85) whose opening is a cross of two 0.28 x 0.11 m arms,
-      one horizontal, one vertical: the same in every condition. Either
-      object enters it aligned with one arm (to spare on each side: across
-      the arm 2.5 cm for the bottle, 4.75 cm for the plate; along it 2 cm
-      and 4 cm), is stopped at its entrance when rolled about 45 degrees
-      (whichever slot is behind), and cannot turn once inside (the arms
-      are too narrow to turn in and too short to turn the corner into the
-      other). So the slot is
-      felt only at the tunnel's end, where a wrong roll can be fixed only by
-      backing out: the object must be rolled *before* the mouth, which needs
-      the cue. Without the mouth (``geometry.mouth_depth = 0``), the slot's
-      edges turned an object rolled halfway into the slot's orientation, and
-      a feedforward policy solved all four conditions on 6 of 20 seeds.
-    * Collisions: only the object (contype 1, conaffinity 0) against the cubby
-      (class ``collider``); the arm never collides (as in peg_sort), so the
-      gripper may follow the object into the slot. Zero gravity, RK4,
-      0.01 s physics steps, as the arm.
+* The objects (:class:`CubbyGeometry`): the plate a 0.12 x 0.20 x 0.015 m slab
+  of 0.35 kg lying flat, the bottle a capsule of radius 0.03 and 0.24 m of
+  1.0 kg standing upright, both held with their centre ``O`` 0.22 m along the
+  tool axis. The sites ``object_bottom`` / ``object_top`` sit at ``O -/+
+  0.10`` along the object's axis, at the same place in the gripper's frame
+  for both objects: the state does not say which object is held.
+* The cubby: a closed box whose 0.03 m front wall (its face at x = 0.85) has
+  a 0.34 x 0.13 m slot centred at (0.85, 0, -0.10); the vertical cubby is the
+  same body turned 90 degrees about x. The flat plate and the lying bottle
+  fit only the horizontal slot, the plate on edge and the upright bottle only
+  the vertical one, so the roll needed (90 degrees about the tool axis, which
+  the wrist roll gives) is an XOR of the object and the slot
+  (:func:`needs_roll`).
+* The mouth: a 0.10 m deep tunnel in front of the face, open in a cross of
+  two 0.28 x 0.11 m arms (the same in every condition), which an object
+  enters only aligned with an arm and cannot turn in: the object must be
+  rolled before it, which needs the cue.
+* Only the object collides with the cubby; the arm never collides.
+* State (26) the arm tasks' ``[q, qdot, p_bottom, p_top, v_bottom, v_top]``;
+  observation (28) ``[x, cue]``, the cue ``(object, slot)`` at ``t = 0`` (object
+  -1 plate / +1 bottle, slot -1 horizontal / +1 vertical), zeros after.
+* Start: the same for every condition, gripper level, the object's centre at
+  (0.60, 0, -0.10), 0.15 m in front of the mouth.
+* Target: the object's centre at (0.95, 0, -0.10), its axis vertical or
+  rolled; cost: peg_sort's in form (:class:`CubbyCostConfig`).
+* Metric: the larger of the two points' distances to their targets at
+  ``x_{T-1}``; success below 0.05 m.
 
-Conditions (``condition_names()``)
-    0 plate / horizontal (no roll), 1 plate / vertical (roll),
-    2 bottle / horizontal (roll), 3 bottle / vertical (no roll). Each is its
-    own compiled model (object geometry and mass, cubby orientation, target
-    markers), all with one layout, so one :class:`mujoco.batch.Batch` steps
-    any mix of conditions.
-
-Time
-    ``T = 100`` control steps of ``dt = 0.05`` s (5 physics steps each). The
-    action chosen at ``t = 0`` has no physical effect (zero torque), so the
-    arm holds its initial pose until the second time step.
-
-State ``x`` (``dX = 26``), what the teachers and the cost see
-    ``[q (7), qdot (7), p_bottom (3), p_top (3), v_bottom (3), v_top (3)]``,
-    the object points in world coordinates and their finite-difference
-    velocities (zero at ``t = 0``), as peg_sort.
-
-Observation ``o`` (``dO = 28``), what the policy sees
-    ``[x (26), cue (2)]``: at ``t = 0`` the cue is ``(object, slot)`` with
-    object -1 plate / +1 bottle and slot -1 horizontal / +1 vertical; zeros
-    for ``t >= 1``.
-
-Start
-    The same for every condition: gripper level, the object's centre at
-    (0.60, 0, -0.10), on the slot's axis, 0.15 m in front of the mouth (the
-    plate's front edge 0.09 m before it), unrolled; the elbow is then 1.4 mrad
-    from its limit: the start is as far back as the arm allows.
-
-Target and cost (per condition; see :class:`CubbyCostConfig`)
-    The object's centre at (0.95, 0, -0.10), 0.10 m behind the front face
-    (0.07 m behind the wall, so the plate is entirely inside), its axis
-    vertical (no roll) or along -y (the +90 degree roll about +x):
-    ``[O* - 0.1 a, O* + 0.1 a]`` for the two points. The cost is peg_sort's in
-    form: a running :class:`~memgps.core.costs.PointCost` (``logl2``) on the 6
-    point coordinates, a final-only one, and an
-    :class:`~memgps.core.costs.ActionCost` ``1e-3 / PR2_GAINS``; the points
-    are weighted 2 across the approach and 0.25 along it, so that the
-    teachers roll the object before they push it into the mouth.
-
-Metric
-    At the last recorded state ``x_{T-1}``: the larger of the two points'
-    distances to their targets. Success below **0.05 m**: both points within
-    5 cm. A jammed object stays at least 0.13 m (bottle) or 0.16 m (plate)
-    from its target (more if stopped at the mouth), and an object through
-    the slot but with the wrong roll (the other target) is 0.14 m off at
-    both points.
-
-Initial teachers
-    peg_sort's: the reference's ``init_lqr`` holding ``x0`` with gains
-    ``1 / PR2_GAINS`` (:meth:`CubbyTask.initial_controller`).
+:func:`spec` builds the task from :class:`CubbyOptions` (``task_options``);
+every condition is its own compiled model (object geometry and mass, cubby
+orientation, target markers), all with one layout, so one batch steps any mix.
+``docs/tasks/cubby.md`` has the design, its measurements and how it was chosen.
 """
 
 from __future__ import annotations
 
 from memgps.tasks import arm  # first: it picks MUJOCO_GL before mujoco is imported
 
-import dataclasses  # noqa: E402
 import xml.etree.ElementTree as ET  # noqa: E402
-from collections.abc import Mapping, Sequence  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from typing import Any  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
 
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from memgps.core.costs import Cost  # noqa: E402
-from memgps.tasks.arm import (  # noqa: E402, F401  (the layout names are part of this module's API)
-    BOTTOM,
-    HORIZON,
-    JOINT_NAMES,
-    NUM_JOINTS,
-    POINTS,
-    PR2_GAINS,
-    QDOT,
-    STATE_DIM,
-    SUBSTEPS,
-    TOP,
-    ArmTaskEnv,
-    PointsArmSystem,
-    PointsCostConfig,
-    Q,
-    TwoPointArmTask,
-)
-
-__all__ = [
-    "CONDITIONS",
-    "ENV_ID",
-    "CubbyCostConfig",
-    "CubbyEnv",
-    "CubbyGeometry",
-    "CubbySystem",
-    "CubbyTask",
-    "needs_roll",
-    "random_conditions",
-    "register_envs",
-    "scene_mjcf",
-]
-
-ENV_ID = "memgps/Cubby-v0"
+from memgps.settings import check_finite, check_non_negative, check_positive, require  # noqa: E402
+from memgps.tasks.arm import BOTTOM, JOINT_NAMES, POINTS, PR2_GAINS, STATE_DIM, TOP  # noqa: E402, F401
+from memgps.tasks.mujoco_task import ConditionSpec, MetricSpec, ModelSpec, MujocoTaskSpec  # noqa: E402
 
 OBJECTS = ("plate", "bottle")
 SLOTS = ("horizontal", "vertical")
@@ -162,15 +60,11 @@ CONDITIONS = tuple((obj, slot) for obj in OBJECTS for slot in SLOTS)
 
 POINT_SITES = ("object_bottom", "object_top")
 CAMERA = "overview"
-CUE_DIM = 2
-OBS_DIM = STATE_DIM + CUE_DIM
-CUE = slice(26, 28)  # of the observation; the state's layout is arm's
 
-DEFAULT_INITIAL_QPOS = np.array([0.0, 1.2563, 0.0, -2.3186, 0.0, 1.0623, 0.0])
+DEFAULT_INITIAL_QPOS = (0.0, 1.2563, 0.0, -2.3186, 0.0, 1.0623, 0.0)
 """Gripper level and unrolled, the object's centre at about (0.60, 0, -0.10),
 0.15 m in front of the cubby's mouth: as far back as the elbow allows (its
-limit is -2.32), to leave room for the roll before the mouth (the task reads
-the actual start off the model)"""
+limit is -2.32), to leave room for the roll before the mouth."""
 
 SUCCESS_TOLERANCE = 0.05
 """Both object points within this distance (m) of their targets at the end."""
@@ -182,9 +76,6 @@ def needs_roll(obj: str, slot: str) -> bool:
     return (obj == "plate") == (slot == "vertical")
 
 
-# --------------------------------------------------------------------------- #
-# Model
-# --------------------------------------------------------------------------- #
 @dataclass(frozen=True)
 class CubbyGeometry:
     """Every dimension of the cubby scene (metres, kilograms).
@@ -216,8 +107,9 @@ class CubbyGeometry:
             and a vertical arm, ``mouth_length`` x ``mouth_width`` each. The
             object enters it in one of the two orientations or not at all,
             the same in every condition, and cannot turn inside it, so the
-            slot is felt only at the tunnel's end (0: no mouth, the design
-            before 2026-12-15, which a reactive policy can solve).
+            slot is felt only at the tunnel's end (0: no mouth; then the slot's
+            edges turn an object rolled halfway into the slot, which a
+            reactive policy can exploit).
         mouth_length, mouth_width: the long and the short side of the
             mouth's arms (the long side only 2 cm longer than the bottle on
             each side, so that an object cannot turn the corner from one arm
@@ -247,17 +139,14 @@ class CubbyGeometry:
     mouth_width: float = 0.11
 
     def __post_init__(self) -> None:
+        check_finite(self)
         for name in ("plate_roll", "bottle_roll"):
-            if getattr(self, name) not in (90.0, -90.0):
-                raise ValueError(f"geometry.{name} must be +90 or -90 (degrees); got {getattr(self, name)!r}")
-        if self.mouth_depth < 0.0:
-            raise ValueError(f"geometry.mouth_depth must be >= 0 (0: no mouth); got {self.mouth_depth!r}")
-        if self.mouth_depth > 0.0 and not 0.0 < self.mouth_width < self.mouth_length < 2.0 * self.cubby_half_size:
-            raise ValueError(
-                "geometry needs 0 < mouth_width < mouth_length < 2 * cubby_half_size; got "
-                f"mouth_width={self.mouth_width!r}, mouth_length={self.mouth_length!r}, "
-                f"cubby_half_size={self.cubby_half_size!r}"
-            )
+            require(self, name, getattr(self, name) in (90.0, -90.0), "+90 or -90 (degrees)")
+        check_non_negative(self, "mouth_depth")
+        require(self, "mouth_width", self.mouth_depth == 0.0 or 0.0 < self.mouth_width < self.mouth_length
+                < 2.0 * self.cubby_half_size,
+                f"in (0, mouth_length) with mouth_length < 2 * cubby_half_size; mouth_length = {self.mouth_length!r}, "
+                f"cubby_half_size = {self.cubby_half_size!r}")
 
     def target_center(self) -> np.ndarray:
         """``O*``, the object centre's target (world)."""
@@ -280,48 +169,6 @@ class CubbyGeometry:
 
 
 GEOMETRY = CubbyGeometry()
-
-
-def _settings(value, cls, name: str):
-    """``value`` as a ``cls`` (a frozen dataclass of floats and tuples of floats):
-    an instance, a mapping of some of its fields (the rest at their defaults:
-    a table in TOML), or None for the defaults."""
-    default = cls()
-    if value is None:
-        return default
-    if isinstance(value, cls):
-        return value
-    if not isinstance(value, Mapping):
-        raise ValueError(f"{name} must be a {cls.__name__} or a mapping of its fields; got {value!r}")
-    fields = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(value) - set(fields))
-    if unknown:
-        raise ValueError(f"{name} has no field {unknown[0]!r}; its fields are {', '.join(fields)}")
-    out = {}
-    for key, v in value.items():
-        current = getattr(default, key)
-        if isinstance(current, str):
-            out[key] = v
-            continue
-        arr = None if isinstance(v, (bool, str)) else np.asarray(v, dtype=float)
-        if arr is None or arr.shape != np.shape(current) or not np.all(np.isfinite(arr)):
-            raise ValueError(f"{name}.{key} must be finite numbers shaped like {current!r}; got {v!r}")
-        out[key] = tuple(float(x) for x in arr) if arr.ndim else float(arr)
-    return dataclasses.replace(default, **out)
-
-
-def _as_conditions(conditions: Sequence[Sequence[str]] | None) -> tuple[tuple[str, str], ...]:
-    if conditions is None:
-        return CONDITIONS
-    out = []
-    for c in conditions:
-        pair = tuple(c) if isinstance(c, (list, tuple)) else None
-        if pair is None or len(pair) != 2 or pair[0] not in OBJECTS or pair[1] not in SLOTS:
-            raise ValueError(f"conditions must be [object, slot] pairs with object in {OBJECTS} and slot in {SLOTS}; got {c!r}")
-        out.append(pair)
-    if not out or len(set(out)) != len(out):
-        raise ValueError(f"conditions must be distinct and at least one; got {list(conditions)!r}")
-    return tuple(out)
 
 
 def _fmt(*values: float) -> str:
@@ -415,229 +262,97 @@ def scene_mjcf(obj: str, slot: str, geometry: CubbyGeometry = GEOMETRY) -> ET.El
     return root
 
 
-def load_models(
-    geometry: CubbyGeometry = GEOMETRY, conditions: Sequence[tuple[str, str]] = CONDITIONS
-) -> tuple[mujoco.MjModel, ...]:
-    """One model per ``(object, slot)`` condition, in order (all with one layout)."""
-    return tuple(
-        mujoco.MjModel.from_xml_string(
-            arm.build_mjcf(scene_mjcf(obj, slot, geometry), mounts={"object": arm.GRIPPER_BODY})
-        )
-        for obj, slot in conditions
-    )
-
-
-# --------------------------------------------------------------------------- #
-# Physics
-# --------------------------------------------------------------------------- #
-class CubbySystem(PointsArmSystem):
-    """``B`` copies of the cubby arm, each on its condition's model
-    (:class:`~memgps.tasks.arm.PointsArmSystem`).
-
-    State (26) ``[q, qdot, p_bottom, p_top, v_bottom, v_top]``; observation
-    (28) the state and, at ``t == 0``, the cue ``(object, slot)`` in
-    ``{-1, +1}^2``; extras ``object_points`` ``(B, 6)`` and
-    ``object_points_jacobian`` ``(B, 6, 26)``.
-
-    Args:
-        models: the four conditions' models (:func:`load_models`).
-        batch_size: ``B``.
-        initial_qpos: ``(7,)`` joint angles at reset (at rest), every condition.
-        substeps: physics steps per control step.
-        nthread: batch threads (None: :func:`~memgps.tasks.arm.default_nthread`).
-        conditions: the ``(object, slot)`` of each model, which sets its cue.
-    """
-
-    def __init__(
-        self,
-        models: Sequence[mujoco.MjModel],
-        batch_size: int,
-        initial_qpos: np.ndarray,
-        substeps: int = SUBSTEPS,
-        nthread: int | None = None,
-        conditions: Sequence[tuple[str, str]] = CONDITIONS,
-    ):
-        for m in models:
-            arm.check_arm_model(m, JOINT_NAMES)
-        super().__init__(
-            list(models),
-            batch_size,
-            sites=POINT_SITES,
-            initial_qpos=initial_qpos,
-            cues=cues(conditions),
-            points_key="object_points",
-            camera=CAMERA,
-            substeps=substeps,
-            nthread=nthread,
-        )
-
-
-def cues(conditions: Sequence[tuple[str, str]] = CONDITIONS) -> np.ndarray:
+def cues(conditions=CONDITIONS) -> np.ndarray:
     """``(M, 2)``: ``(object, slot)`` of each condition, object -1 plate / +1
     bottle, slot -1 horizontal / +1 vertical (never zero: zeros are what the
     policy sees after the first step)."""
     return np.array([[2.0 * OBJECTS.index(o) - 1.0, 2.0 * SLOTS.index(s) - 1.0] for o, s in conditions])
 
 
-# --------------------------------------------------------------------------- #
-# Task logic
-# --------------------------------------------------------------------------- #
 @dataclass(frozen=True)
-class CubbyCostConfig(PointsCostConfig):
+class CubbyCostConfig(arm.PointsCostConfig):
     """Weights of the cubby cost: the fields and defaults of
     :class:`~memgps.tasks.arm.PointsCostConfig` (peg_sort's form), but for
     the point weights.
 
     Attributes:
         point_weights: ``wp`` on ``[p_bottom, p_top]`` (6,): 2 across the
-            approach (y, z), 0.25 along it (x). The object must be rolled
-            before it enters the mouth; with equal weights the teachers
+            approach (y, z), 0.25 along it (x), so that the teachers roll the
+            object before they push it into the mouth (with equal weights they
             advance as fast as they roll and jam at the mouth on the
-            conditions that need the roll (tuning seeds 0-4: 1 memory run in
-            5 stable at 1 along x, 4 in 5 at 0.5, 5 in 5 at 0.25).
+            conditions that need the roll; docs/tasks/cubby.md).
     """
 
-    point_weights: tuple[float, ...] = (0.25, 2.0, 2.0, 0.25, 2.0, 2.0)
+    point_weights: tuple[float, float, float, float, float, float] = (0.25, 2.0, 2.0, 0.25, 2.0, 2.0)
 
 
-class CubbyTask(TwoPointArmTask):
-    """Push a plate or a bottle through a horizontal or vertical slot.
+@dataclass(frozen=True)
+class CubbyOptions:
+    """The options of ``cubby`` (``task_options``).
 
-    Args:
-        initial_qpos: ``(7,)`` initial joint angles, every condition; None for
-            :data:`DEFAULT_INITIAL_QPOS`.
-        cost_config: a :class:`CubbyCostConfig`, or a mapping of some of its
-            fields (a table in TOML); None for its defaults.
-        nthread: threads per batch (None: see :class:`CubbySystem`).
-        initial_action_var: exploration variance bound of the initial teachers
-            (:meth:`initial_controller`), in N^2 m^2.
-        geometry: a :class:`CubbyGeometry`, or a mapping of some of its fields
-            (a table in TOML), the others at their defaults; None for the defaults.
+    Attributes:
+        initial_qpos: the arm's 7 joint angles at the start of every condition
+            (None: :data:`DEFAULT_INITIAL_QPOS`).
+        cost_config: the cost weights.
+        initial_action_var: exploration variance bound of the initial
+            teachers, in N^2 m^2.
+        geometry: every dimension of the scene.
         conditions: a subset of the ``[object, slot]`` pairs, in the order
-            wanted (e.g. ``[["bottle", "horizontal"]]``); None for all four
-            (:data:`CONDITIONS`).
+            wanted (None: all four, :data:`CONDITIONS`).
     """
 
-    name = "cubby"
-    obs_dim = OBS_DIM
-    num_conditions = len(CONDITIONS)
+    initial_qpos: tuple[float, float, float, float, float, float, float] | None = None
+    cost_config: CubbyCostConfig = field(default_factory=CubbyCostConfig)
+    initial_action_var: float = 1.0
+    geometry: CubbyGeometry = GEOMETRY
+    conditions: tuple[tuple[str, str], ...] | None = None
 
-    def __init__(
-        self,
-        initial_qpos: Sequence[float] | np.ndarray | None = None,
-        cost_config: CubbyCostConfig | Mapping[str, Any] | None = None,
-        nthread: int | None = None,
-        initial_action_var: float = 1.0,
-        geometry: CubbyGeometry | Mapping[str, Any] | None = None,
-        conditions: Sequence[Sequence[str]] | None = None,
-    ):
-        self.geometry = _settings(geometry, CubbyGeometry, "geometry")
-        self.conditions = _as_conditions(conditions)
-        self.num_conditions = len(self.conditions)
-        self.models = load_models(self.geometry, self.conditions)
-        self._set_arm(self.models[0], initial_qpos, DEFAULT_INITIAL_QPOS, nthread, initial_action_var)
-        self.cost_config = _settings(cost_config, CubbyCostConfig, "cost_config")
-        self.cues = cues(self.conditions)
-        self._targets = np.array([self.geometry.target_points(self.geometry.target_roll(o, s)) for o, s in self.conditions])
-        self._targets.flags.writeable = False
-        self._x0 = self._initial_state()
-        self._costs = [self._make_cost(m) for m in range(self.num_conditions)]
+    def __post_init__(self) -> None:
+        check_positive(self, "initial_action_var")
+        if self.conditions is not None:
+            pairs = [tuple(c) for c in self.conditions]
+            require(self, "conditions", all(len(c) == 2 and c[0] in OBJECTS and c[1] in SLOTS for c in pairs)
+                    and 0 < len(pairs) == len(set(pairs)),
+                    f"distinct [object, slot] pairs, object in {OBJECTS} and slot in {SLOTS}")
 
-    def make_system(self, batch_size: int) -> CubbySystem:
-        return CubbySystem(
-            self.models, batch_size, self.initial_qpos, substeps=SUBSTEPS, nthread=self.nthread, conditions=self.conditions
+
+def spec(options: CubbyOptions = CubbyOptions()) -> MujocoTaskSpec:
+    """The cubby task with these options."""
+    g = options.geometry
+    pairs = tuple(tuple(c) for c in (options.conditions or CONDITIONS))
+    conditions = tuple(
+        ConditionSpec(
+            name=f"{obj}, {slot} slot",
+            cue=tuple(cue),
+            model=ModelSpec(xml=arm.build_mjcf(scene_mjcf(obj, slot, g), mounts={"object": arm.GRIPPER_BODY})),
+            targets={site: tuple(target) for site, target in
+                     zip(POINT_SITES, g.target_points(g.target_roll(obj, slot)).reshape(2, 3).tolist())},
         )
-
-    def point_target(self, condition: int) -> np.ndarray:
-        """``(6,)``: the targets of ``[p_bottom, p_top]`` behind the slot."""
-        self._check_condition(condition)
-        return self._targets[condition].copy()
-
-    def point_distances(self, states: np.ndarray, conditions: np.ndarray) -> np.ndarray:
-        """``(B, 2)``: each point's distance to its target at ``x_{T-1}``."""
-        states = np.asarray(states)
-        conditions = np.asarray(conditions, dtype=int)
-        d = states[:, -1, POINTS] - self._targets[conditions]
-        return np.linalg.norm(d.reshape(-1, 2, 3), axis=-1)
-
-    def distance(self, states: np.ndarray, conditions: np.ndarray) -> np.ndarray:
-        """``(B,)``: the larger of the two points' distances to their targets at ``x_{T-1}``."""
-        return self.point_distances(states, conditions).max(axis=1)
-
-    @property
-    def success_threshold(self) -> float:
-        """Both points within 5 cm of their targets."""
-        return SUCCESS_TOLERANCE
-
-    def trace_points(self, states: np.ndarray) -> np.ndarray:
-        """``(B, T, 3)``: the object centre (midway between the points)."""
-        states = np.asarray(states)
-        return 0.5 * (states[..., BOTTOM] + states[..., TOP])
-
-    def condition_names(self) -> list[str]:
-        return [f"{obj}, {slot} slot" for obj, slot in self.conditions]
-
-    def landmarks(self) -> dict[str, np.ndarray]:
-        """The object centre's target, the slot's centre and the start."""
-        return {
-            "target": self.geometry.target_center()[None],
-            "slot": np.array(self.geometry.slot_center)[None],
-            "start": 0.5 * (self._x0[None, BOTTOM] + self._x0[None, TOP]),
-        }
-
-    # ------------------------------------------------------------ helpers
-    def _initial_state(self) -> np.ndarray:
-        system = self.make_system(self.num_conditions)
-        system.reset(np.arange(self.num_conditions))
-        x = system.state()
-        system.close()
-        if not np.all(x == x[0]):  # the objects' points coincide by construction
-            raise AssertionError("the conditions' initial states differ")
-        return x[0]
-
-    def _make_cost(self, condition: int) -> Cost:
-        return arm.points_task_cost(self.cost_config, self._targets[condition], "object_points", "object_points_jacobian")
-
-
-# --------------------------------------------------------------------------- #
-# Gymnasium
-# --------------------------------------------------------------------------- #
-class CubbyEnv(ArmTaskEnv):
-    """Gymnasium view of :class:`CubbyTask` (``B = 1``); see :mod:`memgps.tasks.env`.
-
-    Args:
-        initial_qpos, cost_config, geometry: as :class:`CubbyTask`.
-        render_mode: None or ``"rgb_array"`` (offscreen, ``overview`` camera).
-        width, height: image size for ``rgb_array`` (at most 640 x 480, the
-            model's offscreen buffer).
-    """
-
-    def __init__(
-        self,
-        initial_qpos: Sequence[float] | np.ndarray | None = None,
-        render_mode: str | None = None,
-        cost_config: CubbyCostConfig | Mapping[str, Any] | None = None,
-        width: int = 640,
-        height: int = 480,
-        geometry: CubbyGeometry | Mapping[str, Any] | None = None,
-    ):
-        task = CubbyTask(initial_qpos=initial_qpos, cost_config=cost_config, geometry=geometry)
-        super().__init__(task, render_mode, width, height)
+        for (obj, slot), cue in zip(pairs, cues(pairs).tolist())
+    )
+    return arm.arm_spec(
+        name="cubby",
+        description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
+        "object and slot cued at the first step only (MuJoCo)",
+        model=conditions[0].model,
+        conditions=conditions,
+        sites=POINT_SITES,
+        initial_qpos=options.initial_qpos or DEFAULT_INITIAL_QPOS,
+        cost=options.cost_config,
+        metric=MetricSpec(site=POINT_SITES, threshold=SUCCESS_TOLERANCE),
+        initial_action_var=options.initial_action_var,
+        camera=CAMERA,
+        landmarks={"target": (tuple(g.target_center().tolist()),), "slot": (tuple(g.slot_center),)},
+    )
 
 
 def random_conditions(rng: np.random.Generator, max_shift: float = 0.03) -> dict:
     """A random cubby condition set: the cubby (its slot, and the targets with
     it) moved across the approach by up to ``max_shift`` m (a uniform point of
     the disc of that radius in the y-z plane), the start unchanged;
-    ``task_options`` for :class:`CubbyTask`."""
+    ``task_options`` for :class:`CubbyOptions`."""
     angle = rng.uniform(0.0, 2.0 * np.pi)
     radius = max_shift * np.sqrt(rng.uniform(0.0, 1.0))
     x, y, z = GEOMETRY.slot_center
     centre = [x, y + radius * np.cos(angle), z + radius * np.sin(angle)]
     return {"geometry": {"slot_center": [round(float(c), 4) for c in centre]}}
-
-
-def register_envs() -> None:
-    """Register ``memgps/Cubby-v0`` with Gymnasium (a no-op if already done)."""
-    if ENV_ID not in gym.registry:
-        gym.register(ENV_ID, entry_point="memgps.tasks.cubby:CubbyEnv")

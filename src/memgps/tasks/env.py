@@ -12,6 +12,11 @@ it steps exactly like the rollouts the algorithms collect. An episode has
   step of the returned observation. At the last step ``info["distance"]`` and
   ``info["success"]`` give the task metric of the episode (computed on the
   states ``x_0 .. x_{T-1}``, as for training rollouts).
+
+Every registered task's Gymnasium id makes its env through :func:`make_env`:
+``gym.make("memgps/Nav2D-v0", starts=[...])`` builds nav2d with those
+``task_options``; the MuJoCo tasks also take ``width`` and ``height`` for
+``render_mode="rgb_array"``.
 """
 
 from __future__ import annotations
@@ -24,8 +29,34 @@ import numpy as np
 from memgps.tasks.base import Task
 
 
+def make_env(task: str, render_mode: str | None = None, width: int | None = None, height: int | None = None,
+             **task_options: Any) -> TaskEnv:
+    """The env of the registered ``task`` built with ``task_options``;
+    ``width`` x ``height`` the size of rendered images (MuJoCo tasks, within
+    the model's offscreen buffer)."""
+    from memgps.tasks.registry import build_task
+
+    built = build_task(task, task_options)
+    if width is not None or height is not None:
+        if not hasattr(built, "render_size"):
+            raise ValueError(f"task {task!r} renders at one size; width and height apply to the MuJoCo tasks")
+        h, w = built.render_size
+        built.render_size = _checked_size(built, int(width or w), int(height or h))
+    return TaskEnv(built, render_mode=render_mode)
+
+
+def _checked_size(task, width: int, height: int) -> tuple[int, int]:
+    vis = task.model.vis.global_
+    if not (0 < width <= vis.offwidth and 0 < height <= vis.offheight):
+        raise ValueError(
+            f"width x height must be within the model's offscreen buffer, {vis.offwidth} x {vis.offheight}; "
+            f"got {width} x {height}"
+        )
+    return height, width
+
+
 class TaskEnv(gym.Env):
-    """Gymnasium view of a task. Subclasses build the task in ``__init__``."""
+    """Gymnasium view of a task (see the module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 

@@ -28,15 +28,15 @@ trajectory-only algorithm solves it within a few iterations.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
-from memgps.tasks.base import BatchedSystem, Task, as_points, check_settings
-from memgps.tasks.env import TaskEnv
+from memgps.settings import check_integer, check_non_negative, check_positive, require
+from memgps.tasks.base import BatchedSystem, Task, as_points
 
 _R = np.sqrt(0.5)
 DEFAULT_STARTS = ((_R, _R), (-_R, _R), (-_R, -_R), (_R, -_R))
@@ -76,7 +76,7 @@ class Nav2DTask(Task):
     """See the module docstring.
 
     Attributes:
-        starts: one start position per condition (``(M, 2)``).
+        starts: one start position per condition (``(M, 2)``; stored as an array).
         target: the shared target position.
         horizon: ``T`` (even; the second half starts at ``T/2``).
         dt: seconds per step.
@@ -95,8 +95,8 @@ class Nav2DTask(Task):
             turn back.
     """
 
-    starts: np.ndarray | Sequence[Sequence[float]] = DEFAULT_STARTS
-    target: np.ndarray | Sequence[float] = (0.0, 0.0)
+    starts: tuple[tuple[float, float], ...] = DEFAULT_STARTS
+    target: tuple[float, float] = (0.0, 0.0)
     horizon: int = 40
     dt: float = 0.1
     position_weight: float = 1.0
@@ -115,18 +115,15 @@ class Nav2DTask(Task):
         return 3 if self.observe_phase else 2
 
     def __post_init__(self):
-        starts = as_points(self.starts, "starts")
-        target = as_points(self.target, "target", count=1)
-        check_settings(
-            self, positive=("dt", "max_speed", "initial_action_var"),
-            non_negative=("position_weight", "switch_weight", "action_weight"),
-        )
-        if self.horizon % 2:
-            raise ValueError(f"horizon must be an even number >= 2; got {self.horizon}")
-        if not isinstance(self.observe_phase, (bool, np.bool_)):
-            raise ValueError(f"observe_phase must be true or false; got {self.observe_phase!r}")
-        if np.any(np.linalg.norm(starts - target, axis=1) == 0):
-            raise ValueError("every start must differ from the target")
+        starts = as_points(self, "starts")
+        target = as_points(self, "target", count=1)
+        check_positive(self, "dt", "max_speed", "initial_action_var")
+        check_non_negative(self, "position_weight", "switch_weight", "action_weight")
+        check_integer(self, "horizon", minimum=2)
+        require(self, "horizon", self.horizon % 2 == 0, "an even number >= 2")
+        require(self, "observe_phase", isinstance(self.observe_phase, (bool, np.bool_)), "true or false")
+        require(self, "starts", not np.any(np.linalg.norm(starts - target, axis=1) == 0),
+                "positions that all differ from the target")
         object.__setattr__(self, "starts", starts)
         object.__setattr__(self, "target", target)
 
@@ -241,17 +238,3 @@ def random_conditions(
     radius = rng.uniform(min_radius, max_radius, size=num_starts)
     starts = target + radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1)
     return {"starts": np.round(starts, 4).tolist(), "target": np.round(target, 4).tolist()}
-
-
-class Nav2DEnv(TaskEnv):
-    """Gymnasium environment of :class:`Nav2DTask` (``memgps/Nav2D-v0``).
-
-    Args:
-        starts: start positions, one per condition (default: four on the unit circle).
-        target: the target position.
-        render_mode: ``None`` or ``"rgb_array"``.
-        **task_kwargs: other :class:`Nav2DTask` fields (``horizon``, ``dt``, ...).
-    """
-
-    def __init__(self, starts=DEFAULT_STARTS, target=(0.0, 0.0), render_mode=None, **task_kwargs):
-        super().__init__(Nav2DTask(starts=starts, target=target, **task_kwargs), render_mode=render_mode)

@@ -15,15 +15,14 @@ than the modelling.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
 from memgps.core.initialization import init_lqr
-from memgps.tasks.base import BatchedSystem, Task, as_points, check_settings
-from memgps.tasks.env import TaskEnv
+from memgps.settings import check_integer, check_non_negative, check_positive
+from memgps.tasks.base import BatchedSystem, Task, as_points
 
 DEFAULT_STARTS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
 
@@ -66,8 +65,8 @@ class PointMassTask(Task):
             LQR stabilizers around the start (:func:`~memgps.core.initialization.init_lqr`).
     """
 
-    starts: np.ndarray | Sequence[Sequence[float]] = DEFAULT_STARTS
-    goal: np.ndarray | Sequence[float] = (0.0, 0.0)
+    starts: tuple[tuple[float, float], ...] = DEFAULT_STARTS
+    goal: tuple[float, float] = (0.0, 0.0)
     horizon: int = 50
     dt: float = 0.05
     position_weight: float = 1.0
@@ -83,12 +82,11 @@ class PointMassTask(Task):
     success_threshold = 0.05
 
     def __post_init__(self):
-        check_settings(
-            self, positive=("dt", "initial_action_var"),
-            non_negative=("position_weight", "final_weight", "velocity_weight", "action_weight"),
-        )
-        starts = as_points(self.starts, "starts")
-        goal = as_points(self.goal, "goal", count=1)
+        check_positive(self, "dt", "initial_action_var")
+        check_non_negative(self, "position_weight", "final_weight", "velocity_weight", "action_weight")
+        check_integer(self, "horizon", minimum=2)
+        starts = as_points(self, "starts")
+        goal = as_points(self, "goal", count=1)
         object.__setattr__(self, "starts", starts)
         object.__setattr__(self, "goal", goal)
 
@@ -130,10 +128,3 @@ class PointMassTask(Task):
 
     def initial_controller(self, condition):
         return init_lqr(self.initial_state(condition), 2, self.horizon, self.dt, init_var=self.initial_action_var)
-
-
-class PointMassEnv(TaskEnv):
-    """Gymnasium environment of :class:`PointMassTask` (``memgps/PointMass-v0``)."""
-
-    def __init__(self, render_mode=None, **task_kwargs):
-        super().__init__(PointMassTask(**task_kwargs), render_mode=None)

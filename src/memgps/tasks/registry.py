@@ -1,7 +1,17 @@
-"""Registered tasks: how to build each one, and its default settings per method.
+"""The registered tasks: one table from a task's name to how it is built,
+its options, its Gymnasium id and its default settings.
+
+A task is built from its ``task_options``, read strictly into the task's
+options dataclass (:func:`memgps.settings.read_dataclass`: unknown keys and
+bad values are errors naming ``task_options.KEY``), then passed to its
+builder, which returns a :class:`~memgps.tasks.base.Task` (the Python tasks:
+nav2d, pointmass) or a :class:`~memgps.tasks.mujoco_task.MujocoTaskSpec`
+(the MuJoCo tasks), which :class:`~memgps.tasks.mujoco_task.MujocoTask` runs.
+:func:`register_envs` registers every task's Gymnasium id.
 
 The defaults are the settings the task is known to work with (the paper's,
-where it gives them); a TOML file or command-line flags override them.
+where it gives them); a method's own defaults, a TOML file and command-line
+flags go above them (:func:`memgps.experiments.config.resolve`).
 """
 
 from __future__ import annotations
@@ -14,80 +24,110 @@ from typing import Any
 import numpy as np
 
 from memgps.errors import ConfigError
+from memgps.settings import close_match_hint, read_dataclass
 from memgps.tasks.base import Task
 
 
+def _load(target: str):
+    module, name = target.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
 @dataclass(frozen=True)
-class TaskSpec:
+class TaskEntry:
     """A registered task.
 
     Attributes:
         name: the registry name.
-        factory: ``"module:Class"`` of the :class:`~memgps.tasks.base.Task`.
+        options: ``"module:Class"``, the frozen dataclass its ``task_options`` are read into.
+        build: ``"module:function"``, ``function(options) -> Task | MujocoTaskSpec``
+            (None: the options dataclass is the task itself).
+        env_id: its Gymnasium id (``gym.make(env_id, **task_options)``).
         description: one line for ``memgps tasks``.
         defaults: overrides of :class:`~memgps.experiments.config.RunConfig`
-            (for every method; a method's own defaults go above them).
+            for every method (a method's own defaults go above them).
+        options_defaults: ``"module:function"``, ``function(task_options) ->
+            overrides``: defaults that depend on the task's options (a task
+            file's ``[training]`` table), above the method's defaults.
         random_conditions: ``"module:function"``, ``function(rng) -> task_options``
             drawing a random condition set (``memgps sweep --random-conditions``).
         reproduce: whether ``memgps reproduce`` runs the task by default (the
-            paper's tasks; not the point-mass demo). A newly registered task
-            is included unless it says otherwise.
-        options_defaults: ``"module:function"``,
-            ``function(task_options) -> overrides``: defaults that depend on
-            the task's options (a task file's ``[training]`` table), above
-            :attr:`defaults` and the method's defaults.
+            paper's tasks).
     """
 
     name: str
-    factory: str
+    options: str
+    build: str | None
+    env_id: str
     description: str
     defaults: Mapping[str, Any] = field(default_factory=dict)
+    options_defaults: str | None = None
     random_conditions: str | None = None
     reproduce: bool = True
-    options_defaults: str | None = None
 
-    def build(self, options: Mapping[str, Any] | None = None) -> Task:
-        module, cls = self.factory.split(":")
-        task_cls = getattr(importlib.import_module(module), cls)
-        try:
-            return task_cls(**dict(options or {}))
-        except TypeError as exc:
-            raise ConfigError(f"bad task_options for task {self.name!r}: {exc}") from exc
-        except ValueError as exc:
-            raise ConfigError(f"bad task_options for task {self.name!r}: {exc}") from exc
+    def read_options(self, options: Mapping[str, Any] | None = None):
+        """``options`` as the task's options dataclass (errors name ``task_options.KEY``)."""
+        return read_dataclass(_load(self.options), dict(options or {}), "task_options", f"task {self.name!r}")
 
+    def make(self, options: Mapping[str, Any] | None = None, nthread: int | None = None) -> Task:
+        """The task with these ``task_options``."""
+        from_options = self.read_options(options)
+        built = from_options if self.build is None else _load(self.build)(from_options)
+        if isinstance(built, Task):
+            return built
+        from memgps.tasks.mujoco_task import MujocoTask
 
-TASKS: dict[str, TaskSpec] = {}
-
-
-def register_task(spec: TaskSpec) -> None:
-    TASKS[spec.name] = spec
+        return MujocoTask(built, nthread=nthread, source=f"task {self.name!r}")
 
 
-def get_task_spec(name: str) -> TaskSpec:
+TASKS: dict[str, TaskEntry] = {}
+
+
+def register_task(entry: TaskEntry) -> None:
+    TASKS[entry.name] = entry
+
+
+def get_task_entry(name: str) -> TaskEntry:
     if name not in TASKS:
-        raise ConfigError(f"unknown task {name!r}; registered tasks: {', '.join(sorted(TASKS))}")
+        raise ConfigError(f"unknown task {name!r}{close_match_hint(name, TASKS)}; registered tasks: {', '.join(TASKS)}")
     return TASKS[name]
 
 
 def build_task(name: str, options: Mapping[str, Any] | None = None) -> Task:
-    return get_task_spec(name).build(options)
+    return get_task_entry(name).make(options)
 
 
 def task_defaults(name: str, task_options: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """The task's RunConfig defaults: those for any options, and those that
     depend on ``task_options`` (which go above the method's defaults)."""
-    spec = get_task_spec(name)
-    extra: dict[str, Any] = {}
-    if spec.options_defaults is not None:
-        module, fn = spec.options_defaults.split(":")
-        extra = getattr(importlib.import_module(module), fn)(dict(task_options or {}))
-    return dict(spec.defaults), extra
+    entry = get_task_entry(name)
+    extra = {} if entry.options_defaults is None else _load(entry.options_defaults)(dict(task_options or {}))
+    return dict(entry.defaults), extra
 
 
 def reproduction_tasks() -> list[str]:
     """The registered tasks ``memgps reproduce`` runs by default, in registration order."""
-    return [name for name, spec in TASKS.items() if spec.reproduce]
+    return [name for name, entry in TASKS.items() if entry.reproduce]
+
+
+def random_task_options(name: str, seed: int) -> dict[str, Any]:
+    """``task_options`` of a condition set drawn at random from ``seed``
+    (the task's own ``random_conditions(rng)``; see each task's docs)."""
+    entry = get_task_entry(name)
+    if entry.random_conditions is None:
+        raise ConfigError(f"task {name!r} cannot draw random condition sets")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x6D656D]))
+    return _load(entry.random_conditions)(rng)
+
+
+def register_envs() -> None:
+    """Register every task's Gymnasium id (entry point
+    :func:`memgps.tasks.env.make_env`; a no-op for ids already registered)."""
+    import gymnasium
+
+    for entry in TASKS.values():
+        if entry.env_id not in gymnasium.registry:
+            gymnasium.register(entry.env_id, entry_point="memgps.tasks.env:make_env", kwargs={"task": entry.name})
 
 
 ARM_DEFAULTS = {
@@ -97,26 +137,14 @@ ARM_DEFAULTS = {
 """The MuJoCo arm tasks' settings (peg_sort, cubby): 7 memory states, a 2 x 40
 network, and memory writes explored with variance 1e-3, not 0.1: the
 teachers' write noise stays near its initial level for the whole run, and at
-0.1 it drowned the cue's code, so both holes' policies could end in one hole
-(docs/robustness.md) and cubby's bottle forgot its slot (docs/tasks/cubby.md);
-measured on tuning seeds."""
+0.1 it drowned the cue's code (docs/robustness.md, docs/tasks/cubby.md)."""
 
-
-def random_task_options(name: str, seed: int) -> dict[str, Any]:
-    """``task_options`` of a condition set drawn at random from ``seed``
-    (the task's own ``random_conditions(rng)``; see each task's docs)."""
-    spec = get_task_spec(name)
-    if spec.random_conditions is None:
-        raise ConfigError(f"task {name!r} cannot draw random condition sets")
-    module, fn = spec.random_conditions.split(":")
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x6D656D]))
-    return getattr(importlib.import_module(module), fn)(rng)
-
-
-register_task(
-    TaskSpec(
+for _entry in (
+    TaskEntry(
         name="pointmass",
-        factory="memgps.tasks.pointmass:PointMassTask",
+        options="memgps.tasks.pointmass:PointMassTask",
+        build=None,
+        env_id="memgps/PointMass-v0",
         description="2D double-integrator point mass reaching a goal from 4 starts (trajectory-only demo)",
         reproduce=False,
         defaults={
@@ -126,66 +154,57 @@ register_task(
             "memory": {"dim": 0},
             "policy": {"hidden_sizes": [40, 40]},
         },
-    )
-)
-
-register_task(
-    TaskSpec(
+    ),
+    TaskEntry(
         name="nav2d",
-        factory="memgps.tasks.nav2d:Nav2DTask",
+        options="memgps.tasks.nav2d:Nav2DTask",
+        build=None,
+        env_id="memgps/Nav2D-v0",
         description="2D navigation to a target and back to the unobserved start (needs memory)",
         random_conditions="memgps.tasks.nav2d:random_conditions",
         # The paper's observation (observe_phase = false) gets a 1 x 40 network.
         options_defaults="memgps.tasks.nav2d:training_defaults",
-        # 30 iterations, not 20: with nu capped, runs no longer lose solved
-        # conditions late, so the extra iterations turn late runs into
-        # stable ones (docs/robustness.md, measured on tuning seeds).
+        # 30 iterations: with nu capped, the extra iterations turn late runs
+        # into stable ones (docs/robustness.md).
         defaults={
             "iterations": 30,
             "trajopt": {"kl_step": 0.5},
             "sampling": {"smooth_noise_sigma": 0.0},
             "memory": {"dim": 4, "action_cost": 0.03, "initial_action_var": 0.01},
-            # lstm_size: the LSTM and hybrid policies' recurrent layer (the
-            # MLP does not read it), the best of the tuning grid of
-            # docs/baselines.md.
+            # lstm_size: the recurrent policies' LSTM width (the MLP does not
+            # read it), the best of the tuning grid of docs/baselines.md.
             "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0, "lstm_size": 20},
         },
-    )
-)
-
-register_task(
-    TaskSpec(
+    ),
+    TaskEntry(
         name="peg_sort",
-        factory="memgps.tasks.peg_sort:PegSortTask",
+        options="memgps.tasks.peg_sort:PegSortOptions",
+        build="memgps.tasks.peg_sort:spec",
+        env_id="memgps/PegSort-v0",
         description="7-DOF arm sorting a peg into the hole cued at the first step only (MuJoCo)",
         random_conditions="memgps.tasks.peg_sort:random_conditions",
-        defaults={**ARM_DEFAULTS, "iterations": 30},  # 30 as nav2d's (docs/robustness.md)
-    )
-)
-
-register_task(
-    TaskSpec(
+        defaults={**ARM_DEFAULTS, "iterations": 30},
+    ),
+    TaskEntry(
         name="cubby",
-        factory="memgps.tasks.cubby:CubbyTask",
-        random_conditions="memgps.tasks.cubby:random_conditions",
+        options="memgps.tasks.cubby:CubbyOptions",
+        build="memgps.tasks.cubby:spec",
+        env_id="memgps/Cubby-v0",
         description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
         "object and slot cued at the first step only (MuJoCo)",
-        # peg_sort's settings on the same arm (chosen on seeds 0-19 only,
-        # docs/tasks/cubby.md); 20 iterations, issue 10's sample budget.
+        random_conditions="memgps.tasks.cubby:random_conditions",
+        # 20 iterations: issue 10's sample budget.
         defaults={**ARM_DEFAULTS, "iterations": 20},
-    )
-)
-
-register_task(
-    TaskSpec(
+    ),
+    TaskEntry(
         name="mujoco",
-        factory="memgps.tasks.mujoco_task:MujocoTask",
+        options="memgps.tasks.task_file:TaskFileOptions",
+        build="memgps.tasks.task_file:build",
+        env_id="memgps/MujocoTask-v0",
         description="a MuJoCo memory task declared in a TOML file (memgps train --task-file FILE)",
         reproduce=False,
-        defaults={
-            "iterations": 15,
-            "policy": {"hidden_sizes": [40, 40]},
-        },
-        options_defaults="memgps.tasks.mujoco_task:training_defaults",
-    )
-)
+        defaults={"iterations": 15, "policy": {"hidden_sizes": [40, 40]}},
+        options_defaults="memgps.tasks.task_file:training_defaults",
+    ),
+):
+    register_task(_entry)
