@@ -83,9 +83,12 @@ def finished_iterations(run_dir: Path) -> int:
 def one_torch_thread():
     """Small networks train fastest on one thread, and two threads per
     process oversubscribe a busy 2-core machine badly (runs set this from
-    their config; tests that use the policy directly need it too)."""
-    import torch
-
+    their config; tests that use the policy directly need it too). Without
+    torch (the core's tests need none), nothing to set."""
+    try:
+        import torch
+    except ImportError:
+        return
     torch.set_num_threads(1)
 
 

@@ -19,6 +19,23 @@ def test_core_imports_neither_torch_nor_mujoco():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
+CORE_TESTS = ("test_lqr.py", "test_costs.py", "test_dynamics.py", "test_core_equivalence.py")
+"""The tests of the numeric core alone."""
+
+
+def test_the_core_tests_pass_without_torch():
+    """In a fresh interpreter where ``import torch`` fails, the core's tests
+    run and pass: the core needs NumPy and SciPy only."""
+    from pathlib import Path
+
+    here = Path(__file__).parent
+    code = ("import sys; sys.modules['torch'] = None; import pytest; "
+            "sys.exit(pytest.main(['-q', '-p', 'no:cacheprovider', *sys.argv[1:]]))")
+    out = subprocess.run([sys.executable, "-c", code, *[str(here / f) for f in CORE_TESTS]], cwd=here.parent,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0 and " passed" in out.stdout, out.stdout[-3000:] + out.stderr[-2000:]
+
+
 def _physical(rng, dX=3, dU=2, T=6):
     Fm = 0.5 * rng.normal(size=(T, dX, dX + dU))
     fv = rng.normal(size=(T, dX))

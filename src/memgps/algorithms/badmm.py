@@ -47,6 +47,7 @@ from memgps.core.lingauss import LinearGaussianController
 from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, adapt_step_multiplier, kl_penalty_term
 from memgps.core.memory import MemoryLayout
 from memgps.core.state import optional, record_from_state, record_state, value_from_state, value_state
+from memgps.policies import make_policy
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
 from memgps.timing import Stopwatch
@@ -121,8 +122,6 @@ class BADMMAlgorithm:
     def build(cls, config, task: Task, layout: MemoryLayout, policy_kind: str) -> BADMMAlgorithm:
         """The algorithm of the run ``config``, training a fresh network of
         ``policy_kind`` (see :mod:`memgps.algorithms.registry`)."""
-        from memgps.policies import make_policy
-
         policy = make_policy(policy_kind, layout, config.policy, config.seed, config.torch_threads)
         return cls(task, policy, initial_teachers(task, layout, config.memory.initial_action_var),
                    memory_action_cost=config.memory.action_cost, config=config.badmm, trajopt=config.trajopt,

@@ -39,6 +39,7 @@ import numpy as np
 from memgps.algorithms.config import RWRConfig, SamplingConfig
 from memgps.algorithms.local_models import initial_teachers
 from memgps.core.memory import MemoryLayout
+from memgps.policies import make_policy
 from memgps.sampling import SampleBatch, sample_policy
 from memgps.tasks.base import Task
 from memgps.timing import Stopwatch
@@ -123,16 +124,7 @@ class RWRAlgorithm:
         has no teachers."""
         teachers = initial_teachers(task, layout, config.memory.initial_action_var)
         variance = np.diagonal(teachers.covar, axis1=-2, axis2=-1).mean(axis=(0, 1))
-        if policy_kind == "linear":
-            from memgps.policies.linear import LinearGaussianPolicy
-
-            policy = LinearGaussianPolicy(layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, variance,
-                                          config.policy.obs_std_floor)
-        else:
-            from memgps.policies import make_policy
-
-            policy = make_policy(policy_kind, layout, config.policy, config.seed, config.torch_threads)
-            policy.variance = variance.copy()
+        policy = make_policy(policy_kind, layout, config.policy, config.seed, config.torch_threads, variance=variance)
         return cls(task, policy, memory_action_cost=config.memory.action_cost, config=config.rwr,
                    initial_variance=variance, layout=layout, sampling=config.sampling)
 

@@ -31,26 +31,14 @@ _LAZY = {
 }
 
 
-def make_policy(kind: str, layout, config: PolicyConfig, seed: int, torch_threads: int = 1):
-    """A fresh network of ``kind`` for a task's memory ``layout`` (a
-    :class:`~memgps.core.memory.MemoryLayout`): ``"mlp"``, the Gaussian MLP on
-    ``[o; h]`` (NumPy), or ``"lstm"`` / ``"hybrid"``, the recurrent networks
-    (PyTorch, limited to ``torch_threads`` threads, torch's generator seeded).
-    RWR's ``"linear"`` policy starts from its teachers' variance and is built
-    by RWR itself."""
-    if kind == "mlp":
-        from memgps.policies.gaussian import GaussianMLPPolicy
+def make_policy(kind: str, layout, config: PolicyConfig, seed: int, torch_threads: int = 1, variance=None):
+    """A fresh policy of ``kind`` (a key of :data:`memgps.policies.files.POLICY_KINDS`)
+    for a task's memory ``layout`` (a :class:`~memgps.core.memory.MemoryLayout`):
+    ``kind``'s class's ``build(kind, layout, config, seed, torch_threads, variance)``.
+    ``variance``: the initial action variance (None: the class's own)."""
+    from memgps.policies.files import policy_class
 
-        return GaussianMLPPolicy(layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, config, seed=seed)
-    if kind in ("lstm", "hybrid"):
-        import torch
-
-        from memgps.policies.recurrent import GaussianRecurrentPolicy
-
-        torch.set_num_threads(torch_threads)
-        torch.manual_seed(seed)
-        return GaussianRecurrentPolicy(layout.aug_obs_dim, layout.aug_action_dim, config, seed=seed, architecture=kind)
-    raise ValueError(f"make_policy builds 'mlp', 'lstm' or 'hybrid' networks; got {kind!r}")
+    return policy_class(kind).build(kind, layout, config, seed, torch_threads=torch_threads, variance=variance)
 
 
 def __getattr__(name):

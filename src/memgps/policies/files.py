@@ -38,8 +38,17 @@ POLICY_KINDS: dict[str, str] = {
     "hybrid": "memgps.policies.recurrent:GaussianRecurrentPolicy",
     "linear": "memgps.policies.linear:LinearGaussianPolicy",
 }
-"""The class that rebuilds each kind of policy (loaded on first use: the
-recurrent policies import torch)."""
+"""The class of each kind of policy: it builds fresh ones
+(:func:`memgps.policies.make_policy`) and rebuilds them from files (loaded
+on first use: the recurrent policies import torch)."""
+
+
+def register_policy(kind: str, target: str) -> None:
+    """Add a kind of policy: ``target`` is ``"module:Class"`` of a class with
+    the protocol of :mod:`memgps.policies.base`, a classmethod
+    ``build(kind, layout, config, seed, torch_threads, variance)`` and
+    ``file_state()`` / ``from_file_state()`` (its files say ``kind``)."""
+    POLICY_KINDS[kind] = target
 
 
 def policy_class(kind: str) -> type:

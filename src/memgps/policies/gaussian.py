@@ -240,6 +240,9 @@ class GaussianMLPPolicy:
         seed: seeds the weight initialization and the minibatch order.
     """
 
+    kind = "mlp"
+    """Its kind in policy files and :data:`~memgps.policies.files.POLICY_KINDS`."""
+
     def __init__(self, obs_dim: int, action_dim: int, memory_dim: int, config: PolicyConfig, seed: int = 0):
         if memory_dim < 0 or memory_dim > min(obs_dim, action_dim):
             raise ValueError(f"memory_dim must be in [0, {min(obs_dim, action_dim)}]; got {memory_dim}")
@@ -256,6 +259,15 @@ class GaussianMLPPolicy:
         self.normalization_frozen = False
         self.optimizer = Adam(self.net.params, config.learning_rate, config.weight_decay)
         self.updates = 0
+
+    @classmethod
+    def build(cls, kind: str, layout, config: PolicyConfig, seed: int, torch_threads: int = 1,
+              variance=None) -> GaussianMLPPolicy:
+        """A fresh policy for a task's memory ``layout`` (see :func:`memgps.policies.make_policy`)."""
+        policy = cls(layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, config, seed=seed)
+        if variance is not None:
+            policy.variance = np.array(variance, dtype=np.float64)
+        return policy
 
     # ------------------------------------------------------------ acting
     def mean(self, obs: np.ndarray) -> np.ndarray:
@@ -362,7 +374,7 @@ class GaussianMLPPolicy:
 
     def clone(self) -> GaussianMLPPolicy:
         """An independent copy (weights, variance, normalization; a fresh optimizer)."""
-        other = GaussianMLPPolicy(self.obs_dim, self.action_dim, self.memory_dim, self.config, self.seed)
+        other = type(self)(self.obs_dim, self.action_dim, self.memory_dim, self.config, self.seed)
         other.copy_from(self)
         return other
 
@@ -412,7 +424,7 @@ class GaussianMLPPolicy:
         """This policy's part of a policy file (:mod:`memgps.policies.files`):
         the constructor's arguments, the weights and the normalization."""
         return {
-            "kind": "mlp",
+            "kind": self.kind,
             "obs_dim": self.obs_dim,
             "action_dim": self.action_dim,
             "memory_dim": self.memory_dim,

@@ -51,6 +51,15 @@ class LinearGaussianPolicy:
         self.updates = 0
 
     # ------------------------------------------------------------ acting
+    @classmethod
+    def build(cls, kind: str, layout, config, seed: int = 0, torch_threads: int = 1, variance=None) -> LinearGaussianPolicy:
+        """A fresh policy for a task's memory ``layout`` at zero mean and
+        ``variance`` (see :func:`memgps.policies.make_policy`; it has no
+        random weights, so ``seed`` is not used)."""
+        if variance is None:
+            raise ValueError("the linear policy needs its initial variance")
+        return cls(layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim, variance, config.obs_std_floor)
+
     def features(self, obs: np.ndarray) -> np.ndarray:
         """``[bar o; h; 1]`` of ``obs (..., dO+dH)``."""
         obs = np.asarray(obs, dtype=np.float64)

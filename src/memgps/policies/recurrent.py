@@ -185,6 +185,19 @@ class GaussianRecurrentPolicy:
         self.normalization_frozen = False
         self.updates = 0
 
+    @classmethod
+    def build(cls, kind: Architecture, layout, config: PolicyConfig, seed: int, torch_threads: int = 1,
+              variance=None) -> GaussianRecurrentPolicy:
+        """A fresh ``kind`` (``"lstm"`` or ``"hybrid"``) policy for a task's
+        memory ``layout`` (see :func:`memgps.policies.make_policy`); torch
+        limited to ``torch_threads`` threads and its generator seeded."""
+        torch.set_num_threads(torch_threads)
+        torch.manual_seed(seed)
+        policy = cls(layout.aug_obs_dim, layout.aug_action_dim, config, seed=seed, architecture=kind)
+        if variance is not None:
+            policy.variance = np.array(variance, dtype=np.float64)
+        return policy
+
     # ------------------------------------------------------------ acting
     def mean(self, obs: np.ndarray) -> np.ndarray:
         """Mean actions ``(..., T, dO) -> (..., T, dU)``, each trajectory (the
@@ -328,7 +341,7 @@ class GaussianRecurrentPolicy:
 
     def clone(self) -> GaussianRecurrentPolicy:
         """An independent copy (weights, variance, normalization; a fresh optimizer)."""
-        other = GaussianRecurrentPolicy(
+        other = type(self)(
             self.obs_dim, self.action_dim, self.config, self.seed, self.architecture, self.dtype
         )
         other.copy_from(self)
@@ -420,3 +433,4 @@ class GaussianRecurrentPolicy:
 def _array(tensor: torch.Tensor) -> np.ndarray:
     """A float64 array of a network output (or state)."""
     return tensor.detach().numpy().astype(np.float64)
+

@@ -1,42 +1,26 @@
 r"""Bottle and plate cubby: push the held object through a slot (Zhang et al. 2016).
 
 The paper's second manipulation task, on memgps's arm (:mod:`memgps.tasks.arm`):
-it holds a flat plate or a tall bottle rigidly from the first step and must
-push it through the slot of a cubby -- horizontal or vertical -- to a target
-pose behind it. Four conditions, {plate, bottle} x {horizontal, vertical}; the
-policy is told the object and the slot at the first step only.
+it holds a flat plate or a tall bottle and must push it through the slot of a
+cubby -- horizontal or vertical -- to a target pose behind it. Four
+conditions, {plate, bottle} x {horizontal, vertical}; the policy is told the
+object and the slot, as ``(object, slot)`` in ``{-1, +1}^2``, at the first step
+only. The flat plate and the lying bottle fit only the horizontal slot, the
+plate on edge and the upright bottle only the vertical one, so the roll
+needed (90 degrees about the tool axis) is an XOR of the two
+(:func:`needs_roll`). In front of the slot, a *mouth* (a tunnel open in a
+cross, the same in every condition) admits the object aligned with either
+orientation and keeps it from turning inside: the object must be rolled
+before it, which needs the cue. Only the object collides with the cubby.
 
-* The objects (:class:`CubbyGeometry`): the plate a 0.12 x 0.20 x 0.015 m slab
-  of 0.35 kg lying flat, the bottle a capsule of radius 0.03 and 0.24 m of
-  1.0 kg standing upright, both held with their centre ``O`` 0.22 m along the
-  tool axis. The sites ``object_bottom`` / ``object_top`` sit at ``O -/+
-  0.10`` along the object's axis, at the same place in the gripper's frame
-  for both objects: the state does not say which object is held.
-* The cubby: a closed box whose 0.03 m front wall (its face at x = 0.85) has
-  a 0.34 x 0.13 m slot centred at (0.85, 0, -0.10); the vertical cubby is the
-  same body turned 90 degrees about x. The flat plate and the lying bottle
-  fit only the horizontal slot, the plate on edge and the upright bottle only
-  the vertical one, so the roll needed (90 degrees about the tool axis, which
-  the wrist roll gives) is an XOR of the object and the slot
-  (:func:`needs_roll`).
-* The mouth: a 0.10 m deep tunnel in front of the face, open in a cross of
-  two 0.28 x 0.11 m arms (the same in every condition), which an object
-  enters only aligned with an arm and cannot turn in: the object must be
-  rolled before it, which needs the cue.
-* Only the object collides with the cubby; the arm never collides.
-* State (26) the arm tasks' ``[q, qdot, p_bottom, p_top, v_bottom, v_top]``;
-  observation (28) ``[x, cue]``, the cue ``(object, slot)`` at ``t = 0`` (object
-  -1 plate / +1 bottle, slot -1 horizontal / +1 vertical), zeros after.
-* Start: the same for every condition, gripper level, the object's centre at
-  (0.60, 0, -0.10), 0.15 m in front of the mouth.
-* Target: the object's centre at (0.95, 0, -0.10), its axis vertical or
-  rolled; cost: peg_sort's in form (:class:`CubbyCostConfig`).
-* Metric: the larger of the two points' distances to their targets at
-  ``x_{T-1}``; success below 0.05 m.
-
-:func:`spec` builds the task from :class:`CubbyOptions` (``task_options``);
-every condition is its own compiled model (object geometry and mass, cubby
-orientation, target markers), all with one layout, so one batch steps any mix.
+State, start, cost and metric are the arm tasks' (:func:`memgps.tasks.arm.arm_spec`):
+the two points ``object_bottom`` / ``object_top`` on the object's axis, its
+centre's target 0.10 m behind the front face with the axis vertical or
+rolled, the cost :class:`CubbyCostConfig`, success when both points end
+within 0.05 m of their targets. :func:`spec` builds the task from
+:class:`CubbyOptions` (``task_options``); every condition is its own
+compiled model of one layout (:func:`scene_mjcf`), so one batch steps any
+mix. Every dimension is a field of :class:`CubbyGeometry`;
 ``docs/tasks/cubby.md`` has the design, its measurements and how it was chosen.
 """
 

@@ -29,8 +29,6 @@ from __future__ import annotations
 
 from memgps.tasks import mujoco_physics  # first: it picks MUJOCO_GL before mujoco is imported
 
-import math  # noqa: E402
-import typing  # noqa: E402
 from collections.abc import Mapping  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -44,13 +42,7 @@ from memgps.core.costs import ActionCost, Cost, CostSum, Penalty, PointCost, Ram
 from memgps.core.initialization import init_lqr, init_pd  # noqa: E402
 from memgps.core.lingauss import LinearGaussianController  # noqa: E402
 from memgps.errors import ConfigError  # noqa: E402
-from memgps.settings import (  # noqa: E402
-    check_integer,
-    check_non_negative,
-    check_positive,
-    close_match_hint,
-    require,
-)
+from memgps.settings import Table, check_integer, check_non_negative, check_positive, close_match_hint, require  # noqa: E402
 from memgps.tasks.base import Task  # noqa: E402
 from memgps.tasks.mujoco_physics import MujocoSystem, StateLayout, model_names  # noqa: E402
 
@@ -252,6 +244,7 @@ class PenaltySpec:
 
     def __post_init__(self) -> None:
         check_non_negative(self, "l2", "alpha", "final_multiplier", "weight")
+        require(self, "alpha", self.penalty == "l2" or self.alpha > 0, f"> 0 for penalty {self.penalty!r}")
         if self.l1 is not None:
             check_non_negative(self, "l1")
 
@@ -524,6 +517,8 @@ class MujocoTask(Task):
         self.description = spec.description
         self.nthread = nthread
         self.source = source or f"task {spec.name!r}"
+        self._errors = Table({}, source=self.source)  # fail(path, message) and name checks, with the source
+        self.fail, self._check_name = self._errors.fail, self._errors.name
         self._build_models()
         self._build_layout()
         self._build_conditions()
@@ -540,15 +535,6 @@ class MujocoTask(Task):
             self._check_length("teacher.gains", spec.teacher.gains, self.action_dim)
 
     # ------------------------------------------------------------ checks
-    def fail(self, path: str, message: str) -> typing.NoReturn:
-        raise ConfigError(f"{self.source}: {path} {message}")
-
-    def _check_name(self, path: str, name: str, names, what: str) -> None:
-        if name not in names:
-            plural = f"{what[:-1]}ies" if what.endswith("y") else f"{what}s"
-            self.fail(path, f"names {what} {name!r}, which the model does not have"
-                      f"{close_match_hint(name, names)}; its {plural}: {list(names)}")
-
     def _check_length(self, path: str, value, length: int) -> np.ndarray:
         """``value`` (a number or a vector) as ``(length,)``."""
         if isinstance(value, (int, float)):
@@ -758,7 +744,7 @@ class MujocoTask(Task):
             idx = self._entries(f"{path}.entries", term.entries).tolist()
             cost = StateCost(indices=idx, target=self._check_length(f"{path}.target", term.target, len(idx)),
                              weights=self._check_length(f"{path}.weights", term.weights, len(idx)),
-                             penalty=self._penalty(term, path), ramp=term.core_ramp())
+                             penalty=term.core_penalty(), ramp=term.core_ramp())
             self._state_terms.append((cost, term.weight))
         a = spec.cost.action
         self._action_cost = None if a is None else ActionCost(
@@ -766,12 +752,6 @@ class MujocoTask(Task):
             ramp=Ramp(kind=a.ramp, final_multiplier=a.final_multiplier),
         )
         self._costs = [self._make_cost(m) for m in range(self.num_conditions)]
-
-    def _penalty(self, term: PenaltySpec, path: str) -> Penalty:
-        try:
-            return term.core_penalty()
-        except ValueError as exc:
-            self.fail(path, f"has a bad penalty: {exc}")
 
     def _require_targets(self, sites, user: str) -> None:
         for m, c in enumerate(self.spec.conditions):
@@ -783,7 +763,7 @@ class MujocoTask(Task):
         terms: list[Cost] = []
         weights: list[float] = []
         for w, term in self._point_terms:
-            terms.append(PointCost(target=self.targets[m], weights=w, penalty=self._penalty(term, "cost.points"),
+            terms.append(PointCost(target=self.targets[m], weights=w, penalty=term.core_penalty(),
                                    ramp=term.core_ramp(), points_key=POINTS_KEY, jacobian_key=f"{POINTS_KEY}_jacobian"))
             weights.append(term.weight)
         for cost, weight in self._state_terms:

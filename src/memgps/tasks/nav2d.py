@@ -211,8 +211,7 @@ PAPER_OBSERVATION_HIDDEN_SIZES = [40]
 """The MLP width that the paper's observation (``observe_phase = false``)
 gets by default instead of the paper's 1 x 10: its memory must carry both the
 start and when to turn back, and at 1 x 10 the network was the bottleneck
-(stable on 0.70 of tuning seeds 0-39; at 1 x 20 on 0.91 of tuning seeds
-0-99, at 1 x 40 on 0.94; docs/robustness.md)."""
+(the widths tried and their rates: docs/robustness.md)."""
 
 
 def training_defaults(task_options: Mapping[str, Any]) -> dict[str, Any]:
