@@ -48,6 +48,7 @@ import platform
 import time
 import tomllib
 
+from memgps.experiments.runner import environment
 from memgps.experiments.robustness import CASES, DEFAULT_CASES, render_markdown, run_cases, write_results_section
 from memgps.settings import merge
 
@@ -108,6 +109,7 @@ def main() -> None:
             "workers": args.workers,
             "backend": args.backend,
             "machine": platform.platform(),
+            "environment": environment(),
             "wall_s": round(time.perf_counter() - start, 1),
             "cases": cases,
         }

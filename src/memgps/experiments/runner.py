@@ -381,6 +381,22 @@ def _torch_rng_state() -> np.ndarray | None:
     return None if torch is None else torch.get_rng_state().numpy().copy()
 
 
+def environment() -> dict[str, str]:
+    """The versions a run's numbers depend on: Python, the platform, and the
+    numeric packages (other versions round differently, and the chaotic
+    training loop turns round-off into other runs)."""
+    import platform
+    from importlib import metadata
+
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for package in ("memgps", "numpy", "scipy", "numba", "mujoco", "gymnasium", "torch"):
+        try:
+            out[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            out[package] = "not installed"
+    return out
+
+
 def _new_results(config: RunConfig) -> dict[str, Any]:
     return {
         "task": config.task,
@@ -393,6 +409,7 @@ def _new_results(config: RunConfig) -> dict[str, Any]:
         "final": None,
         "wall_s": 0.0,
         "timing_s": {},
+        "environment": environment(),
     }
 
 
