@@ -14,8 +14,8 @@ rules holds everywhere:
 The pieces:
 
 * :func:`read_toml` parses a file (errors name it);
-* :class:`Table` reads a table key by key with typed getters, and
-  :meth:`Table.done` rejects the keys nobody read;
+* :class:`Table` reads a table key by key, names every failure's key path,
+  and :meth:`Table.done` rejects the keys nobody read;
 * :func:`read_dataclass` builds a frozen dataclass from a table, converting
   each value by the field's type (nested dataclasses, ``Literal``, tuples,
   numbers, strings, booleans);
@@ -189,7 +189,8 @@ def _join(where: str, key: str) -> str:
 
 
 class Table:
-    """A TOML table read key by key; :meth:`done` rejects the keys not read.
+    """A table of settings read key by key (:func:`read_dataclass` reads every
+    table through one); :meth:`done` rejects the keys not read.
 
     Args:
         data: the table (a mapping; anything else is an error).
@@ -229,87 +230,6 @@ class Table:
                 self.fail(self.path(key), "is missing")
             return default
         return self.data[key]
-
-    def table(self, key: str, *, required: bool = False) -> Table:
-        return Table(self.get(key, {}, required=required), self.path(key), self.source)
-
-    def tables(self, key: str, *, required: bool = False) -> list[Table]:
-        value = self.get(key, [], required=required)
-        if not isinstance(value, list) or not all(isinstance(v, Mapping) for v in value):
-            self.fail(self.path(key), f"must be an array of tables ([[{self.path(key)}]]); got {value!r}")
-        if required and not value:
-            self.fail(self.path(key), "must have at least one entry")
-        return [Table(v, f"{self.path(key)}[{i}]", self.source) for i, v in enumerate(value)]
-
-    def string(self, key: str, default: str | None = None, *, required: bool = False,
-               choices: Sequence[str] = ()) -> str | None:
-        value = self.get(key, default, required=required)
-        if value is None:
-            return None
-        if not isinstance(value, str):
-            self.fail(self.path(key), f"must be a string; got {value!r}")
-        if choices and value not in choices:
-            self.fail(self.path(key), f"must be one of {', '.join(map(repr, choices))}; got {value!r}")
-        return value
-
-    def strings(self, key: str, default: Sequence[str] | None = None, *, required: bool = False) -> list[str] | None:
-        value = self.get(key, default, required=required)
-        if value is None:
-            return None
-        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-            self.fail(self.path(key), f"must be a list of strings; got {value!r}")
-        return list(value)
-
-    def boolean(self, key: str, default: bool | None = None, *, required: bool = False) -> bool | None:
-        value = self.get(key, default, required=required)
-        if value is not None and not isinstance(value, bool):
-            self.fail(self.path(key), f"must be true or false; got {value!r}")
-        return value
-
-    def number(self, key: str, default: float | None = None, *, required: bool = False,
-               minimum: float | None = None, strict: bool = False) -> float | None:
-        """A finite number (``>= minimum``, or ``> minimum`` with ``strict``)."""
-        value = self.get(key, default, required=required)
-        if value is None:
-            return None
-        if not _is_number(value) or not math.isfinite(value):
-            self.fail(self.path(key), f"must be a finite number; got {value!r}")
-        if minimum is not None and (value < minimum or (strict and value == minimum)):
-            self.fail(self.path(key), f"must be {'>' if strict else '>='} {minimum}; got {value!r}")
-        return float(value)
-
-    def integer(self, key: str, default: int | None = None, *, required: bool = False,
-                minimum: int | None = None) -> int | None:
-        value = self.get(key, default, required=required)
-        if value is None:
-            return None
-        if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(self.path(key), f"must be an integer; got {value!r}")
-        if minimum is not None and value < minimum:
-            self.fail(self.path(key), f"must be >= {minimum}; got {value!r}")
-        return int(value)
-
-    def vector(self, key: str, length: int | None = None, default: Any = None, *, required: bool = False,
-               scalar_ok: bool = False) -> np.ndarray | None:
-        """A list of finite numbers (of ``length``, if given; a single number
-        is broadcast if ``scalar_ok``)."""
-        value = self.get(key, default, required=required)
-        if value is None:
-            return None
-        return self.as_vector(value, self.path(key), length, scalar_ok)
-
-    def as_vector(self, value: Any, key_path: str, length: int | None = None, scalar_ok: bool = False) -> np.ndarray:
-        shape = f"{length} numbers" if length is not None else "a list of numbers"
-        if scalar_ok and _is_number(value):
-            if not math.isfinite(value):
-                self.fail(key_path, f"must be finite; got {value!r}")
-            return np.full(length, float(value)) if length is not None else np.array([float(value)])
-        ok = isinstance(value, (list, tuple)) and all(_is_number(v) for v in value)
-        if not ok or not all(math.isfinite(v) for v in value):
-            self.fail(key_path, f"must be {shape}{' or one number' if scalar_ok else ''}; got {value!r}")
-        if length is not None and len(value) != length:
-            self.fail(key_path, f"must have {length} entries; got {len(value)}")
-        return np.array(value, dtype=float)
 
     def name(self, key_path: str, name: str, names: Sequence[str], what: str) -> None:
         """Fail unless ``name`` is one of ``names`` (the ``what``s of a model: joints, sites, ...)."""
