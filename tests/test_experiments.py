@@ -9,6 +9,7 @@ import pytest
 import memgps
 from memgps.algorithms import local_models
 from memgps.experiments import runner
+from memgps.tasks.registry import build_task
 from memgps.experiments.cli import main as cli_main
 from memgps.experiments.config import ConfigError, RunConfig, load_config, resolve
 
@@ -111,7 +112,7 @@ def test_config_errors_name_the_field():
     with pytest.raises(ConfigError, match="unknown task 'nav3d'"):
         resolve({"task": "nav3d"})
     with pytest.raises(ConfigError, match="task 'nav2d': task_options.startz is not a known key; did you mean 'starts'"):
-        runner.build_task("nav2d", {"startz": [[1, 1]]})
+        build_task("nav2d", {"startz": [[1, 1]]})
 
 
 def test_toml_file_and_cli_flags_layer(tmp_path):

@@ -40,6 +40,7 @@ _LAZY = {
     "load_policy": ("memgps.experiments.runner", "load_policy"),
     "TrainedPolicy": ("memgps.experiments.evaluation", "TrainedPolicy"),
     "rollout_policy_in_env": ("memgps.experiments.evaluation", "rollout_policy_in_env"),
+    "evaluate_run": ("memgps.experiments.generalization", "evaluate_run"),
 }
 
 

@@ -55,6 +55,8 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
         out["sampling"] = {"samples_per_condition": args.samples}
     if getattr(args, "policy", None) is not None:
         out["rwr"] = {"policy": args.policy}
+    if getattr(args, "train_conditions", None) is not None:
+        out["train_conditions"] = args.train_conditions
     return out
 
 
@@ -85,7 +87,7 @@ def _resume_conflicts(args: argparse.Namespace) -> list[str]:
     """Flags that make no sense with ``--resume`` (the run keeps its own config)."""
     flags = {"--task": args.task, "--task-file": args.task_file, "--method": args.method, "--seed": args.seed, "--iterations": args.iterations,
              "--samples": args.samples, "--config": args.config, "--out": args.out, "--overwrite": args.overwrite,
-             "--policy": args.policy}
+             "--policy": args.policy, "--train-conditions": args.train_conditions}
     return [flag for flag, value in flags.items() if value not in (None, False)]
 
 
@@ -132,6 +134,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         + " ".join(f"{d:.4f}" for d in final["distance"])
         + f"  (success {sum(final['success'])}/{len(final['success'])}, {results['wall_s']:.1f} s)"
     )
+    if "generalization" in results:
+        from memgps.experiments.generalization import format_report
+
+        print(format_report({**results["generalization"], "task": config.task}))
     print(f"results: {out / RESULTS_FILE}")
     if not args.no_plots:
         print(f"plots: {out / 'distance_vs_samples.png'}, {out / 'cost_vs_samples.png'}, {out / 'trajectories.png'}")
@@ -180,6 +186,23 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
     for spec in TASKS.values():
         print(f"{spec.name:10s} {spec.description}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from memgps.experiments.generalization import evaluate_run, format_report, plot_generalization
+
+    report = evaluate_run(args.run_dir, conditions=args.conditions, seed=args.seed)
+    print(format_report(report))
+    picture = Path(args.plot) if args.plot else Path(args.run_dir) / "generalization.png"
+    print(f"picture: {plot_generalization(report, picture)}")
+    if args.json:
+        from memgps.core.state import write_atomic
+
+        write_atomic(args.json, json.dumps(report, indent=1))
+        print(f"report: {args.json}")
     return 0
 
 
@@ -270,6 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--iterations", type=int, help="outer iterations (default: the task's)")
+        p.add_argument("--train-conditions", type=int, default=None, metavar="K",
+                       help="train on K conditions drawn from the task's distribution with the run's seed (train_conditions)")
         p.add_argument("--samples", type=int, help="samples per condition per iteration (default 5)")
         p.add_argument("--config", help="TOML file of settings (see docs/configuration.md)")
         p.add_argument(
@@ -335,6 +360,14 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--report-only", action="store_true",
                      help="train nothing: redraw the figures and summaries from the run folders in --out")
     rep.set_defaults(func=cmd_reproduce)
+
+    ev = sub.add_parser("evaluate", help="a run's policy on conditions drawn from its task's distribution, never trained on")
+    ev.add_argument("run_dir")
+    ev.add_argument("--conditions", type=int, default=200, help="unseen conditions to draw (default 200)")
+    ev.add_argument("--seed", type=int, default=0, help="the draw's seed (default 0; a stream of its own, never the training draws')")
+    ev.add_argument("--json", default=None, metavar="OUT", help="write the report (rates, interval, distances, coordinates) to OUT")
+    ev.add_argument("--plot", default=None, metavar="PNG", help="the picture of success over the condition space (default RUN/generalization.png)")
+    ev.set_defaults(func=cmd_evaluate)
 
     plot = sub.add_parser("plot", help="redraw the plots of a run folder")
     plot.add_argument("run_dir")

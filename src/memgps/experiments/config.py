@@ -64,8 +64,14 @@ class RunConfig:
         seed: seeds sampling, the GMMs and the network; the same seed gives
             the same numbers.
         iterations: outer iterations.
-        task_options: constructor arguments of the task (for nav2d e.g.
-            ``starts`` and ``target``); checked by the task.
+        task_options: the task's options (for nav2d e.g. ``starts`` and
+            ``target``), read into its options dataclass.
+        train_conditions: 0 trains on the conditions the task options
+            define; ``K > 0`` on ``K`` conditions drawn, with the run's seed,
+            from the task's distribution of conditions (replacing the
+            options' own; the other options kept), the setting for policies
+            that must work from conditions never trained on (``memgps
+            evaluate``, docs/generalization.md).
         sampling, dynamics, trajopt, badmm, memory, policy, rwr: see their
             classes (``rwr`` is read by the ``"rwr"`` method only; ``policy``
             configures every network, ``lstm_size`` and the sequence settings
@@ -81,6 +87,7 @@ class RunConfig:
     seed: int = 0
     iterations: int = 20
     task_options: Mapping[str, Any] = field(default_factory=dict)
+    train_conditions: int = 0
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)
@@ -97,6 +104,7 @@ class RunConfig:
         check_integer(self, "iterations", minimum=1)
         check_integer(self, "torch_threads", minimum=1)
         check_integer(self, "blas_threads", minimum=1)
+        check_integer(self, "train_conditions", minimum=0)
         object.__setattr__(self, "task_options", types.MappingProxyType(dict(self.task_options)))
 
     @property
@@ -161,12 +169,28 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
     return config
 
 
+def run_task_options(config: RunConfig) -> dict[str, Any]:
+    """The options of the task the run trains on: ``task_options``, with
+    ``train_conditions`` conditions drawn from the task's distribution with
+    the run's seed when that is set."""
+    if not config.train_conditions:
+        return dict(config.task_options)
+    from memgps.tasks.registry import draw_conditions
+
+    return draw_conditions(config.task, config.train_conditions, config.seed, config.task_options)
+
+
+def build_run_task(config: RunConfig):
+    """The task the run trains on (see :func:`run_task_options`)."""
+    from memgps.tasks.registry import build_task
+
+    return build_task(config.task, run_task_options(config))
+
+
 def check_task_options(config: RunConfig) -> None:
     """Build the task once, so that bad ``task_options`` (a zero ``dt``, a
     horizon of 1, ...) are errors when the config is loaded, not in a run."""
-    from memgps.tasks.registry import build_task
-
-    build_task(config.task, config.task_options)
+    build_run_task(config)
 
 
 def save_config(config: RunConfig, path: str | Path) -> None:
@@ -198,6 +222,7 @@ def load_config(path: str | Path) -> RunConfig:
 
 
 ADDED_SETTINGS: dict[str, Any] = {
+    "train_conditions": 0,
     "policy.lstm_size": 0,
     "policy.sequence_batch_size": 0,
     "policy.max_grad_norm": 0.0,

@@ -41,10 +41,9 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     ]
     rollouts = run_dir / ROLLOUTS_FILE
     if rollouts.is_file():
-        config = load_run_config(run_dir)
-        from memgps.tasks.registry import build_task
+        from memgps.experiments.config import build_run_task
 
-        task = build_task(config.task, config.task_options)
+        task = build_run_task(load_run_config(run_dir))
         with np.load(rollouts) as data:
             traces = data["trace_points"]
             iteration = int(data["iteration"])
@@ -217,8 +216,8 @@ def plot_reproduction_traces(by_task: dict, path: Path) -> Path:
     """One row per task, one panel per method: the first seed's noise-free
     traces of every condition at its last iteration (3D traces in the y-z
     side view), with the task's landmarks."""
+    from memgps.experiments.config import build_run_task
     from memgps.experiments.run_folder import ROLLOUTS_FILE, load_run_config
-    from memgps.tasks.registry import build_task
 
     tasks = [t for t, runs in by_task.items() if runs]
     cols = max(len(by_task[t]) for t in tasks)
@@ -237,7 +236,7 @@ def plot_reproduction_traces(by_task: dict, path: Path) -> Path:
             with np.load(rollouts) as data:
                 traces = data["trace_points"]
             config = load_run_config(runs.run_dirs[0])
-            landmarks = build_task(config.task, config.task_options).landmarks()
+            landmarks = build_run_task(config).landmarks()
             _draw_traces(ax, traces, landmarks, runs.results[0])
             ax.set_title(f"{task}: {runs.label} (seed {runs.results[0]['seed']})", fontsize=8)
     fig.tight_layout()

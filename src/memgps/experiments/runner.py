@@ -50,7 +50,7 @@ from memgps.algorithms.registry import get_method
 from memgps.core.memory import MemoryLayout
 from memgps.core.state import generator_state, load_tree, save_tree, set_generator_state, write_atomic
 from memgps.errors import ConfigError, RunFolderError
-from memgps.experiments.config import RunConfig, save_config, to_dict, upgrade_settings
+from memgps.experiments.config import RunConfig, build_run_task, save_config, to_dict, upgrade_settings
 from memgps.experiments.diagnostics import iteration_diagnostics
 from memgps.experiments.evaluation import TrainedPolicy
 from memgps.experiments.run_folder import (  # noqa: F401  (file names and loaders are part of this module's API)
@@ -69,7 +69,6 @@ from memgps.experiments.signals import deferred_stop, signals_interrupt
 from memgps.policies.files import load_policy_file, save_policy_file
 from memgps.sampling import run_augmented, run_policy
 from memgps.tasks.base import Task
-from memgps.tasks.registry import build_task
 
 CHECKPOINT_FORMAT = 1
 
@@ -172,7 +171,7 @@ class Run:
 
     def _setup(self) -> None:
         """Build the task, the algorithm and the network."""
-        self.task = build_task(self.config.task, self.config.task_options)
+        self.task = build_run_task(self.config)
         self.layout = layout_for(self.task, self.config.memory_dim, self.config.memory.noise_var)
         self.algorithm = get_method(self.config.method).build(self.config, self.task, self.layout)
         self.results["conditions"] = self.task.condition_names()
@@ -204,8 +203,23 @@ class Run:
         except Exception as exc:
             self._stop("failed", exc)
             raise
+        self._record_generalization()
         self._finish("complete")
         return self.results
+
+    def _record_generalization(self) -> None:
+        """A complete run of a task with a distribution of conditions records
+        how its delivered policy does on unseen ones (results.json ->
+        ``generalization``; ``memgps evaluate`` for more)."""
+        from memgps.experiments.generalization import RUN_END_CONDITIONS, evaluate_policy
+        from memgps.tasks.registry import task_distribution
+
+        policy = self.algorithm.delivered_policy
+        if policy is None or task_distribution(self.config.task, self.config.task_options) is None:
+            return
+        report = evaluate_policy(self.config, policy, self.layout, RUN_END_CONDITIONS, seed=0, trained=self.task)
+        self.results["generalization"] = {k: report[k] for k in
+                                          ("conditions", "seed", "success_rate", "interval_95", "distance_median")}
 
     @property
     def finished_iterations(self) -> int:
@@ -446,7 +460,7 @@ def load_policy(run_dir: str | Path) -> TrainedPolicy:
     run_dir = Path(run_dir)
     config = load_run_config(run_dir)
     if get_method(config.method).policy_kind(config) is None:
-        raise ValueError(f"{str(run_dir)!r} is a {config.method} run: it trained linear-Gaussian teachers, no policy")
+        raise RunFolderError(f"{str(run_dir)!r} is a {config.method} run: it trained linear-Gaussian teachers, no policy")
     policy_path = run_dir / POLICY_FILE
     if not policy_path.is_file() and (run_dir / LEGACY_POLICY_FILE).is_file():
         policy_path = run_dir / LEGACY_POLICY_FILE  # a run folder of an earlier version
@@ -456,7 +470,7 @@ def load_policy(run_dir: str | Path) -> TrainedPolicy:
         network = load_policy_file(policy_path)
     except ValueError as exc:
         raise RunFolderError(str(exc)) from exc
-    layout = layout_for(build_task(config.task, config.task_options), config.memory_dim, config.memory.noise_var)
+    layout = layout_for(build_run_task(config), config.memory_dim, config.memory.noise_var)
     dims = (network.obs_dim, network.action_dim, network.memory_dim)
     if dims != (layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim):
         raise RunFolderError(

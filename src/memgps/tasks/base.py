@@ -189,6 +189,64 @@ class Task(ABC):
         return states[..., :2]
 
 
+class ConditionDistribution(ABC):
+    """The distribution a task's conditions come from.
+
+    :meth:`draw` gives the task options of ``count`` conditions drawn from it
+    (the training set of ``--train-conditions``, the unseen conditions of
+    ``memgps evaluate``); :meth:`coordinates` places a task's conditions in
+    a plane of the condition space, for pictures.
+
+    Attributes:
+        labels: the names of the two coordinates.
+    """
+
+    labels: tuple[str, str] = ("x", "y")
+
+    @abstractmethod
+    def draw(self, rng: np.random.Generator, count: int, task_options: Mapping) -> dict:
+        """``task_options`` with its conditions replaced by ``count`` drawn ones."""
+
+    @abstractmethod
+    def coordinates(self, task: Task) -> np.ndarray:
+        """``(M, 2)``: where each condition of ``task`` lies."""
+
+
+def points_in_annulus(rng: np.random.Generator, count: int, centre, min_radius: float, max_radius: float) -> np.ndarray:
+    """``(count, 2)`` points around ``centre`` at uniform random angles and
+    uniform random distances in ``[min_radius, max_radius]``, rounded to 0.1 mm."""
+    angle = rng.uniform(0.0, 2.0 * np.pi, size=count)
+    radius = rng.uniform(min_radius, max_radius, size=count)
+    return np.round(np.asarray(centre, dtype=float) + radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1), 4)
+
+
+@dataclass(frozen=True)
+class StartsInAnnulus(ConditionDistribution):
+    """Conditions that differ by their start: anywhere in the annulus
+    ``min_radius``-``max_radius`` around a point of the task (its ``centre``
+    option, e.g. nav2d's target), at uniform random angles and distances.
+
+    Attributes:
+        centre: the task option the annulus is around.
+        default_centre: its value when the options do not give it.
+        min_radius, max_radius: the annulus.
+    """
+
+    centre: str
+    default_centre: tuple[float, float]
+    min_radius: float
+    max_radius: float
+    labels = ("start x", "start y")
+
+    def draw(self, rng: np.random.Generator, count: int, task_options: Mapping) -> dict:
+        centre = task_options.get(self.centre, self.default_centre)
+        starts = points_in_annulus(rng, count, centre, self.min_radius, self.max_radius)
+        return {**dict(task_options), "starts": starts.tolist()}
+
+    def coordinates(self, task: Task) -> np.ndarray:
+        return np.asarray(task.starts, dtype=float)
+
+
 def rollout(task: Task, conditions: np.ndarray, act: ActFn) -> Rollout:
     """Run ``act`` on ``len(conditions)`` copies of ``task`` for ``T`` steps.
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from memgps.tasks import arm  # first: it picks MUJOCO_GL before mujoco is imported
 
+import dataclasses  # noqa: E402
 import xml.etree.ElementTree as ET  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 
@@ -35,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from memgps.settings import check_finite, check_non_negative, check_positive, require  # noqa: E402
 from memgps.tasks.arm import BOTTOM, JOINT_NAMES, POINTS, PR2_GAINS, STATE_DIM, TOP  # noqa: E402, F401
+from memgps.tasks.base import ConditionDistribution  # noqa: E402
 from memgps.tasks.mujoco_task import ConditionSpec, MetricSpec, ModelSpec, MujocoTaskSpec  # noqa: E402
 
 OBJECTS = ("plate", "bottle")
@@ -271,6 +273,21 @@ class CubbyCostConfig(arm.PointsCostConfig):
 
 
 @dataclass(frozen=True)
+class CubbyCondition:
+    """A cubby condition with its own slot position (what its distribution draws).
+
+    Attributes:
+        object, slot: the condition's pair (``"plate"`` or ``"bottle"``,
+            ``"horizontal"`` or ``"vertical"``).
+        slot_center: the slot's centre on the front face (None: the geometry's).
+    """
+
+    object: str
+    slot: str
+    slot_center: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
 class CubbyOptions:
     """The options of ``cubby`` (``task_options``).
 
@@ -281,38 +298,50 @@ class CubbyOptions:
         initial_action_var: exploration variance bound of the initial
             teachers, in N^2 m^2.
         geometry: every dimension of the scene.
-        conditions: a subset of the ``[object, slot]`` pairs, in the order
-            wanted (None: all four, :data:`CONDITIONS`).
+        conditions: ``[object, slot]`` pairs (a subset of the four, in the
+            order wanted), or :class:`CubbyCondition` tables with a slot
+            position of their own (None: all four, :data:`CONDITIONS`).
     """
 
     initial_qpos: tuple[float, float, float, float, float, float, float] | None = None
     cost_config: CubbyCostConfig = field(default_factory=CubbyCostConfig)
     initial_action_var: float = 1.0
     geometry: CubbyGeometry = GEOMETRY
-    conditions: tuple[tuple[str, str], ...] | None = None
+    conditions: tuple[tuple[str, str] | CubbyCondition, ...] | None = None
 
     def __post_init__(self) -> None:
         check_positive(self, "initial_action_var")
         if self.conditions is not None:
-            pairs = [tuple(c) for c in self.conditions]
-            require(self, "conditions", all(len(c) == 2 and c[0] in OBJECTS and c[1] in SLOTS for c in pairs)
+            pairs = [(c.object, c.slot, c.slot_center) if isinstance(c, CubbyCondition) else (*c, None)
+                     for c in self.conditions]
+            require(self, "conditions", all(len(c) == 3 and c[0] in OBJECTS and c[1] in SLOTS for c in pairs)
                     and 0 < len(pairs) == len(set(pairs)),
-                    f"distinct [object, slot] pairs, object in {OBJECTS} and slot in {SLOTS}")
+                    f"distinct [object, slot] pairs (or tables of object, slot and slot_center), object in "
+                    f"{OBJECTS} and slot in {SLOTS}")
+
+    def condition_list(self) -> list[tuple[str, str, CubbyGeometry]]:
+        """``(object, slot, geometry)`` of every condition."""
+        out = []
+        for c in self.conditions or CONDITIONS:
+            obj, slot, centre = (c.object, c.slot, c.slot_center) if isinstance(c, CubbyCondition) else (*c, None)
+            geometry = self.geometry if centre is None else dataclasses.replace(self.geometry, slot_center=tuple(centre))
+            out.append((obj, slot, geometry))
+        return out
 
 
 def spec(options: CubbyOptions = CubbyOptions()) -> MujocoTaskSpec:
     """The cubby task with these options."""
     g = options.geometry
-    pairs = tuple(tuple(c) for c in (options.conditions or CONDITIONS))
+    listed = options.condition_list()
     conditions = tuple(
         ConditionSpec(
             name=f"{obj}, {slot} slot",
             cue=tuple(cue),
-            model=ModelSpec(xml=arm.build_mjcf(scene_mjcf(obj, slot, g), mounts={"object": arm.GRIPPER_BODY})),
+            model=ModelSpec(xml=arm.build_mjcf(scene_mjcf(obj, slot, gc), mounts={"object": arm.GRIPPER_BODY})),
             targets={site: tuple(target) for site, target in
-                     zip(POINT_SITES, g.target_points(g.target_roll(obj, slot)).reshape(2, 3).tolist())},
+                     zip(POINT_SITES, gc.target_points(gc.target_roll(obj, slot)).reshape(2, 3).tolist())},
         )
-        for (obj, slot), cue in zip(pairs, cues(pairs).tolist())
+        for (obj, slot, gc), cue in zip(listed, cues([(o, s) for o, s, _ in listed]).tolist())
     )
     return arm.arm_spec(
         name="cubby",
@@ -330,13 +359,39 @@ def spec(options: CubbyOptions = CubbyOptions()) -> MujocoTaskSpec:
     )
 
 
-def random_conditions(rng: np.random.Generator, max_shift: float = 0.03) -> dict:
-    """A random cubby condition set: the cubby (its slot, and the targets with
-    it) moved across the approach by up to ``max_shift`` m (a uniform point of
-    the disc of that radius in the y-z plane), the start unchanged;
-    ``task_options`` for :class:`CubbyOptions`."""
+def _shifted_slot(rng: np.random.Generator, max_shift: float) -> list[float]:
+    """The slot's centre moved across the approach by up to ``max_shift`` m
+    (a uniform point of the disc of that radius in the y-z plane)."""
     angle = rng.uniform(0.0, 2.0 * np.pi)
     radius = max_shift * np.sqrt(rng.uniform(0.0, 1.0))
     x, y, z = GEOMETRY.slot_center
-    centre = [x, y + radius * np.cos(angle), z + radius * np.sin(angle)]
-    return {"geometry": {"slot_center": [round(float(c), 4) for c in centre]}}
+    return [round(float(c), 4) for c in (x, y + radius * np.cos(angle), z + radius * np.sin(angle))]
+
+
+def random_conditions(rng: np.random.Generator, max_shift: float = 0.03) -> dict:
+    """A random cubby condition set: the cubby (its slot, and the targets with
+    it) moved across the approach by up to ``max_shift`` m, the start
+    unchanged; ``task_options`` for :class:`CubbyOptions`."""
+    return {"geometry": {"slot_center": _shifted_slot(rng, max_shift)}}
+
+
+@dataclass(frozen=True)
+class PairsAndSlots(ConditionDistribution):
+    """A cubby condition: one of the four ``(object, slot)`` pairs (uniform),
+    its cubby moved across the approach by up to ``max_shift`` m."""
+
+    max_shift: float = 0.03
+    labels = ("slot centre y (m)", "slot centre z (m)")
+
+    def draw(self, rng: np.random.Generator, count: int, task_options) -> dict:
+        conditions = []
+        for _ in range(count):
+            obj, slot = CONDITIONS[int(rng.integers(len(CONDITIONS)))]
+            conditions.append({"object": obj, "slot": slot, "slot_center": _shifted_slot(rng, self.max_shift)})
+        return {**dict(task_options), "conditions": conditions}
+
+    def coordinates(self, task) -> np.ndarray:
+        return task.metric_target_centres()[:, 1:]
+
+
+DISTRIBUTION = PairsAndSlots()

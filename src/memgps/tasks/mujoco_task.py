@@ -389,6 +389,133 @@ class RenderSpec:
 
 
 @dataclass(frozen=True, kw_only=True)
+class AnnulusSpec:
+    """Points ``(x, y)`` around ``center`` at uniform random angles and
+    uniform random distances in ``radius = [min, max]``."""
+
+    center: tuple[float, float]
+    radius: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        require(self, "radius", 0 <= self.radius[0] <= self.radius[1], "[min, max] with 0 <= min <= max")
+
+
+@dataclass(frozen=True, kw_only=True)
+class BoxSpec:
+    """Points uniform in the box ``low``-``high`` (the same length; equal
+    bounds hold a coordinate fixed)."""
+
+    low: Vector
+    high: Vector
+
+    def __post_init__(self) -> None:
+        require(self, "high", len(self.high) == len(self.low) and all(a <= b for a, b in zip(self.low, self.high)),
+                f"as long as low ({len(self.low)}) and >= it")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DrawSpec:
+    """``[[distribution.draw]]``: one quantity a drawn condition sets.
+
+    Attributes:
+        set: what it sets: ``qpos[i:j]`` or ``qvel[i:j]`` (entries of the
+            condition's initial state), ``body_pos.NAME`` or
+            ``site_pos.NAME`` (a position edit, 3 values), or
+            ``targets.SITE`` (a site's target, 3 values).
+        annulus, box: where the values come from (give one; an annulus
+            draws 2 values).
+    """
+
+    set: str
+    annulus: AnnulusSpec | None = None
+    box: BoxSpec | None = None
+
+    def __post_init__(self) -> None:
+        if (self.annulus is None) == (self.box is None):
+            raise ConfigError("must give exactly one of annulus = {...} or box = {...}")
+        require(self, "set", _draw_target(self.set) is not None,
+                "qpos[i:j], qvel[i:j], body_pos.NAME, site_pos.NAME or targets.SITE")
+
+    @property
+    def size(self) -> int:
+        return 2 if self.annulus is not None else len(self.box.low)
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        if self.annulus is not None:
+            from memgps.tasks.base import points_in_annulus
+
+            return points_in_annulus(rng, 1, self.annulus.center, *self.annulus.radius)[0]
+        return np.round(rng.uniform(self.box.low, self.box.high), 4)
+
+
+def _draw_target(text: str) -> tuple[str, Any] | None:
+    """``("qpos", slice)``, ``("body_pos", name)``, ... of a ``DrawSpec.set``, or None."""
+    import re
+
+    m = re.fullmatch(r"(qpos|qvel)\[(\d+):(\d+)\]", text)
+    if m:
+        return m.group(1), slice(int(m.group(2)), int(m.group(3)))
+    m = re.fullmatch(r"(body_pos|site_pos|targets)\.(\S+)", text)
+    return (m.group(1), m.group(2)) if m else None
+
+
+@dataclass(frozen=True, kw_only=True)
+class DistributionSpec:
+    """``[distribution]``: where the task's conditions come from, for
+    ``--train-conditions`` and ``memgps evaluate``. A drawn condition is
+    ``conditions[template]`` with the values of each ``[[distribution.draw]]``
+    set, its cue their concatenation (``cue = "drawn"``) or the template's.
+
+    Attributes:
+        template: the condition the drawn ones start from.
+        cue: ``"drawn"`` or ``"template"``.
+        draw: the quantities drawn, in order.
+    """
+
+    template: int = 0
+    cue: Literal["drawn", "template"] = "drawn"
+    draw: tuple[DrawSpec, ...]
+
+    def __post_init__(self) -> None:
+        require(self, "draw", len(self.draw) > 0, "at least one [[distribution.draw]] table")
+
+    def conditions(self, spec: MujocoTaskSpec, rng: np.random.Generator, count: int) -> list[ConditionSpec]:
+        """``count`` conditions drawn from this distribution of ``spec``."""
+        import dataclasses
+
+        if not 0 <= self.template < len(spec.conditions):
+            raise ConfigError(f"distribution.template must be in [0, {len(spec.conditions)}); got {self.template}")
+        base = spec.conditions[self.template]
+        out = []
+        for k in range(count):
+            fields: dict[str, Any] = {"name": f"drawn {k}", "body_pos": dict(base.body_pos), "site_pos": dict(base.site_pos),
+                                      "targets": dict(base.targets)}
+            drawn = []
+            for i, d in enumerate(self.draw):
+                values = d.sample(rng)
+                kind, where = _draw_target(d.set)
+                if kind in ("qpos", "qvel"):
+                    state = getattr(base, kind) or getattr(spec.initial, kind)
+                    if state is None:
+                        raise ConfigError(f"distribution.draw[{i}] sets {kind} but neither conditions[{self.template}]."
+                                          f"{kind} nor initial.{kind} gives the rest of it")
+                    vector = np.array(fields.get(kind, state), dtype=float)
+                    if where.stop > len(vector) or where.stop - where.start != len(values):
+                        raise ConfigError(f"distribution.draw[{i}].set {d.set!r} does not fit {len(values)} drawn "
+                                          f"values into {kind} of {len(vector)} entries")
+                    vector[where] = values
+                    fields[kind] = tuple(vector.tolist())
+                else:
+                    if len(values) != 3:
+                        raise ConfigError(f"distribution.draw[{i}] sets {d.set!r}, a 3-D position; it draws {len(values)} values")
+                    fields[kind][where] = tuple(values.tolist())
+                drawn.extend(values.tolist())
+            fields["cue"] = tuple(drawn) if self.cue == "drawn" else base.cue
+            out.append(dataclasses.replace(base, **fields))
+        return out
+
+
+@dataclass(frozen=True, kw_only=True)
 class MujocoTaskSpec:
     """A MuJoCo memory task (the module docstring; each field a section of a task file).
 
@@ -401,6 +528,7 @@ class MujocoTaskSpec:
             the command line).
         landmarks: named points ``(n, 3)`` marked in trajectory plots (None:
             each condition's metric target, and the start).
+        distribution: where its conditions come from (None: only its own).
     """
 
     name: str
@@ -417,6 +545,7 @@ class MujocoTaskSpec:
     render: RenderSpec = RenderSpec()
     training: Mapping[str, Any] = field(default_factory=dict)
     landmarks: Mapping[str, tuple[Vector, ...]] | None = None
+    distribution: DistributionSpec | None = None
 
     def __post_init__(self) -> None:
         require(self, "conditions", len(self.conditions) > 0, "at least one [[conditions]] table")
@@ -844,12 +973,16 @@ class MujocoTask(Task):
         states = np.asarray(states)
         return states[..., self._metric_idx].reshape(states.shape[:-1] + (-1, 3)).mean(axis=-2)
 
+    def metric_target_centres(self) -> np.ndarray:
+        """``(M, 3)``: the mean of each condition's metric-site targets."""
+        return self._metric_targets.reshape(self.num_conditions, -1, 3).mean(axis=1)
+
     def landmarks(self) -> dict[str, np.ndarray]:
         """The spec's landmarks, or each condition's metric target; and the start."""
         if self.spec.landmarks is not None:
             out = {k: np.array(v, dtype=float).reshape(-1, 3) for k, v in self.spec.landmarks.items()}
         else:
-            targets = self._metric_targets.reshape(self.num_conditions, -1, 3).mean(axis=1)
+            targets = self.metric_target_centres()
             out = {name: targets[m: m + 1].copy() for m, name in enumerate(self._condition_names)}
         out["start"] = self.trace_points(self._x0[:1, None])[:, 0]
         return out

@@ -36,7 +36,7 @@ import numpy as np
 
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
 from memgps.settings import check_integer, check_non_negative, check_positive, require
-from memgps.tasks.base import BatchedSystem, Task, as_points
+from memgps.tasks.base import BatchedSystem, StartsInAnnulus, Task, as_points
 
 _R = np.sqrt(0.5)
 DEFAULT_STARTS = ((_R, _R), (-_R, _R), (-_R, -_R), (_R, -_R))
@@ -237,3 +237,8 @@ def random_conditions(
     radius = rng.uniform(min_radius, max_radius, size=num_starts)
     starts = target + radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1)
     return {"starts": np.round(starts, 4).tolist(), "target": np.round(target, 4).tolist()}
+
+
+DISTRIBUTION = StartsInAnnulus(centre="target", default_centre=(0.0, 0.0), min_radius=0.5, max_radius=1.5)
+"""nav2d's conditions: a start anywhere 0.5-1.5 from the target (the random
+condition sets' range), the target where the options put it."""

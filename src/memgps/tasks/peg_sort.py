@@ -27,11 +27,13 @@ from memgps.tasks import arm  # first: it picks MUJOCO_GL before mujoco is impor
 
 import functools  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
+from typing import Literal  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from memgps.settings import check_finite, check_positive, require  # noqa: E402
+from memgps.tasks.base import ConditionDistribution  # noqa: E402
 from memgps.tasks.arm import BOTTOM, JOINT_NAMES, PR2_GAINS, Q, QDOT, STATE_DIM, TOP  # noqa: E402, F401
 from memgps.tasks.mujoco_task import (  # noqa: E402
     ConditionSpec,
@@ -77,6 +79,19 @@ class PegSortCostConfig(arm.PointsCostConfig):
 
 
 @dataclass(frozen=True)
+class PegSortCondition:
+    """A condition of peg_sort with holes of its own (what its distribution draws).
+
+    Attributes:
+        hole: the hole to sort the peg into, ``"left"`` or ``"right"``.
+        hole_positions: where both holes are in this condition, ``(2, 3)``.
+    """
+
+    hole: Literal["left", "right"]
+    hole_positions: tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
+@dataclass(frozen=True)
 class PegSortOptions:
     """The options of ``peg_sort`` (``task_options``).
 
@@ -90,24 +105,28 @@ class PegSortOptions:
         cost_config: the cost weights.
         initial_action_var: exploration variance bound of the initial
             teachers, in N^2 m^2.
+        conditions: conditions with holes of their own, instead of the two
+            conditions (left, right) of ``hole_positions``.
     """
 
     hole_positions: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     initial_qpos: tuple[float, float, float, float, float, float, float] | None = None
     cost_config: PegSortCostConfig = field(default_factory=PegSortCostConfig)
     initial_action_var: float = 1.0
+    conditions: tuple[PegSortCondition, ...] | None = None
 
     def __post_init__(self) -> None:
         check_finite(self)
         check_positive(self, "initial_action_var")
-        if self.hole_positions is not None:
-            h = np.array(self.hole_positions, dtype=float)
-            require(self, "hole_positions", h.shape == (2, 3) and np.all(np.isfinite(h)),
-                    "2 finite 3-D points (left, right)")
-            gap = np.max(np.abs(h[0, :2] - h[1, :2]))
-            require(self, "hole_positions", gap >= 2 * SOCKET_HALF_WIDTH,
-                    f"2 points at least {2 * SOCKET_HALF_WIDTH} m apart along x or y (the sockets would overlap; "
-                    f"they are {gap:.3f} m apart)")
+        for holes in [self.hole_positions] + [c.hole_positions for c in self.conditions or ()]:
+            if holes is not None:
+                h = np.array(holes, dtype=float)
+                require(self, "hole_positions", h.shape == (2, 3) and np.all(np.isfinite(h)),
+                        "2 finite 3-D points (left, right)")
+                gap = np.max(np.abs(h[0, :2] - h[1, :2]))
+                require(self, "hole_positions", gap >= 2 * SOCKET_HALF_WIDTH,
+                        f"2 points at least {2 * SOCKET_HALF_WIDTH} m apart along x or y (the sockets would overlap; "
+                        f"they are {gap:.3f} m apart)")
         if self.initial_qpos is not None:
             require(self, "initial_qpos", len(self.initial_qpos) == 7 and np.all(np.isfinite(self.initial_qpos)),
                     "7 finite joint angles")
@@ -122,22 +141,37 @@ def _scene() -> tuple[str, float]:
     return xml, float(floor.pos[2] - floor.size[2])
 
 
+def _moved_holes(hole_positions, floor_underside: float) -> tuple[tuple, dict]:
+    """The holes as tuples and the body edits that put the sockets there, and the table under them."""
+    h = np.array(hole_positions, dtype=float)
+    holes = tuple(tuple(p) for p in h.tolist())
+    body_pos = {name: tuple(p) for name, p in zip(HOLE_BODIES, holes)}
+    body_pos["table"] = (*h[:, :2].mean(axis=0).tolist(), float(h[:, 2].min() + floor_underside))
+    return holes, body_pos
+
+
+def _condition(name: str, hole: str, holes: tuple, top: float, body_pos: dict | None = None) -> ConditionSpec:
+    body = HOLE_BODIES[("left", "right").index(hole)]
+    return ConditionSpec(name=name, cue=holes[("left", "right").index(hole)], body_pos=body_pos or {}, targets={
+        "peg_bottom": TargetSpec(body=body), "peg_top": TargetSpec(body=body, offset=(0.0, 0.0, top))})
+
+
 def spec(options: PegSortOptions = PegSortOptions()) -> MujocoTaskSpec:
     """The peg-sort task with these options."""
     xml, floor_underside = _scene()
     body_pos = {}
     holes = DEFAULT_HOLE_POSITIONS
     if options.hole_positions is not None:
-        h = np.array(options.hole_positions, dtype=float)
-        holes = tuple(tuple(p) for p in h.tolist())
-        body_pos = {name: tuple(p) for name, p in zip(HOLE_BODIES, holes)}
-        body_pos["table"] = (*h[:, :2].mean(axis=0).tolist(), float(h[:, 2].min() + floor_underside))
+        holes, body_pos = _moved_holes(options.hole_positions, floor_underside)
     top = options.cost_config.top_height
-    conditions = tuple(
-        ConditionSpec(name=name, cue=hole, targets={
-            "peg_bottom": TargetSpec(body=body), "peg_top": TargetSpec(body=body, offset=(0.0, 0.0, top))})
-        for name, hole, body in zip(("left hole", "right hole"), holes, HOLE_BODIES)
-    )
+    if options.conditions is None:
+        conditions = tuple(_condition(f"{hole} hole", hole, holes, top) for hole in ("left", "right"))
+    else:
+        conditions = []
+        for m, c in enumerate(options.conditions):
+            own, edits = _moved_holes(c.hole_positions, floor_underside)
+            conditions.append(_condition(f"{c.hole} hole ({m})", c.hole, own, top, edits))
+        conditions = tuple(conditions)
     return arm.arm_spec(
         name="peg_sort",
         description="7-DOF arm sorting a peg into the hole cued at the first step only (MuJoCo)",
@@ -153,13 +187,42 @@ def spec(options: PegSortOptions = PegSortOptions()) -> MujocoTaskSpec:
     )
 
 
-def random_conditions(rng: np.random.Generator, max_shift: float = 0.05) -> dict:
-    """A random peg condition set: each hole moved horizontally by up to
-    ``max_shift`` m (a uniform point of the disc of that radius) from its
-    default position; ``task_options`` for :class:`PegSortOptions`."""
+def _shifted_holes(rng: np.random.Generator, max_shift: float) -> list:
+    """The default holes, each moved horizontally by up to ``max_shift`` m (a
+    uniform point of the disc of that radius)."""
     holes = np.array(DEFAULT_HOLE_POSITIONS)
     angle = rng.uniform(0.0, 2.0 * np.pi, size=len(holes))
     radius = max_shift * np.sqrt(rng.uniform(0.0, 1.0, size=len(holes)))
     holes[:, 0] += radius * np.cos(angle)
     holes[:, 1] += radius * np.sin(angle)
-    return {"hole_positions": np.round(holes, 4).tolist()}
+    return np.round(holes, 4).tolist()
+
+
+def random_conditions(rng: np.random.Generator, max_shift: float = 0.05) -> dict:
+    """A random peg condition set: each hole moved horizontally by up to
+    ``max_shift`` m from its default position; ``task_options`` for
+    :class:`PegSortOptions`."""
+    return {"hole_positions": _shifted_holes(rng, max_shift)}
+
+
+@dataclass(frozen=True)
+class HolesMoved(ConditionDistribution):
+    """A peg_sort condition: the left or the right hole (each with
+    probability 1/2), both holes moved horizontally by up to ``max_shift`` m
+    from their defaults (as :func:`random_conditions`)."""
+
+    max_shift: float = 0.05
+    labels = ("hole x (m)", "hole y (m)")
+
+    def draw(self, rng: np.random.Generator, count: int, task_options) -> dict:
+        conditions = []
+        for _ in range(count):
+            hole = "left" if rng.uniform() < 0.5 else "right"
+            conditions.append({"hole": hole, "hole_positions": _shifted_holes(rng, self.max_shift)})
+        return {**dict(task_options), "conditions": conditions}
+
+    def coordinates(self, task) -> np.ndarray:
+        return np.asarray(task.cues, dtype=float)[:, :2]
+
+
+DISTRIBUTION = HolesMoved()

@@ -22,7 +22,7 @@ import numpy as np
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
 from memgps.core.initialization import init_lqr
 from memgps.settings import check_integer, check_non_negative, check_positive
-from memgps.tasks.base import BatchedSystem, Task, as_points
+from memgps.tasks.base import BatchedSystem, StartsInAnnulus, Task, as_points
 
 DEFAULT_STARTS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
 
@@ -128,3 +128,8 @@ class PointMassTask(Task):
 
     def initial_controller(self, condition):
         return init_lqr(self.initial_state(condition), 2, self.horizon, self.dt, init_var=self.initial_action_var)
+
+
+DISTRIBUTION = StartsInAnnulus(centre="goal", default_centre=(0.0, 0.0), min_radius=1.0, max_radius=2.0)
+"""The point mass's conditions: a start anywhere 1-2 from the goal (the
+default starts are 1.41 away)."""

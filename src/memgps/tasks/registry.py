@@ -51,6 +51,9 @@ class TaskEntry:
             file's ``[training]`` table), above the method's defaults.
         random_conditions: ``"module:function"``, ``function(rng) -> task_options``
             drawing a random condition set (``memgps sweep --random-conditions``).
+        distribution: ``"module:NAME"``, the
+            :class:`~memgps.tasks.base.ConditionDistribution` its conditions
+            come from (``--train-conditions``, ``memgps evaluate``).
         reproduce: whether ``memgps reproduce`` runs the task by default (the
             paper's tasks).
     """
@@ -63,6 +66,7 @@ class TaskEntry:
     defaults: Mapping[str, Any] = field(default_factory=dict)
     options_defaults: str | None = None
     random_conditions: str | None = None
+    distribution: str | None = None
     reproduce: bool = True
 
     def read_options(self, options: Mapping[str, Any] | None = None):
@@ -120,6 +124,35 @@ def random_task_options(name: str, seed: int) -> dict[str, Any]:
     return _load(entry.random_conditions)(rng)
 
 
+DRAW_PURPOSES = {"train": 0x747261696E, "evaluate": 0x6576616C}
+"""The generator streams of drawn conditions: a run's training set and the
+unseen conditions it is evaluated on never share draws."""
+
+
+def task_distribution(name: str, task_options: Mapping[str, Any] | None = None):
+    """The :class:`~memgps.tasks.base.ConditionDistribution` of the registered
+    task ``name`` (with these options), or None."""
+    entry = get_task_entry(name)
+    if entry.distribution is None:
+        return None
+    found = _load(entry.distribution)
+    return found(dict(task_options or {})) if callable(found) and not hasattr(found, "draw") else found
+
+
+def draw_conditions(name: str, count: int, seed: int, task_options: Mapping[str, Any] | None = None,
+                    purpose: str = "train") -> dict[str, Any]:
+    """``task_options`` with ``count`` conditions drawn from the task's
+    distribution with ``seed`` (``purpose``: ``"train"`` or ``"evaluate"``,
+    separate streams)."""
+    distribution = task_distribution(name, task_options)
+    if distribution is None:
+        raise ConfigError(f"task {name!r} declares no distribution of its conditions")
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ConfigError(f"the number of conditions to draw must be an integer >= 1; got {count!r}")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), DRAW_PURPOSES[purpose], int(count)]))
+    return distribution.draw(rng, int(count), dict(task_options or {}))
+
+
 def register_envs() -> None:
     """Register every task's Gymnasium id (entry point
     :func:`memgps.tasks.env.make_env`; a no-op for ids already registered)."""
@@ -147,6 +180,7 @@ for _entry in (
         env_id="memgps/PointMass-v0",
         description="2D double-integrator point mass reaching a goal from 4 starts (trajectory-only demo)",
         reproduce=False,
+        distribution="memgps.tasks.pointmass:DISTRIBUTION",
         defaults={
             "iterations": 10,
             "trajopt": {"kl_step": 1.0},
@@ -162,6 +196,7 @@ for _entry in (
         env_id="memgps/Nav2D-v0",
         description="2D navigation to a target and back to the unobserved start (needs memory)",
         random_conditions="memgps.tasks.nav2d:random_conditions",
+        distribution="memgps.tasks.nav2d:DISTRIBUTION",
         # The paper's observation (observe_phase = false) gets a 1 x 40 network.
         options_defaults="memgps.tasks.nav2d:training_defaults",
         # 30 iterations: with nu capped, the extra iterations turn late runs
@@ -183,6 +218,17 @@ for _entry in (
         env_id="memgps/PegSort-v0",
         description="7-DOF arm sorting a peg into the hole cued at the first step only (MuJoCo)",
         random_conditions="memgps.tasks.peg_sort:random_conditions",
+        distribution="memgps.tasks.peg_sort:DISTRIBUTION",
+        defaults={**ARM_DEFAULTS, "iterations": 30},
+    ),
+    TaskEntry(
+        name="peg_region",
+        options="memgps.tasks.peg_region:PegRegionOptions",
+        build="memgps.tasks.peg_region:spec",
+        env_id="memgps/PegRegion-v0",
+        description="7-DOF arm inserting a peg into a hole anywhere in a 20 x 30 cm region, shown at the first step only",
+        distribution="memgps.tasks.peg_region:DISTRIBUTION",
+        reproduce=False,
         defaults={**ARM_DEFAULTS, "iterations": 30},
     ),
     TaskEntry(
@@ -193,6 +239,7 @@ for _entry in (
         description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
         "object and slot cued at the first step only (MuJoCo)",
         random_conditions="memgps.tasks.cubby:random_conditions",
+        distribution="memgps.tasks.cubby:DISTRIBUTION",
         # 20 iterations: issue 10's sample budget.
         defaults={**ARM_DEFAULTS, "iterations": 20},
     ),
@@ -205,6 +252,7 @@ for _entry in (
         reproduce=False,
         defaults={"iterations": 15, "policy": {"hidden_sizes": [40, 40]}},
         options_defaults="memgps.tasks.task_file:training_defaults",
+        distribution="memgps.tasks.task_file:distribution",
     ),
 ):
     register_task(_entry)

@@ -17,12 +17,25 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from memgps.errors import ConfigError
 from memgps.settings import read_dataclass, read_toml
-from memgps.tasks.mujoco_task import ASSET_PREFIX, ModelSpec, MujocoTask, MujocoTaskSpec, asset_path
+from memgps.tasks.base import ConditionDistribution
+from memgps.tasks.mujoco_task import (
+    ASSET_PREFIX,
+    ConditionSpec,
+    ModelSpec,
+    MujocoTask,
+    MujocoTaskSpec,
+    TargetSpec,
+    asset_path,
+)
 
 
 @dataclass(frozen=True)
@@ -31,9 +44,12 @@ class TaskFileOptions:
 
     Attributes:
         file: the task file.
+        conditions: ``[[conditions]]`` tables that replace the file's (what
+            its ``[distribution]`` draws; None: the file's own).
     """
 
     file: str
+    conditions: tuple[Mapping[str, Any], ...] | None = None
 
 
 def load_task_file(file: str | os.PathLike) -> MujocoTaskSpec:
@@ -78,7 +94,52 @@ def _resolved(model: ModelSpec, folder: Path, where: str) -> ModelSpec:
 
 def build(options: TaskFileOptions, nthread: int | None = None) -> MujocoTask:
     """The task of a task file (errors name the file and the key)."""
-    return MujocoTask(load_task_file(options.file), nthread=nthread, source=f"task file {options.file!r}")
+    spec = load_task_file(options.file)
+    if options.conditions is not None:
+        conditions = tuple(read_dataclass(ConditionSpec, c, f"task_options.conditions[{m}]", f"task file {options.file!r}")
+                           for m, c in enumerate(options.conditions))
+        spec = dataclasses.replace(spec, conditions=conditions)
+    return MujocoTask(spec, nthread=nthread, source=f"task file {options.file!r}")
+
+
+@dataclass(frozen=True)
+class FileConditions(ConditionDistribution):
+    """A task file's ``[distribution]`` (:class:`~memgps.tasks.mujoco_task.DistributionSpec`)."""
+
+    spec: MujocoTaskSpec
+    labels = ("drawn value 1", "drawn value 2")
+
+    def draw(self, rng, count: int, task_options) -> dict:
+        drawn = self.spec.distribution.conditions(self.spec, rng, count)
+        return {**dict(task_options), "conditions": [_table(c) for c in drawn]}
+
+    def coordinates(self, task) -> np.ndarray:
+        """The first two entries of each condition's cue (the drawn values, with ``cue = "drawn"``)."""
+        return np.asarray(task.cues, dtype=float)[:, :2]
+
+
+def distribution(task_options) -> FileConditions | None:
+    """The distribution of a task file's conditions (None if it declares none)."""
+    file = task_options.get("file")
+    spec = load_task_file(file) if isinstance(file, str) else None
+    return None if spec is None or spec.distribution is None else FileConditions(spec)
+
+
+def _table(condition: ConditionSpec) -> dict[str, Any]:
+    """A condition as a ``[[conditions]]`` table (plain data)."""
+    out: dict[str, Any] = {"name": condition.name, "cue": list(condition.cue)}
+    for key in ("qpos", "qvel"):
+        if getattr(condition, key) is not None:
+            out[key] = list(getattr(condition, key))
+    for key in ("body_pos", "site_pos"):
+        if getattr(condition, key):
+            out[key] = {k: list(v) for k, v in getattr(condition, key).items()}
+    out["targets"] = {site: ({k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(t).items()
+                              if v is not None} if isinstance(t, TargetSpec) else list(t))
+                      for site, t in condition.targets.items()}
+    if condition.model is not None:
+        raise ConfigError("a drawn condition cannot have a model of its own")
+    return out
 
 
 def training_defaults(task_options) -> dict:

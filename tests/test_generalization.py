@@ -1,0 +1,114 @@
+"""Condition distributions, training on drawn conditions, and `memgps evaluate`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from memgps.errors import ConfigError
+from memgps.experiments import runner
+from memgps.experiments.cli import main as cli_main
+from memgps.experiments.config import build_run_task, resolve
+from memgps.experiments.generalization import evaluate_run, wilson_interval
+from memgps.tasks.registry import TASKS, build_task, draw_conditions, task_distribution
+
+ROOT = Path(__file__).resolve().parents[1]
+ANNULUS = ROOT / "examples" / "reacher_annulus.toml"
+
+
+def test_every_task_declares_a_distribution():
+    for name in TASKS:
+        options = {"file": str(ANNULUS)} if name == "mujoco" else {}
+        assert task_distribution(name, options) is not None, name
+
+
+def test_nav2d_draws_starts_in_its_annulus_and_the_streams_differ():
+    a = draw_conditions("nav2d", 50, 3, {"target": [0.5, -0.2]})
+    starts = np.array(a["starts"])
+    r = np.linalg.norm(starts - [0.5, -0.2], axis=1)
+    assert starts.shape == (50, 2) and a["target"] == [0.5, -0.2]
+    assert r.min() >= 0.5 - 1e-4 and r.max() <= 1.5 + 1e-4 and np.ptp(r) > 0.8
+    assert a == draw_conditions("nav2d", 50, 3, {"target": [0.5, -0.2]})  # seeded
+    assert a != draw_conditions("nav2d", 50, 4, {"target": [0.5, -0.2]})
+    evaluation = draw_conditions("nav2d", 50, 3, {"target": [0.5, -0.2]}, purpose="evaluate")
+    assert not set(map(tuple, starts.tolist())) & set(map(tuple, evaluation["starts"]))  # never the training draws
+    task = build_task("nav2d", a)
+    np.testing.assert_array_equal(task_distribution("nav2d").coordinates(task), starts)
+
+
+@pytest.mark.parametrize("count", [0, -2, 1.5, True])
+def test_the_count_to_draw_is_checked(count):
+    with pytest.raises(ConfigError, match="number of conditions to draw must be an integer >= 1"):
+        draw_conditions("nav2d", count, 0)
+
+
+def test_a_task_file_without_a_distribution_cannot_draw():
+    with pytest.raises(ConfigError, match="declares no distribution"):
+        draw_conditions("mujoco", 3, 0, {"file": str(ROOT / "examples" / "reacher_cue.toml")})
+
+
+def test_the_mujoco_tasks_build_what_their_distributions_draw():
+    peg = draw_conditions("peg_sort", 4, 0)
+    task = build_task("peg_sort", peg)
+    for m, c in enumerate(peg["conditions"]):
+        hole = np.array(c["hole_positions"][("left", "right").index(c["hole"])])
+        np.testing.assert_array_equal(task.cues[m], hole)  # the cue is the condition's hole
+        np.testing.assert_allclose(task.targets[m, :3], hole)  # and the peg bottom's target
+        np.testing.assert_array_equal(task.models[m].body("hole_right").pos, c["hole_positions"][1])
+    region = build_task("peg_region", draw_conditions("peg_region", 5, 1))
+    assert region.num_conditions == 5 and np.all((region.cues[:, 0] >= 0.65) & (region.cues[:, 0] <= 0.85))
+    np.testing.assert_allclose(region.targets[:, :3], region.cues)
+    cubby = draw_conditions("cubby", 6, 2)
+    task = build_task("cubby", cubby)
+    for m, c in enumerate(cubby["conditions"]):
+        np.testing.assert_allclose(task.models[m].body("cubby").pos, c["slot_center"])
+        assert task.condition_names()[m] == f"{c['object']}, {c['slot']} slot"
+    centres = task_distribution("cubby").coordinates(task)
+    np.testing.assert_allclose(centres, np.array([c["slot_center"] for c in cubby["conditions"]])[:, 1:])
+
+
+def test_a_task_file_distribution_sets_the_target_and_the_cue():
+    options = draw_conditions("mujoco", 8, 0, {"file": str(ANNULUS)})
+    task = build_task("mujoco", options)
+    r = np.linalg.norm(task.cues, axis=1)
+    assert task.num_conditions == 8 and r.min() >= 0.08 - 1e-4 and r.max() <= 0.18 + 1e-4
+    np.testing.assert_array_equal(task.initial_qpos[:, 2:4], task.cues)  # the target's slides
+    np.testing.assert_allclose(task.targets[:, :2], task.cues, atol=1e-12)  # the tip's target is the target body
+
+
+def test_wilson_interval_against_its_formula():
+    low, high = wilson_interval(5, 10)
+    assert (round(low, 4), round(high, 4)) == (0.2366, 0.7634)
+    assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
+    assert wilson_interval(90, 100)[0] == pytest.approx(0.8256, abs=1e-4)
+
+
+def test_train_on_drawn_conditions_then_evaluate(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli_main(["train", "--task", "nav2d", "--train-conditions", "6", "--iterations", "2", "--out", str(out),
+                     "--no-progress", "--no-plots"]) == 0
+    text = capsys.readouterr().out
+    assert "unseen conditions" in text
+    config = runner.load_run_config(out)
+    assert config.train_conditions == 6 and build_run_task(config).num_conditions == 6
+    results = runner.load_results(out)
+    assert len(results["conditions"]) == 6 and results["generalization"]["conditions"] == 100
+    low, high = results["generalization"]["interval_95"]
+    assert low <= results["generalization"]["success_rate"] <= high
+    report_file = tmp_path / "gen.json"
+    assert cli_main(["evaluate", str(out), "--conditions", "30", "--seed", "5", "--json", str(report_file)]) == 0
+    report = json.loads(report_file.read_text())
+    assert report["conditions"] == 30 and len(report["distance"]) == 30 and len(report["training_coordinates"]) == 6
+    assert report["success_rate"] == np.mean(report["success"])
+    assert (out / "generalization.png").is_file()
+    assert evaluate_run(out, conditions=30, seed=5)["distance"] == report["distance"]  # the same from Python
+
+
+def test_evaluate_needs_a_policy(tmp_path, capsys):
+    runner.train(resolve({"task": "pointmass", "method": "trajopt", "iterations": 1}), tmp_path / "t",
+                 progress=False, plots=False)
+    assert cli_main(["evaluate", str(tmp_path / "t")]) == 2
+    assert "no policy" in capsys.readouterr().err
