@@ -112,3 +112,40 @@ def test_evaluate_needs_a_policy(tmp_path, capsys):
                  progress=False, plots=False)
     assert cli_main(["evaluate", str(tmp_path / "t")]) == 2
     assert "no policy" in capsys.readouterr().err
+
+
+def test_fresh_conditions_replace_some_each_iteration_and_resume_identically(tmp_path, monkeypatch):
+    from memgps.algorithms.registry import get_method
+    from conftest import numbers
+
+    config = resolve({"task": "nav2d", "train_conditions": 6, "fresh_conditions": 2, "iterations": 4,
+                      "policy": {"train_iterations": 20}})
+    uninterrupted = runner.train(config, tmp_path / "a", progress=False, plots=False)
+    algorithm = get_method("memory").algorithm_class()
+    real, calls = algorithm.sample, {"n": 0}
+
+    def stop_in_the_third_iteration(self, rng):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, rng)
+
+    monkeypatch.setattr(algorithm, "sample", stop_in_the_third_iteration)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train(config, tmp_path / "b", progress=False, plots=False)
+    monkeypatch.setattr(algorithm, "sample", real)
+    assert numbers(runner.resume(tmp_path / "b", progress=False, plots=False)) == numbers(uninterrupted)
+    # the conditions were refreshed: the last iteration's starts differ from the first draw in 2 x 3 places
+    first = np.array(build_run_task(config).starts)
+    from memgps.core.state import load_tree
+
+    last = np.array(load_tree(tmp_path / "a" / "checkpoint.npz")["task_options"]["starts"])
+    assert (np.abs(first - last).sum(axis=1) > 0).sum() == 6
+
+
+def test_fresh_conditions_need_drawn_conditions_and_teachers():
+    with pytest.raises(ConfigError, match="fresh_conditions must be at most train_conditions"):
+        resolve({"task": "nav2d", "fresh_conditions": 2})
+    with pytest.raises(ConfigError, match="needs a method with teachers and a policy"):
+        runner.train(resolve({"task": "nav2d", "method": "rwr", "train_conditions": 4, "fresh_conditions": 1,
+                              "iterations": 2}), "/tmp/memgps-unused-run", progress=False, plots=False)

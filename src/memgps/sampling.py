@@ -215,6 +215,7 @@ def sample_policy(
     *,
     smooth_noise_sigma: float = 0.0,
     renormalize_noise: bool = True,
+    conditions: np.ndarray | None = None,
 ) -> SampleBatch:
     """``num_samples`` rollouts of the *policy itself* from each condition, with
     its Gaussian noise ``[u; a] = mu + sqrt(var) eps`` (what direct policy
@@ -228,9 +229,12 @@ def sample_policy(
         num_samples: ``N`` per condition.
         rng: the generator (action and memory noise).
         smooth_noise_sigma, renormalize_noise: see :func:`~memgps.core.lingauss.sample_noise`.
+        conditions: the conditions to sample (None: every one); the batch's
+            first axis follows them.
     """
-    M, N, T = task.num_conditions, num_samples, task.horizon
-    conditions = np.repeat(np.arange(M), N)
+    which = np.arange(task.num_conditions) if conditions is None else np.asarray(conditions, dtype=int)
+    M, N, T = len(which), num_samples, task.horizon
+    conditions = np.repeat(which, N)
     noise = sample_noise(rng, (M * N, T, layout.aug_action_dim), smooth_noise_sigma, renormalize_noise)
     step = policy_stepper(policy, M * N)
     std = np.sqrt(np.asarray(policy.variance, dtype=float))

@@ -105,6 +105,7 @@ class BADMMAlgorithm:
         self.iterations = iterations
         self.memory_action_cost = memory_action_cost
         self.controllers = initial_controllers
+        self.seed = seed
         self.dynamics_models = DynamicsModels(M, dynamics, seed)
         self.linearizations = [PolicyLinearization(config.policy_prior, seed + 1000 + m) for m in range(M)]
         self.lam = np.zeros((M, T, dU))
@@ -113,6 +114,7 @@ class BADMMAlgorithm:
         self.step_mult = np.full(M, trajopt.initial_step_mult)
         self.iteration_count = 0
         self.previous: _Previous | None = None
+        self.fresh: list[int] = []  # conditions replaced since the last iteration (no step rule for them)
         # The policy the run delivers: an average of the trained network over iterations.
         self.delivered_policy = policy.clone() if config.policy_averaging > 0 else policy
         self._average_mass = 0.0
@@ -158,6 +160,7 @@ class BADMMAlgorithm:
             "policy": self.policy.state_dict(),
             "delivered_policy": None if self.delivered_policy is self.policy else self.delivered_policy.get_parameters(),
             "average_mass": self._average_mass,
+            "fresh": list(self.fresh),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -176,6 +179,7 @@ class BADMMAlgorithm:
             self.delivered_policy.copy_from(self.policy)
             self.delivered_policy.set_parameters(state["delivered_policy"])
         self._average_mass = float(state["average_mass"])
+        self.fresh = [int(m) for m in state.get("fresh", [])]
 
     # ---------------------------------------------------------- main loop
     def iteration(self, samples: SampleBatch) -> dict:
@@ -192,6 +196,8 @@ class BADMMAlgorithm:
         with clock("trajopt"):
             if self.previous is not None:
                 self.adapt_step_size(cost, dynamics, policy_lin)
+                self.step_mult[self.fresh] = self.trajopt.initial_step_mult  # no previous step to judge by
+        self.fresh = []
 
         sampled = self.controllers
         sampled_term = kl_penalty_term(sampled)  # the KL constraint's reference, for all inner steps
@@ -229,6 +235,33 @@ class BADMMAlgorithm:
             "policy_loss_start": None if not train_reports else train_reports[-1].loss_start,
             "ent_reg": ent_reg,
         }
+
+    def replace_conditions(self, task: Task, slots: list[int], rng: np.random.Generator) -> None:
+        """Conditions ``slots`` of ``task`` are new: their multipliers, policy
+        weights, dual warm start and step size start afresh, and their
+        teachers are the current policy's linearization at them (from
+        samples of the noisy policy), so that a new condition starts where
+        the policy is, its memory code included. Their dynamics priors keep
+        the trajectories of the conditions they replace, a prior for the
+        new ones."""
+        from memgps.sampling import sample_policy
+
+        self.task = task
+        s = self.sampling
+        samples = sample_policy(task, self.policy, self.layout, s.samples_per_condition, rng, conditions=slots,
+                                smooth_noise_sigma=s.smooth_noise_sigma, renormalize_noise=s.renormalize_noise)
+        means = self.policy.mean(samples.observations)
+        K, k, covar = self.controllers.K.copy(), self.controllers.k.copy(), self.controllers.covar.copy()
+        for j, m in enumerate(slots):
+            lin = PolicyLinearization(self.config.policy_prior, self.seed + 1000 + m)
+            lin.add_samples(samples.states[j], samples.observations[j])
+            teacher = lin.fit(samples.states[j], self.policy.mean, self.policy.variance, means[j])
+            K[m], k[m], covar[m] = teacher.K, teacher.k, teacher.covar
+            self.lam[m] = 0.0
+            self.nu[m] = self.config.init_policy_weight
+            self.eta[m] = self.trajopt.initial_eta
+        self.controllers = LinearGaussianController.from_covariance(K, k, covar)
+        self.fresh = sorted(set(self.fresh) | set(slots))
 
     # ------------------------------------------------------------- steps
     def update_delivered_policy(self) -> None:

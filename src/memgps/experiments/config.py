@@ -72,6 +72,12 @@ class RunConfig:
             options' own; the other options kept), the setting for policies
             that must work from conditions never trained on (``memgps
             evaluate``, docs/generalization.md).
+        fresh_conditions: with ``train_conditions``: after every iteration
+            this many of the conditions (in turn) are replaced by fresh draws
+            from the distribution, their teachers started from the current
+            policy, so that training meets many more conditions than it
+            holds at a time (0: the same conditions throughout). Methods with
+            teachers and a policy only.
         sampling, dynamics, trajopt, badmm, memory, policy, rwr: see their
             classes (``rwr`` is read by the ``"rwr"`` method only; ``policy``
             configures every network, ``lstm_size`` and the sequence settings
@@ -88,6 +94,7 @@ class RunConfig:
     iterations: int = 20
     task_options: Mapping[str, Any] = field(default_factory=dict)
     train_conditions: int = 0
+    fresh_conditions: int = 0
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)
@@ -105,6 +112,9 @@ class RunConfig:
         check_integer(self, "torch_threads", minimum=1)
         check_integer(self, "blas_threads", minimum=1)
         check_integer(self, "train_conditions", minimum=0)
+        check_integer(self, "fresh_conditions", minimum=0)
+        require(self, "fresh_conditions", self.fresh_conditions <= self.train_conditions,
+                f"at most train_conditions ({self.train_conditions}): fresh draws replace drawn conditions")
         object.__setattr__(self, "task_options", types.MappingProxyType(dict(self.task_options)))
 
     @property
@@ -223,6 +233,7 @@ def load_config(path: str | Path) -> RunConfig:
 
 ADDED_SETTINGS: dict[str, Any] = {
     "train_conditions": 0,
+    "fresh_conditions": 0,
     "policy.lstm_size": 0,
     "policy.sequence_batch_size": 0,
     "policy.max_grad_norm": 0.0,

@@ -50,7 +50,7 @@ from memgps.algorithms.registry import get_method
 from memgps.core.memory import MemoryLayout
 from memgps.core.state import generator_state, load_tree, save_tree, set_generator_state, write_atomic
 from memgps.errors import ConfigError, RunFolderError
-from memgps.experiments.config import RunConfig, build_run_task, save_config, to_dict, upgrade_settings
+from memgps.experiments.config import RunConfig, build_run_task, run_task_options, save_config, to_dict, upgrade_settings
 from memgps.experiments.diagnostics import iteration_diagnostics
 from memgps.experiments.evaluation import TrainedPolicy
 from memgps.experiments.run_folder import (  # noqa: F401  (file names and loaders are part of this module's API)
@@ -68,6 +68,7 @@ from memgps.experiments.run_folder import (  # noqa: F401  (file names and loade
 from memgps.experiments.signals import deferred_stop, signals_interrupt
 from memgps.policies.files import load_policy_file, save_policy_file
 from memgps.sampling import run_augmented, run_policy
+from memgps.tasks.registry import build_task
 from memgps.tasks.base import Task
 
 CHECKPOINT_FORMAT = 1
@@ -171,9 +172,13 @@ class Run:
 
     def _setup(self) -> None:
         """Build the task, the algorithm and the network."""
-        self.task = build_run_task(self.config)
+        self.task_options = run_task_options(self.config)
+        self.task = build_task(self.config.task, self.task_options)
         self.layout = layout_for(self.task, self.config.memory_dim, self.config.memory.noise_var)
         self.algorithm = get_method(self.config.method).build(self.config, self.task, self.layout)
+        if self.config.fresh_conditions and not hasattr(self.algorithm, "replace_conditions"):
+            raise ConfigError(f"fresh_conditions needs a method with teachers and a policy; {self.config.method!r} "
+                              "cannot replace its conditions")
         self.results["conditions"] = self.task.condition_names()
         self.results["thresholds"] = self.task.thresholds(np.arange(self.task.num_conditions)).tolist()
 
@@ -226,6 +231,8 @@ class Run:
         return len(self.results["iterations"])
 
     def _iteration(self, iteration: int) -> None:
+        if self.config.fresh_conditions and iteration > 0:
+            self._refresh_conditions(iteration)
         config, task, algorithm, M = self.config, self.task, self.algorithm, self.task.num_conditions
         t0 = time.perf_counter()
         samples = algorithm.sample(self.rng)
@@ -263,6 +270,17 @@ class Run:
         if self._bar is not None:
             self._bar.update(1)
             self._bar.set_postfix_str("d=[" + " ".join(f"{d:.3f}" for d in distance) + f"] ok={int(success.sum())}/{M}")
+
+    def _refresh_conditions(self, iteration: int) -> None:
+        """Replace ``fresh_conditions`` of the conditions, in turn, by fresh
+        draws (their teachers start from the current policy)."""
+        from memgps.tasks.registry import replace_conditions
+
+        F, M = self.config.fresh_conditions, self.task.num_conditions
+        slots = [((iteration - 1) * F + j) % M for j in range(F)]
+        self.task_options = replace_conditions(self.config.task, self.task_options, slots, self.config.seed, iteration)
+        self.task = build_task(self.config.task, self.task_options)
+        self.algorithm.replace_conditions(self.task, slots, self.rng)
 
     # ---------------------------------------------------------- stopping
     def _stop(self, status: str, exc: BaseException | None) -> None:
@@ -335,6 +353,7 @@ class Run:
                 "clock": dict(self.algorithm.clock.totals),
             },
             "algorithm": self.algorithm.state_dict(),
+            "task_options": self.task_options if self.config.fresh_conditions else None,
         }
 
     def _restore(self) -> None:
@@ -366,6 +385,10 @@ class Run:
             raise RunFolderError(f"{path} does not fit this run ({type(exc).__name__}: {exc})") from exc
 
     def _load_checkpoint(self, state: dict[str, Any]) -> None:
+        if state.get("task_options") is not None:  # the conditions of the last iteration (fresh_conditions)
+            self.task_options = state["task_options"]
+            self.task = build_task(self.config.task, self.task_options)
+            self.algorithm.task = self.task
         self.algorithm.load_state_dict(state["algorithm"])
         set_generator_state(self.rng, state["rng"])
         if state["torch_rng"] is not None:

@@ -199,9 +199,13 @@ class ConditionDistribution(ABC):
 
     Attributes:
         labels: the names of the two coordinates.
+        key: the task option :meth:`draw` puts the drawn conditions in, a
+            list with one entry per condition (so that a few of them can be
+            replaced by fresh draws, ``fresh_conditions``).
     """
 
     labels: tuple[str, str] = ("x", "y")
+    key: str = "conditions"
 
     @abstractmethod
     def draw(self, rng: np.random.Generator, count: int, task_options: Mapping) -> dict:
@@ -237,6 +241,7 @@ class StartsInAnnulus(ConditionDistribution):
     min_radius: float
     max_radius: float
     labels = ("start x", "start y")
+    key = "starts"
 
     def draw(self, rng: np.random.Generator, count: int, task_options: Mapping) -> dict:
         centre = task_options.get(self.centre, self.default_centre)

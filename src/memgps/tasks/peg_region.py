@@ -107,6 +107,7 @@ class HolesInRegion(ConditionDistribution):
     """A hole anywhere in :data:`REGION` (uniform), one per condition."""
 
     labels = ("hole x (m)", "hole y (m)")
+    key = "holes"
 
     def draw(self, rng: np.random.Generator, count: int, task_options: Mapping) -> dict:
         (x0, y0), (x1, y1) = REGION

@@ -124,7 +124,7 @@ def random_task_options(name: str, seed: int) -> dict[str, Any]:
     return _load(entry.random_conditions)(rng)
 
 
-DRAW_PURPOSES = {"train": 0x747261696E, "evaluate": 0x6576616C}
+DRAW_PURPOSES = {"train": 0x747261696E, "evaluate": 0x6576616C, "fresh": 0x6672657368}
 """The generator streams of drawn conditions: a run's training set and the
 unseen conditions it is evaluated on never share draws."""
 
@@ -140,17 +140,28 @@ def task_distribution(name: str, task_options: Mapping[str, Any] | None = None):
 
 
 def draw_conditions(name: str, count: int, seed: int, task_options: Mapping[str, Any] | None = None,
-                    purpose: str = "train") -> dict[str, Any]:
+                    purpose: str = "train", index: int = 0) -> dict[str, Any]:
     """``task_options`` with ``count`` conditions drawn from the task's
-    distribution with ``seed`` (``purpose``: ``"train"`` or ``"evaluate"``,
-    separate streams)."""
+    distribution with ``seed`` (``purpose``: ``"train"``, ``"fresh"`` or
+    ``"evaluate"``, separate streams; ``index`` numbers the fresh draws)."""
     distribution = task_distribution(name, task_options)
     if distribution is None:
         raise ConfigError(f"task {name!r} declares no distribution of its conditions")
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ConfigError(f"the number of conditions to draw must be an integer >= 1; got {count!r}")
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), DRAW_PURPOSES[purpose], int(count)]))
-    return distribution.draw(rng, int(count), dict(task_options or {}))
+    key = [int(seed), DRAW_PURPOSES[purpose], int(count)] + ([int(index)] if index else [])
+    return distribution.draw(np.random.default_rng(np.random.SeedSequence(key)), int(count), dict(task_options or {}))
+
+
+def replace_conditions(name: str, task_options: Mapping[str, Any], slots, seed: int, index: int) -> dict[str, Any]:
+    """``task_options`` (of drawn conditions) with the conditions ``slots``
+    replaced by fresh draws (stream ``"fresh"``, ``index`` the iteration)."""
+    distribution = task_distribution(name, task_options)
+    fresh = draw_conditions(name, len(slots), seed, task_options, purpose="fresh", index=index)
+    listed = list(task_options[distribution.key])
+    for slot, new in zip(slots, fresh[distribution.key]):
+        listed[slot] = new
+    return {**dict(task_options), distribution.key: listed}
 
 
 def register_envs() -> None:
