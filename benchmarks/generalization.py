@@ -3,7 +3,9 @@ drawn from a task's distribution, evaluated on conditions never trained on.
 
 Each case is a task, a method and a number ``K`` of training conditions; run
 ``k`` trains with run seed ``k`` on ``K`` conditions drawn with that seed
-(``train_conditions``), then its delivered policy is rolled out from 200
+(``train_conditions``; 0: the task's own conditions, peg_region's four holes,
+which generalized better than 4, 8 or 9 drawn or gridded ones), with the
+task's settings for drawn conditions (nav2d: fresh draws, more weight decay), then its delivered policy is rolled out from 200
 conditions drawn from the evaluation stream with seed ``k``
 (:func:`memgps.experiments.generalization.evaluate_run`). The report holds,
 per case, every run's success rate on the unseen conditions, the median over
@@ -14,8 +16,8 @@ complete with the same resolved config, so an interrupted benchmark resumes.
 |---|---|---|---|---|
 | ``nav2d_memory`` | nav2d memory | 16 | 100-109 | 0-9 |
 | ``nav2d_feedforward`` | nav2d feedforward (the control) | 16 | 100-109 | 0-9 |
-| ``peg_region_memory`` | peg_region memory | 8 | 100-104 | 0-4 |
-| ``peg_region_feedforward`` | peg_region feedforward | 8 | 100-104 | 0-4 |
+| ``peg_region_memory`` | peg_region memory | 0 (its 4 holes) | 100-104 | 0-4 |
+| ``peg_region_feedforward`` | peg_region feedforward | 0 (its 4 holes) | 100-104 | 0-4 |
 | ``reacher_memory`` | examples/reacher_annulus.toml memory | 16 | 100-104 | 0-4 |
 | ``reacher_feedforward`` | the same, feedforward | 16 | 100-104 | 0-4 |
 
@@ -54,8 +56,8 @@ CASES = {
     # name: (task, method, task_options, K, evaluation seeds, tuning seeds)
     "nav2d_memory": ("nav2d", "memory", {}, 16, range(100, 110), range(0, 10)),
     "nav2d_feedforward": ("nav2d", "feedforward", {}, 16, range(100, 110), range(0, 10)),
-    "peg_region_memory": ("peg_region", "memory", {}, 8, range(100, 105), range(0, 5)),
-    "peg_region_feedforward": ("peg_region", "feedforward", {}, 8, range(100, 105), range(0, 5)),
+    "peg_region_memory": ("peg_region", "memory", {}, 0, range(100, 105), range(0, 5)),
+    "peg_region_feedforward": ("peg_region", "feedforward", {}, 0, range(100, 105), range(0, 5)),
     "reacher_memory": ("mujoco", "memory", {"file": ANNULUS}, 16, range(100, 105), range(0, 5)),
     "reacher_feedforward": ("mujoco", "feedforward", {"file": ANNULUS}, 16, range(100, 105), range(0, 5)),
 }
@@ -72,7 +74,7 @@ def case_jobs(name: str, split: str, runs: Path, overrides: dict, seeds=None) ->
     seeds = list(seeds if seeds is not None else (eval_seeds if split == "eval" else tune_seeds))
     jobs = []
     for seed in seeds:
-        layer = merge(overrides, {"task": task, "method": method, "seed": seed, "train_conditions": K})
+        layer = merge(merge({"train_conditions": K}, overrides), {"task": task, "method": method, "seed": seed})
         if options:
             layer["task_options"] = {**dict(overrides.get("task_options", {})), **options}
         jobs.append((runs / split / name / f"seed{seed}", resolve(layer)))
@@ -125,6 +127,8 @@ def verdict(name: str, case: dict) -> str:
     bar = BAR.get(name)
     if case["median"] is None or bar is None:
         return "-"
+    if any(r.get("status", "complete") != "complete" for r in case["per_run"]):
+        return "**not met** (a run did not complete)"
     if bar == "below 0.5":
         return "met" if max(r["unseen_success"] for r in case["per_run"] if "unseen_success" in r) < 0.5 else "**not met**"
     median, lowest = bar
@@ -141,7 +145,7 @@ def render_markdown(report: dict) -> str:
         bar_text = "-" if bar is None else bar if isinstance(bar, str) else \
             f"median >= {bar[0]:.2f}" + (f", none below {bar[1]:.2f}" if bar[1] else "")
         fmt = (lambda v: "-" if v is None else f"{v:.2f}")
-        lines.append(f"| `{name}` | {CASES[name][3]} | {case['runs']} | {fmt(case['median'])} | {fmt(case['lowest'])} "
+        lines.append(f"| `{name}` | {CASES[name][3] or 'its own'} | {case['runs']} | {fmt(case['median'])} | {fmt(case['lowest'])} "
                      f"| {bar_text} | {verdict(name, case) if report['split'] == 'eval' else '-'} |")
     lines += ["", "| case | seed: unseen success (training conditions solved at the end) |", "|---|---|"]
     for name, case in report["cases"].items():

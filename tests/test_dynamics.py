@@ -105,3 +105,20 @@ def test_nan_input_is_reported():
         fit_gmm(np.full((10, 2), np.nan), 2, rng)
     with pytest.raises(ValueError, match="at least 2 samples"):
         fit_dynamics(X[:1], U[:1])
+
+
+def test_clip_indefinite_mends_only_what_the_lqr_would_refuse():
+    from memgps.core.dynamics import clip_indefinite
+
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(4, 4)))
+    psd = Q @ np.diag([2.0, 1.0, 1e-3, 0.0]) @ Q.T
+    roundoff = Q @ np.diag([2.0, 1.0, 1e-3, -1e-12]) @ Q.T  # within tolerance: kept bit for bit
+    indefinite = Q @ np.diag([2.0, 1.0, 1e-3, -1e-5]) @ Q.T
+    batch = np.stack([psd, roundoff, indefinite])
+    out = clip_indefinite(batch)
+    np.testing.assert_array_equal(out[:2], batch[:2])
+    kept = batch[:2]
+    assert clip_indefinite(kept) is kept
+    np.testing.assert_allclose(out[2], Q @ np.diag([2.0, 1.0, 1e-3, 0.0]) @ Q.T, atol=1e-12)
+    assert np.linalg.eigvalsh(out[2]).min() >= -1e-12

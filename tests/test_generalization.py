@@ -101,7 +101,9 @@ def test_train_on_drawn_conditions_then_evaluate(tmp_path, capsys):
     report_file = tmp_path / "gen.json"
     assert cli_main(["evaluate", str(out), "--conditions", "30", "--seed", "5", "--json", str(report_file)]) == 0
     report = json.loads(report_file.read_text())
-    assert report["conditions"] == 30 and len(report["distance"]) == 30 and len(report["training_coordinates"]) == 6
+    assert report["conditions"] == 30 and len(report["distance"]) == 30
+    # the picture marks every condition met: the 6 drawn and nav2d's fresh ones (an eighth of 6: none)
+    assert config.fresh_conditions == 0 and len(report["training_coordinates"]) == 6
     assert report["success_rate"] == np.mean(report["success"])
     assert (out / "generalization.png").is_file()
     assert evaluate_run(out, conditions=30, seed=5)["distance"] == report["distance"]  # the same from Python
@@ -118,8 +120,8 @@ def test_fresh_conditions_replace_some_each_iteration_and_resume_identically(tmp
     from memgps.algorithms.registry import get_method
     from conftest import numbers
 
-    config = resolve({"task": "nav2d", "train_conditions": 6, "fresh_conditions": 2, "iterations": 4,
-                      "policy": {"train_iterations": 20}})
+    config = resolve({"task": "nav2d", "train_conditions": 6, "fresh_conditions": 2, "iterations": 5,
+                      "fresh_until": 0.8, "policy": {"train_iterations": 20}})
     uninterrupted = runner.train(config, tmp_path / "a", progress=False, plots=False)
     algorithm = get_method("memory").algorithm_class()
     real, calls = algorithm.sample, {"n": 0}
@@ -135,17 +137,109 @@ def test_fresh_conditions_replace_some_each_iteration_and_resume_identically(tmp
         runner.train(config, tmp_path / "b", progress=False, plots=False)
     monkeypatch.setattr(algorithm, "sample", real)
     assert numbers(runner.resume(tmp_path / "b", progress=False, plots=False)) == numbers(uninterrupted)
-    # the conditions were refreshed: the last iteration's starts differ from the first draw in 2 x 3 places
+    # the conditions were refreshed before iterations 1-3 (not 4 = 0.8 x 5): 2 x 3 starts differ from the first draw
     first = np.array(build_run_task(config).starts)
     from memgps.core.state import load_tree
 
     last = np.array(load_tree(tmp_path / "a" / "checkpoint.npz")["task_options"]["starts"])
     assert (np.abs(first - last).sum(axis=1) > 0).sum() == 6
+    from memgps.experiments.generalization import conditions_met
+
+    met = np.array(conditions_met(config).starts)  # what `memgps evaluate` marks: the 6 drawn and the 6 fresh
+    assert len(met) == 12 and all(np.isclose(met, start).all(axis=1).any() for start in last)
 
 
-def test_fresh_conditions_need_drawn_conditions_and_teachers():
+def test_a_fresh_condition_starts_from_the_policy_linearization():
+    from memgps.algorithms.registry import get_method
+    from memgps.experiments.runner import layout_for
+    from memgps.sampling import sample_policy
+
+    config = resolve({"task": "nav2d", "train_conditions": 4, "fresh_conditions": 0, "iterations": 2})
+    task = build_run_task(config)
+    layout = layout_for(task, config.memory_dim, config.memory.noise_var)
+    algorithm = get_method("memory").build(config, task, layout)
+    before = algorithm.controllers
+    options = dict(draw_conditions("nav2d", 4, 0))
+    options["starts"] = [options["starts"][0], [0.3, 1.1], options["starts"][2], [-0.9, -0.6]]
+    new_task = build_task("nav2d", options)
+    algorithm.replace_conditions(new_task, [1, 3], np.random.default_rng(0))
+    after = algorithm.controllers
+    for m in (0, 2):  # untouched
+        np.testing.assert_array_equal(after.K[m], before.K[m])
+        np.testing.assert_array_equal(after.k[m], before.k[m])
+    # every sample starts from the same state and observation: there the teacher's mean is the policy's
+    probe = sample_policy(new_task, algorithm.policy, layout, 2, np.random.default_rng(1), conditions=[1, 3])
+    x0 = probe.states[:, 0, 0]
+    teacher_mean = np.einsum("mij,mj->mi", after.K[[1, 3], 0], x0) + after.k[[1, 3], 0]
+    np.testing.assert_allclose(teacher_mean, algorithm.policy.mean(probe.observations[:, 0, 0]), atol=1e-8)
+    assert algorithm.fresh == [1, 3] and np.all(algorithm.nu[[1, 3]] == config.badmm.init_policy_weight)
+
+
+def test_runs_on_drawn_conditions_get_the_tasks_generalization_settings():
+    drawn = resolve({"task": "nav2d", "train_conditions": 16})
+    assert drawn.fresh_conditions == 2 and drawn.iterations == 30 and drawn.policy.weight_decay == 0.05
+    plain_run = resolve({"task": "nav2d"})  # the paper's 4 starts keep their settings
+    assert plain_run.fresh_conditions == 0 and plain_run.iterations == 30 and plain_run.policy.weight_decay == 5e-3
+    assert resolve({"task": "nav2d", "train_conditions": 16, "fresh_conditions": 0}).fresh_conditions == 0
+    assert resolve({"task": "nav2d", "train_conditions": 16, "policy": {"weight_decay": 0.0}}).policy.weight_decay == 0.0
+    rwr = resolve({"task": "nav2d", "train_conditions": 16, "method": "rwr"})
+    assert rwr.fresh_conditions == 0 and rwr.iterations == 50  # no teachers to start afresh; its own iterations
+    assert resolve({"task": "peg_region", "train_conditions": 8}).fresh_conditions == 0  # fresh draws hurt it
+
+
+def test_fresh_conditions_need_drawn_conditions_and_teachers(tmp_path):
     with pytest.raises(ConfigError, match="fresh_conditions must be at most train_conditions"):
         resolve({"task": "nav2d", "fresh_conditions": 2})
+    with pytest.raises(ConfigError, match=r"fresh_until must be a fraction of the iterations in \(0, 1\]"):
+        resolve({"task": "nav2d", "train_conditions": 4, "fresh_until": 0.0})
     with pytest.raises(ConfigError, match="needs a method with teachers and a policy"):
         runner.train(resolve({"task": "nav2d", "method": "rwr", "train_conditions": 4, "fresh_conditions": 1,
-                              "iterations": 2}), "/tmp/memgps-unused-run", progress=False, plots=False)
+                              "iterations": 2}), tmp_path / "run", progress=False, plots=False)
+
+
+# --------------------------------------------------------------------------- #
+# Issue 24's bar, from benchmarks/generalization.py on the evaluation seeds
+# (about an hour on a quiet 2-core machine). MEMGPS_GENERALIZATION_RUNS keeps
+# the run folders (and resumes them).
+# --------------------------------------------------------------------------- #
+def _benchmark():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("generalization_benchmark", ROOT / "benchmarks" / "generalization.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench
+
+
+def test_the_benchmark_verdict_follows_the_bar():
+    bench = _benchmark()
+    case = {"median": 0.92, "lowest": 0.85, "per_run": [{"unseen_success": 0.85}, {"unseen_success": 0.92}]}
+    assert bench.verdict("nav2d_memory", case) == "met"
+    assert bench.verdict("nav2d_memory", {**case, "lowest": 0.75}) == "**not met**"
+    assert bench.verdict("peg_region_memory", {**case, "median": 0.79}) == "**not met**"
+    assert bench.verdict("nav2d_feedforward", case) == "**not met**"  # a control at 0.85 means no memory is needed
+    assert bench.verdict("nav2d_feedforward", {**case, "per_run": [{"unseen_success": 0.3}]}) == "met"
+
+
+@pytest.fixture(scope="module")
+def generalization(tmp_path_factory):
+    import os
+
+    runs = Path(os.environ.get("MEMGPS_GENERALIZATION_RUNS") or tmp_path_factory.mktemp("generalization"))
+    bench = _benchmark()
+    return bench, bench.run_cases(list(bench.CASES), "eval", runs, {})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["nav2d_memory", "peg_region_memory", "reacher_memory"])
+def test_memory_generalizes_on_the_evaluation_seeds(generalization, case):
+    bench, report = generalization
+    summary = report[case]
+    assert bench.verdict(case, summary) == "met", [(r["seed"], r.get("unseen_success")) for r in summary["per_run"]]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["nav2d_feedforward", "peg_region_feedforward", "reacher_feedforward"])
+def test_feedforward_stays_below_half_on_unseen_conditions(generalization, case):
+    bench, report = generalization
+    assert bench.verdict(case, report[case]) == "met", [r.get("unseen_success") for r in report[case]["per_run"]]

@@ -241,9 +241,12 @@ class BADMMAlgorithm:
         weights, dual warm start and step size start afresh, and their
         teachers are the current policy's linearization at them (from
         samples of the noisy policy), so that a new condition starts where
-        the policy is, its memory code included. Their dynamics priors keep
-        the trajectories of the conditions they replace, a prior for the
-        new ones."""
+        the policy is, its memory code included. Their dynamics priors and
+        policy linearizations start empty: the old condition's trajectories
+        are no prior for the new one.
+
+        (Teachers that replay the policy's mean actions open loop, with the
+        first teachers' exploration noise, generalized worse: docs/generalization.md.)"""
         from memgps.sampling import sample_policy
 
         self.task = task
@@ -253,10 +256,11 @@ class BADMMAlgorithm:
         means = self.policy.mean(samples.observations)
         K, k, covar = self.controllers.K.copy(), self.controllers.k.copy(), self.controllers.covar.copy()
         for j, m in enumerate(slots):
-            lin = PolicyLinearization(self.config.policy_prior, self.seed + 1000 + m)
+            lin = self.linearizations[m] = PolicyLinearization(self.config.policy_prior, self.seed + 1000 + m)
             lin.add_samples(samples.states[j], samples.observations[j])
             teacher = lin.fit(samples.states[j], self.policy.mean, self.policy.variance, means[j])
             K[m], k[m], covar[m] = teacher.K, teacher.k, teacher.covar
+            self.dynamics_models.restart(m)
             self.lam[m] = 0.0
             self.nu[m] = self.config.init_policy_weight
             self.eta[m] = self.trajopt.initial_eta

@@ -57,20 +57,26 @@ class DynamicsModels:
 
     def __init__(self, num_conditions: int, config: DynamicsConfig, seed: int):
         self.config = config
-        self.priors = [
-            DynamicsPriorGMM(
-                max_trajectories=config.max_trajectories,
-                gmm=GMMPrior(
-                    min_samples_per_cluster=config.min_samples_per_cluster,
-                    max_clusters=config.max_clusters,
-                    strength=config.prior_strength,
-                    seed=seed + m,
-                    max_em_iterations=config.max_em_iterations,
-                    em_tol=config.em_tol,
-                ),
-            )
-            for m in range(num_conditions)
-        ]
+        self.seed = seed
+        self.priors = [self._new_prior(m) for m in range(num_conditions)]
+
+    def _new_prior(self, m: int) -> DynamicsPriorGMM:
+        cfg = self.config
+        return DynamicsPriorGMM(
+            max_trajectories=cfg.max_trajectories,
+            gmm=GMMPrior(
+                min_samples_per_cluster=cfg.min_samples_per_cluster,
+                max_clusters=cfg.max_clusters,
+                strength=cfg.prior_strength,
+                seed=self.seed + m,
+                max_em_iterations=cfg.max_em_iterations,
+                em_tol=cfg.em_tol,
+            ),
+        )
+
+    def restart(self, m: int) -> None:
+        """Condition ``m`` is a new one: its prior forgets the old condition's trajectories."""
+        self.priors[m] = self._new_prior(m)
 
     def state_dict(self) -> dict:
         """Each condition's trajectory buffer and mixture (warm start and generator)."""

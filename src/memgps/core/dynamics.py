@@ -162,6 +162,27 @@ def condition_gaussian(
 # --------------------------------------------------------------------------- #
 # Fitting
 # --------------------------------------------------------------------------- #
+def clip_indefinite(covar: np.ndarray, tolerance: float = 1e-8) -> np.ndarray:
+    """``covar (..., n, n)`` with the matrices that roundoff made indefinite
+    (an eigenvalue below ``-tolerance`` times the largest magnitude, what the
+    LQR's input check refuses) replaced by their eigenvalues clipped at zero;
+    the others returned untouched, bit for bit.
+
+    A residual covariance ``S_bb - A S_aa A^T`` of nearly deterministic
+    dynamics is a difference of two close matrices, and can come out slightly
+    indefinite when ``S_aa`` is ill-conditioned.
+    """
+    eig, vec = np.linalg.eigh(covar)
+    scale = np.maximum(np.abs(eig).max(axis=-1, keepdims=True), 1e-300)
+    bad = (eig < -tolerance * scale).any(axis=-1)
+    if not bad.any():
+        return covar
+    out = covar.copy()
+    clipped = np.maximum(eig[bad], 0.0)
+    out[bad] = _sym(np.einsum("...ij,...j,...kj->...ik", vec[bad], clipped, vec[bad]))
+    return out
+
+
 def transition_points(X: np.ndarray, U: np.ndarray) -> np.ndarray:
     """Points ``[x_t; u_t; x_{t+1}]`` for ``t < T-1``: ``(N, T, dX), (N, T, dU) -> (N, T-1, 2dX+dU)``."""
     return np.concatenate([X[:, :-1], U[:, :-1], X[:, 1:]], axis=-1)
@@ -225,7 +246,7 @@ def fit_dynamics(
     Fm = np.zeros((T, dX, dX + dU))
     fv = np.zeros((T, dX))
     dyn_covar = np.zeros((T, dX, dX))
-    Fm[:-1], fv[:-1], dyn_covar[:-1] = F, f, S
+    Fm[:-1], fv[:-1], dyn_covar[:-1] = F, f, clip_indefinite(S)
     x0_mean, x0_covar = initial_state_distribution(X[:, 0], initial_state_var)
     return LinearGaussianDynamics(Fm, fv, dyn_covar, x0_mean, x0_covar)
 

@@ -4,7 +4,9 @@ A run's settings resolve in this order, later ones winning:
 
 1. the dataclass defaults (:mod:`memgps.algorithms.config`, :class:`~memgps.policies.PolicyConfig`);
 2. the task's defaults (the paper's settings for that task,
-   :func:`memgps.tasks.registry.task_defaults`);
+   :func:`memgps.tasks.registry.task_defaults`), and above them, for a run on
+   drawn conditions (``train_conditions``), the task's settings for that
+   (:func:`memgps.tasks.registry.generalization_defaults`);
 3. the method's defaults (:mod:`memgps.algorithms.registry`);
 4. the task's defaults that depend on its options (a task file's
    ``[training]`` table; nav2d's network for the paper's observation);
@@ -77,7 +79,14 @@ class RunConfig:
             from the distribution, their teachers started from the current
             policy, so that training meets many more conditions than it
             holds at a time (0: the same conditions throughout). Methods with
-            teachers and a policy only.
+            teachers and a policy only; when ``train_conditions`` is set and
+            this is not, :func:`resolve` makes it the task's share of
+            ``train_conditions`` (``TaskEntry.fresh_share``: an eighth on
+            nav2d, none elsewhere; docs/generalization.md).
+        fresh_until: the fraction of the iterations during which fresh
+            conditions are drawn; the rest train teachers and policy on the
+            last set, so that the delivered policy is trained on teachers
+            that had time to converge (docs/generalization.md).
         sampling, dynamics, trajopt, badmm, memory, policy, rwr: see their
             classes (``rwr`` is read by the ``"rwr"`` method only; ``policy``
             configures every network, ``lstm_size`` and the sequence settings
@@ -95,6 +104,7 @@ class RunConfig:
     task_options: Mapping[str, Any] = field(default_factory=dict)
     train_conditions: int = 0
     fresh_conditions: int = 0
+    fresh_until: float = 0.67
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)
@@ -113,6 +123,8 @@ class RunConfig:
         check_integer(self, "blas_threads", minimum=1)
         check_integer(self, "train_conditions", minimum=0)
         check_integer(self, "fresh_conditions", minimum=0)
+        require(self, "fresh_until", isinstance(self.fresh_until, (int, float)) and 0.0 < self.fresh_until <= 1.0,
+                "a fraction of the iterations in (0, 1]")
         require(self, "fresh_conditions", self.fresh_conditions <= self.train_conditions,
                 f"at most train_conditions ({self.train_conditions}): fresh draws replace drawn conditions")
         object.__setattr__(self, "task_options", types.MappingProxyType(dict(self.task_options)))
@@ -149,7 +161,7 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
         overrides: command-line values (nested dicts), highest priority.
         file: a TOML file.
     """
-    from memgps.tasks.registry import task_defaults
+    from memgps.tasks.registry import generalization_defaults, task_defaults
 
     layers: list[Mapping[str, Any]] = []
     if file is not None:
@@ -168,12 +180,18 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
     if options is not None and not isinstance(options, Mapping):
         raise ConfigError(f"task_options must be a table of the task's options; got {options!r}")
     task_layer, options_layer = task_defaults(task, options)
-    data: dict[str, Any] = {}
     method_layer = METHODS[method].defaults if method in METHODS else {}  # else an error below
-    for layer in (task_layer, method_layer, options_layer, user):
+    K = merge(merge(merge(task_layer, method_layer), options_layer), user).get("train_conditions", 0)
+    drawn = isinstance(K, int) and not isinstance(K, bool) and K > 0
+    generalization_layer, fresh_share = generalization_defaults(task) if drawn else ({}, 0.0)
+    data: dict[str, Any] = {}
+    for layer in (task_layer, generalization_layer, method_layer, options_layer, user):
         data = merge(data, layer)
     data.setdefault("task", task)
     data.setdefault("method", method)
+    if drawn and "fresh_conditions" not in data and method in METHODS \
+            and hasattr(METHODS[method].algorithm_class(), "replace_conditions"):
+        data["fresh_conditions"] = int(K * fresh_share)
     config = from_dict(RunConfig, data)
     check_task_options(config)
     return config
@@ -234,6 +252,7 @@ def load_config(path: str | Path) -> RunConfig:
 ADDED_SETTINGS: dict[str, Any] = {
     "train_conditions": 0,
     "fresh_conditions": 0,
+    "fresh_until": 1.0,
     "policy.lstm_size": 0,
     "policy.sequence_batch_size": 0,
     "policy.max_grad_norm": 0.0,

@@ -42,7 +42,6 @@ def evaluate_policy(config, policy, layout, conditions: int = DEFAULT_CONDITIONS
     memory ``layout``) on ``conditions`` conditions drawn with ``seed`` from
     the task's distribution, the task's other options as the run's.
     ``trained``: the run's task, if at hand."""
-    from memgps.experiments.config import build_run_task
     from memgps.sampling import run_policy
     from memgps.tasks.registry import build_task, draw_conditions, task_distribution
 
@@ -50,7 +49,7 @@ def evaluate_policy(config, policy, layout, conditions: int = DEFAULT_CONDITIONS
     distribution = task_distribution(task_name, task_options)
     if distribution is None:
         raise ConfigError(f"task {task_name!r} declares no distribution of its conditions; nothing to evaluate on")
-    trained = trained if trained is not None else build_run_task(config)
+    trained = trained if trained is not None else conditions_met(config)
     unseen = build_task(task_name, draw_conditions(task_name, conditions, seed, task_options, purpose="evaluate"))
     X, _, _, _ = run_policy(unseen, policy, layout)
     states = X[..., : unseen.state_dim]
@@ -71,6 +70,25 @@ def evaluate_policy(config, policy, layout, conditions: int = DEFAULT_CONDITIONS
         "training_coordinates": distribution.coordinates(trained).tolist(),
         "labels": list(distribution.labels),
     }
+
+
+def conditions_met(config):
+    """The task of every condition the run ``config`` trained on: its drawn
+    conditions and, with ``fresh_conditions``, every fresh draw."""
+    from memgps.experiments.config import run_task_options
+    from memgps.experiments.runner import refreshes_before
+    from memgps.tasks.registry import build_task, draw_conditions, task_distribution
+
+    options = run_task_options(config)
+    fresh = [i for i in range(config.iterations) if refreshes_before(config, i)]
+    if not fresh:
+        return build_task(config.task, options)
+    key = task_distribution(config.task, config.task_options).key
+    listed = list(options[key])
+    for i in fresh:
+        listed += draw_conditions(config.task, config.fresh_conditions, config.seed, config.task_options,
+                                  purpose="fresh", index=i)[key]
+    return build_task(config.task, {**options, key: listed})
 
 
 def evaluate_run(run_dir: str | Path, conditions: int = DEFAULT_CONDITIONS, seed: int = 0) -> dict[str, Any]:

@@ -147,6 +147,12 @@ def open_run(
             yield Run(config, folder, progress=progress, plots=plots)
 
 
+def refreshes_before(config: RunConfig, iteration: int) -> bool:
+    """Whether fresh conditions are drawn before ``iteration`` of a run
+    (``fresh_conditions``, during the first ``fresh_until`` of the iterations)."""
+    return bool(config.fresh_conditions) and 0 < iteration < config.fresh_until * config.iterations
+
+
 class Run:
     """One training run writing its (locked) folder; :meth:`run` runs it.
 
@@ -231,7 +237,7 @@ class Run:
         return len(self.results["iterations"])
 
     def _iteration(self, iteration: int) -> None:
-        if self.config.fresh_conditions and iteration > 0:
+        if refreshes_before(self.config, iteration):
             self._refresh_conditions(iteration)
         config, task, algorithm, M = self.config, self.task, self.algorithm, self.task.num_conditions
         t0 = time.perf_counter()
@@ -273,14 +279,17 @@ class Run:
 
     def _refresh_conditions(self, iteration: int) -> None:
         """Replace ``fresh_conditions`` of the conditions, in turn, by fresh
-        draws (their teachers start from the current policy)."""
+        draws (their teachers start from the current policy), during the
+        first ``fresh_until`` of the iterations."""
         from memgps.tasks.registry import replace_conditions
 
         F, M = self.config.fresh_conditions, self.task.num_conditions
-        slots = [((iteration - 1) * F + j) % M for j in range(F)]
+        slots = sorted(((iteration - 1) * F + j) % M for j in range(F))
         self.task_options = replace_conditions(self.config.task, self.task_options, slots, self.config.seed, iteration)
         self.task = build_task(self.config.task, self.task_options)
         self.algorithm.replace_conditions(self.task, slots, self.rng)
+        self.results["conditions"] = self.task.condition_names()
+        self.results["thresholds"] = self.task.thresholds(np.arange(M)).tolist()
 
     # ---------------------------------------------------------- stopping
     def _stop(self, status: str, exc: BaseException | None) -> None:

@@ -56,6 +56,14 @@ class TaskEntry:
             come from (``--train-conditions``, ``memgps evaluate``).
         reproduce: whether ``memgps reproduce`` runs the task by default (the
             paper's tasks).
+        generalization: overrides for runs on drawn conditions
+            (``train_conditions > 0``), above ``defaults`` and below the
+            method's: what made policies generalize on this task.
+        fresh_share: in those runs, ``fresh_conditions`` defaults to
+            ``floor(train_conditions * fresh_share)`` (methods with teachers
+            and a policy). Fresh draws helped nav2d, whose teachers converge
+            in a few iterations, and hurt the arm tasks and the Reacher file,
+            whose teachers need many (docs/generalization.md): 0 unless measured.
     """
 
     name: str
@@ -68,6 +76,8 @@ class TaskEntry:
     random_conditions: str | None = None
     distribution: str | None = None
     reproduce: bool = True
+    generalization: Mapping[str, Any] = field(default_factory=dict)
+    fresh_share: float = 0.0
 
     def read_options(self, options: Mapping[str, Any] | None = None):
         """``options`` as the task's options dataclass (errors name ``task_options.KEY``)."""
@@ -107,6 +117,13 @@ def task_defaults(name: str, task_options: Mapping[str, Any] | None = None) -> t
     entry = get_task_entry(name)
     extra = {} if entry.options_defaults is None else _load(entry.options_defaults)(dict(task_options or {}))
     return dict(entry.defaults), extra
+
+
+def generalization_defaults(name: str) -> tuple[dict[str, Any], float]:
+    """The task's overrides for runs on drawn conditions and its share of
+    fresh conditions (see :class:`TaskEntry`)."""
+    entry = get_task_entry(name)
+    return dict(entry.generalization), float(entry.fresh_share)
 
 
 def reproduction_tasks() -> list[str]:
@@ -221,6 +238,12 @@ for _entry in (
             # read it), the best of the tuning grid of docs/baselines.md.
             "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0, "lstm_size": 20},
         },
+        # On drawn starts: an eighth of them fresh each iteration for the
+        # first two thirds, and 10 x the weight decay, so that the readout of
+        # the start from memory interpolates between training starts
+        # (docs/generalization.md).
+        generalization={"policy": {"weight_decay": 0.05}},
+        fresh_share=0.125,
     ),
     TaskEntry(
         name="peg_sort",
