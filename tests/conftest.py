@@ -22,6 +22,31 @@ def numbers(results: dict) -> dict:
     }
 
 
+def interrupted_then_resumed(config, tmp_path: Path, monkeypatch, interrupt_at_sample: int = 3) -> tuple[dict, dict]:
+    """The results of ``config`` run through, and of the same run stopped by
+    Ctrl-C in its ``interrupt_at_sample``-th sampling call, then resumed."""
+    import pytest
+
+    from memgps.algorithms.registry import get_method
+    from memgps.experiments import runner
+
+    uninterrupted = runner.train(config, tmp_path / "a", progress=False, plots=False)
+    algorithm = get_method(config.method).algorithm_class()
+    real, calls = algorithm.sample, {"n": 0}
+
+    def stop_at_that_call(self, rng):
+        calls["n"] += 1
+        if calls["n"] == interrupt_at_sample:
+            raise KeyboardInterrupt
+        return real(self, rng)
+
+    monkeypatch.setattr(algorithm, "sample", stop_at_that_call)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train(config, tmp_path / "b", progress=False, plots=False)
+    monkeypatch.setattr(algorithm, "sample", real)
+    return uninterrupted, runner.resume(tmp_path / "b", progress=False, plots=False)
+
+
 def read_results(run_dir: Path) -> dict:
     return json.loads((Path(run_dir) / "results.json").read_text())
 

@@ -7,11 +7,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import numbers
+from conftest import interrupted_then_resumed, numbers
 
 import memgps
 from memgps.algorithms import local_models
-from memgps.algorithms.registry import get_method
 from memgps.algorithms.rwr import ess_temperature
 from memgps.experiments import runner
 from memgps.experiments.cli import main as cli_main
@@ -183,21 +182,7 @@ def test_short_run_writes_a_folder_whose_policy_reproduces_the_distance(tmp_path
 @pytest.mark.parametrize("method", ["lstm", "hybrid", "rwr"])
 def test_resume_gives_the_uninterrupted_numbers(tmp_path, monkeypatch, method):
     config = resolve({"task": "nav2d", "method": method, "iterations": 3, "policy": {"train_iterations": 10}})
-    uninterrupted = runner.train(config, tmp_path / "a", progress=False, plots=False)
-    algorithm = get_method(method).algorithm_class()
-    real, calls = algorithm.sample, {"n": 0}
-
-    def stop_in_the_third_iteration(self, rng):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(self, rng)
-
-    monkeypatch.setattr(algorithm, "sample", stop_in_the_third_iteration)
-    with pytest.raises(KeyboardInterrupt):
-        runner.train(config, tmp_path / "b", progress=False, plots=False)
-    monkeypatch.setattr(algorithm, "sample", real)
-    resumed = runner.resume(tmp_path / "b", progress=False, plots=False)
+    uninterrupted, resumed = interrupted_then_resumed(config, tmp_path, monkeypatch)
     assert numbers(resumed) == numbers(uninterrupted)
 
 

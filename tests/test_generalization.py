@@ -117,26 +117,12 @@ def test_evaluate_needs_a_policy(tmp_path, capsys):
 
 
 def test_fresh_conditions_replace_some_each_iteration_and_resume_identically(tmp_path, monkeypatch):
-    from memgps.algorithms.registry import get_method
-    from conftest import numbers
+    from conftest import interrupted_then_resumed, numbers
 
     config = resolve({"task": "nav2d", "train_conditions": 6, "fresh_conditions": 2, "iterations": 5,
                       "fresh_until": 0.8, "policy": {"train_iterations": 20}})
-    uninterrupted = runner.train(config, tmp_path / "a", progress=False, plots=False)
-    algorithm = get_method("memory").algorithm_class()
-    real, calls = algorithm.sample, {"n": 0}
-
-    def stop_in_the_third_iteration(self, rng):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(self, rng)
-
-    monkeypatch.setattr(algorithm, "sample", stop_in_the_third_iteration)
-    with pytest.raises(KeyboardInterrupt):
-        runner.train(config, tmp_path / "b", progress=False, plots=False)
-    monkeypatch.setattr(algorithm, "sample", real)
-    assert numbers(runner.resume(tmp_path / "b", progress=False, plots=False)) == numbers(uninterrupted)
+    uninterrupted, resumed = interrupted_then_resumed(config, tmp_path, monkeypatch)
+    assert numbers(resumed) == numbers(uninterrupted)
     # the conditions were refreshed before iterations 1-3 (not 4 = 0.8 x 5): 2 x 3 starts differ from the first draw
     first = np.array(build_run_task(config).starts)
     from memgps.core.state import load_tree
