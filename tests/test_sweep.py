@@ -162,3 +162,55 @@ def test_sweep_cli_takes_the_task_of_its_config_file(tmp_path, toml_file, capsys
     assert cli_main([*args, "--out", str(tmp_path / "s")]) == 0
     assert read_results(tmp_path / "s" / "trajopt-seed0")["task"] == "pointmass"
     assert "| complete |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("a", "'a' is not a seed or a range of seeds"),
+    ("-1", "'-1' is not a seed or a range of seeds"),
+    ("0-", "'0-' is not a seed or a range of seeds"),
+    ("0-1e11", "'0-1e11' is not a seed or a range of seeds"),
+    ("0-50000000", "names more than 10000 seeds"),
+    ("4294967296", "larger than 4294967295"),
+    ("5-3", "empty range '5-3'"),
+])
+def test_bad_seed_lists_are_one_line_errors(text, reason):
+    from memgps.experiments.sweep import parse_seeds
+
+    with pytest.raises(ValueError, match=reason):
+        parse_seeds(text)
+
+
+def test_seed_lists_name_each_seed_once():
+    from memgps.experiments.sweep import parse_seeds
+
+    assert parse_seeds("3, 1-2,3,2") == [3, 1, 2]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--workers", "0"], "argument --workers: expected an integer >= 1; got 0"),
+    (["--workers", "-1"], "argument --workers: expected an integer >= 1; got -1"),
+    (["--random-conditions", "-2"], "argument --random-conditions: expected an integer >= 0; got -2"),
+    (["--condition-seed", "-5"], "argument --condition-seed: expected an integer >= 0; got -5"),
+])
+def test_sweep_counts_are_checked_before_anything_runs(tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as stop:
+        cli_main(["sweep", "--task", "pointmass", "--out", str(tmp_path / "s"), *argv])
+    assert stop.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+def test_a_method_named_twice_runs_once(tmp_path, monkeypatch):
+    import memgps.experiments.sweep as sweep_module
+
+    seen = {}
+    monkeypatch.setattr(sweep_module, "run_sweep", lambda **kw: seen.update(kw) or [])
+    assert cli_main(["sweep", "--task", "pointmass", "--methods", "trajopt", "trajopt", "--seeds", "0,0",
+                     "--out", str(tmp_path / "s")]) == 0
+    assert seen["methods"] == ["trajopt"] and seen["seeds"] == [0]
+
+
+def test_a_seed_too_large_for_the_generators_is_a_config_error():
+    from memgps.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="seed must be an integer >= 0 and <= 4294967295"):
+        pointmass(seed=2**64)

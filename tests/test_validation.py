@@ -64,7 +64,7 @@ def one_line_error(capsys, argv) -> str:
         ("[badmm]\npolicy_dual_rate = nan", "badmm.policy_dual_rate must be a finite number; got nan"),
         ("[trajopt]\nkl_step = inf", "trajopt.kl_step must be a finite number; got inf"),
         ("[trajopt]\neta_min = 1.0\neta_max = 0.5", "trajopt.eta_max must be > eta_min (1.0); got 0.5"),
-        ("seed = -1", "seed must be an integer >= 0; got -1"),
+        ("seed = -1", "seed must be an integer >= 0 and <= 4294967295; got -1"),
         ('task = "pointmass"\n[task_options]\nhorizon = 0', "task 'pointmass': task_options.horizon must be an integer >= 2; got 0"),
         ('task = "pointmass"\n[task_options]\nhorizon = 1', "task 'pointmass': task_options.horizon must be an integer >= 2; got 1"),
         ('task = "pointmass"\n[task_options]\ndt = -0.05', "task 'pointmass': task_options.dt must be a finite number > 0"),
@@ -79,7 +79,7 @@ def test_bad_settings_are_one_line_errors_at_load(capsys, toml_file, toml, messa
 
 
 def test_negative_seed_flag(capsys):
-    assert "seed must be an integer >= 0; got -1" in one_line_error(capsys, ["train", "--seed", "-1", "--out", "unused"])
+    assert "seed must be an integer >= 0 and <= 4294967295; got -1" in one_line_error(capsys, ["train", "--seed", "-1", "--out", "unused"])
 
 
 def test_non_utf8_config_file(capsys, tmp_path):

@@ -168,12 +168,14 @@ def check_non_negative(obj, *names: str) -> None:
         require(obj, name, _is_number(value) and math.isfinite(value) and value >= 0, "a finite number >= 0")
 
 
-def check_integer(obj, name: str, minimum: int | None = None) -> None:
-    """The field ``name`` is an integer (not a bool), at least ``minimum``."""
+def check_integer(obj, name: str, minimum: int | None = None, maximum: int | None = None) -> None:
+    """The field ``name`` is an integer (not a bool), at least ``minimum`` and at most ``maximum``."""
     value = getattr(obj, name)
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-    ok = ok and (minimum is None or value >= minimum)
-    require(obj, name, ok, "an integer" + (f" >= {minimum}" if minimum is not None else ""))
+    ok = ok and (minimum is None or value >= minimum) and (maximum is None or value <= maximum)
+    bounds = [f">= {minimum}"] if minimum is not None else []
+    bounds += [f"<= {maximum}"] if maximum is not None else []
+    require(obj, name, ok, "an integer" + (" " + " and ".join(bounds) if bounds else ""))
 
 
 def check_choice(obj, name: str, choices: Sequence[Any]) -> None:

@@ -206,6 +206,21 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _integer_at_least(minimum: int):
+    """An argparse type: an integer >= ``minimum`` (argparse names the flag in its one-line error)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}; got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}; got {value}")
+        return value
+
+    return parse
+
+
 def cmd_methods(args: argparse.Namespace) -> int:
     for method in METHODS.values():
         print(f"{method.name:12s} {method.description}")
@@ -226,7 +241,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out or f"runs/sweep-{label}")
     summary = run_sweep(
         task=task,
-        methods=args.methods,
+        methods=list(dict.fromkeys(args.methods)),  # a method named twice runs once
         seeds=seeds,
         out_dir=out,
         overrides=overrides,
@@ -328,16 +343,16 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
     sweep.add_argument("--methods", nargs="+", choices=list(METHODS), default=["memory", "feedforward"])
     sweep.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
-    sweep.add_argument("--workers", type=int, default=2, help="parallel runs (local backend)")
+    sweep.add_argument("--workers", type=_integer_at_least(1), default=2, help="parallel runs (local backend)")
     sweep.add_argument("--backend", choices=["local", "ray"], default="local", help="process pool or Ray")
     sweep.add_argument("--out", help="sweep folder (default runs/sweep-TASK)")
     sweep.add_argument(
-        "--random-conditions", type=int, default=0, metavar="K",
+        "--random-conditions", type=_integer_at_least(0), default=0, metavar="K",
         help="run on K random condition sets instead of the task's (nav2d: 4 starts 0.5-1.5 from a random target; "
         "peg_sort: both holes moved by up to 5 cm; cubby: the cubby moved across the approach by up to 3 cm), every method and seed on each",
     )
     sweep.add_argument(
-        "--condition-seed", type=int, default=100,
+        "--condition-seed", type=_integer_at_least(0), default=100,
         help="condition set k is drawn from seed CONDITION_SEED + k (default 100)",
     )
     common(sweep)
@@ -354,7 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--seeds", default=None, help="e.g. 0-4 (default), or 0,2,7; --quick: 0-1")
     rep.add_argument("--iterations", type=int, help="outer iterations of every run (default: each task's and method's)")
     rep.add_argument("--config", help="TOML file of settings applied to every run (below the methods' own)")
-    rep.add_argument("--workers", type=int, default=2, help="parallel runs (local backend)")
+    rep.add_argument("--workers", type=_integer_at_least(1), default=2, help="parallel runs (local backend)")
     rep.add_argument("--backend", choices=["local", "ray"], default="local", help="process pool or Ray")
     rep.add_argument("--out", help="folder (default runs/reproduce, --quick: runs/reproduce-quick)")
     rep.add_argument("--report-only", action="store_true",

@@ -48,6 +48,11 @@ __all__ = ["RunConfig", "ConfigError", "resolve", "load_config", "save_config", 
 
 
 
+MAX_SEED = 2**32 - 1
+"""The largest run seed (a run derives its generators' seeds from it, and
+some of them, e.g. torch's, take 64-bit integers)."""
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Everything a training run needs.
@@ -117,7 +122,7 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         require(self, "method", self.method in METHODS, f"one of {', '.join(map(repr, METHODS))}")
-        check_integer(self, "seed", minimum=0)
+        check_integer(self, "seed", minimum=0, maximum=MAX_SEED)
         check_integer(self, "iterations", minimum=1)
         check_integer(self, "torch_threads", minimum=1)
         check_integer(self, "blas_threads", minimum=1)

@@ -37,24 +37,40 @@ from memgps.errors import ConfigError, RunFolderError
 from memgps.threads import SIM_THREADS_ENV, usable_cpus
 
 
+MAX_SEEDS = 10_000
+"""The most seeds one ``--seeds`` may name (a typo such as ``0-50000000``
+would otherwise plan millions of runs)."""
+
+
 def parse_seeds(text: str) -> list[int]:
-    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,2,7"`` -> [0, 2, 7]."""
+    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,2,7"`` -> [0, 2, 7]; repeated seeds
+    once. Raises ValueError with a one-line reason."""
+    from memgps.experiments.config import MAX_SEED
+
+    def seed(word: str, part: str) -> int:
+        if not word.strip().isdigit():
+            raise ValueError(f"{part!r} is not a seed or a range of seeds: give integers >= 0 as 0-4 or 0,2,7")
+        value = int(word)
+        if value > MAX_SEED:
+            raise ValueError(f"seed {value} is larger than {MAX_SEED}")
+        return value
+
     seeds: list[int] = []
     for part in str(text).split(","):
         part = part.strip()
         if not part:
             continue
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            a, b = int(lo), int(hi)
-            if b < a:
-                raise ValueError(f"empty range {part!r}")
-            seeds.extend(range(a, b + 1))
-        else:
-            seeds.append(int(part))
+        lo, sep, hi = part.partition("-")
+        a = seed(lo, part)
+        b = seed(hi, part) if sep else a
+        if b < a:
+            raise ValueError(f"empty range {part!r}")
+        if len(seeds) + b - a + 1 > MAX_SEEDS:
+            raise ValueError(f"{text!r} names more than {MAX_SEEDS} seeds")
+        seeds.extend(range(a, b + 1))
     if not seeds:
         raise ValueError(f"no seeds in {text!r}")
-    return seeds
+    return list(dict.fromkeys(seeds))
 
 
 def _run_one(config_dict: dict, out_dir: str, mode: str = "new") -> dict:
