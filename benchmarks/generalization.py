@@ -43,6 +43,7 @@ from pathlib import Path
 
 from memgps.experiments.config import resolve
 from memgps.experiments.generalization import evaluate_run
+from memgps.experiments.robustness import write_results_section
 from memgps.experiments.runner import environment
 from memgps.experiments.sweep import parse_seeds, run_jobs
 from memgps.settings import merge
@@ -186,12 +187,7 @@ def main(argv=None) -> dict:
         text = render_markdown(report)
         print(text)
         if args.markdown:
-            path = Path(args.markdown)
-            doc = path.read_text()
-            start, end = doc.find(BEGIN), doc.find(END)
-            if start < 0 or end < start:
-                raise SystemExit(f"{path} has no generated generalization block")
-            path.write_text(doc[: start + len(BEGIN)] + "\n" + text + doc[end:])
+            write_results_section(args.markdown, text, BEGIN, END, "generalization")
     return report
 
 

@@ -234,7 +234,7 @@ def sample_policy(
     """
     which = np.arange(task.num_conditions) if conditions is None else np.asarray(conditions, dtype=int)
     M, N, T = len(which), num_samples, task.horizon
-    conditions = np.repeat(which, N)
+    per_rollout = np.repeat(which, N)
     noise = sample_noise(rng, (M * N, T, layout.aug_action_dim), smooth_noise_sigma, renormalize_noise)
     step = policy_stepper(policy, M * N)
     std = np.sqrt(np.asarray(policy.variance, dtype=float))
@@ -242,7 +242,7 @@ def sample_policy(
     def act(t: int, x: np.ndarray, o: np.ndarray) -> np.ndarray:
         return step(o) + std * noise[:, t]
 
-    X, U, O, extras = run_augmented(task, conditions, act, layout, memory_noise_rng=rng)
+    X, U, O, extras = run_augmented(task, per_rollout, act, layout, memory_noise_rng=rng)
     return SampleBatch(
         states=_reshape(X, M, N),
         actions=_reshape(U, M, N),

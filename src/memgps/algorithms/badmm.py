@@ -107,7 +107,7 @@ class BADMMAlgorithm:
         self.controllers = initial_controllers
         self.seed = seed
         self.dynamics_models = DynamicsModels(M, dynamics, seed)
-        self.linearizations = [PolicyLinearization(config.policy_prior, seed + 1000 + m) for m in range(M)]
+        self.linearizations = [self._new_linearization(m) for m in range(M)]
         self.lam = np.zeros((M, T, dU))
         self.nu = np.full((M, T), config.init_policy_weight)
         self.eta = np.full(M, trajopt.initial_eta)
@@ -236,6 +236,9 @@ class BADMMAlgorithm:
             "ent_reg": ent_reg,
         }
 
+    def _new_linearization(self, m: int) -> PolicyLinearization:
+        return PolicyLinearization(self.config.policy_prior, self.seed + 1000 + m)
+
     def replace_conditions(self, task: Task, slots: list[int], rng: np.random.Generator) -> None:
         """Conditions ``slots`` of ``task`` are new: their multipliers, policy
         weights, dual warm start and step size start afresh, and their
@@ -256,7 +259,7 @@ class BADMMAlgorithm:
         means = self.policy.mean(samples.observations)
         K, k, covar = self.controllers.K.copy(), self.controllers.k.copy(), self.controllers.covar.copy()
         for j, m in enumerate(slots):
-            lin = self.linearizations[m] = PolicyLinearization(self.config.policy_prior, self.seed + 1000 + m)
+            lin = self.linearizations[m] = self._new_linearization(m)
             lin.add_samples(samples.states[j], samples.observations[j])
             teacher = lin.fit(samples.states[j], self.policy.mean, self.policy.variance, means[j])
             K[m], k[m], covar[m] = teacher.K, teacher.k, teacher.covar

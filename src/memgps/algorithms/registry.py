@@ -85,6 +85,12 @@ class Method:
         module, cls = self.algorithm.split(":")
         return getattr(importlib.import_module(module), cls)
 
+    @property
+    def replaces_conditions(self) -> bool:
+        """Whether its algorithm can start some conditions afresh
+        (``replace_conditions``: teachers and a policy; ``fresh_conditions``)."""
+        return hasattr(self.algorithm_class(), "replace_conditions")
+
     def policy_kind(self, config) -> str | None:
         """The policy this method trains in the run ``config``."""
         if self.policy is None or "." not in self.policy:

@@ -162,24 +162,48 @@ def condition_gaussian(
 # --------------------------------------------------------------------------- #
 # Fitting
 # --------------------------------------------------------------------------- #
-def clip_indefinite(covar: np.ndarray, tolerance: float = 1e-8) -> np.ndarray:
-    """``covar (..., n, n)`` with the matrices that roundoff made indefinite
-    (an eigenvalue below ``-tolerance`` times the largest magnitude, what the
-    LQR's input check refuses) replaced by their eigenvalues clipped at zero;
-    the others returned untouched, bit for bit.
+def indefinite(covar: np.ndarray, vectors: bool = False):
+    """Which matrices of ``covar (..., n, n)`` (symmetric, finite) fail
+    ``lambda_min >= -1e-8 max |lambda|``: None when none does, else
+    ``(bad, eig, vec)``, ``bad (..., n)`` marking the failing eigenvalues
+    ``eig`` (``vec`` their eigenvectors with ``vectors``, else None).
+
+    The test is run first as a Cholesky factorization of ``covar + 1e-8 d I``,
+    ``d`` the largest diagonal entry: ``d`` is at most the largest
+    eigenvalue, so a factorization that succeeds proves the test passes
+    (both read the lower triangle); only when it fails are the eigenvalues
+    computed, which is several times slower.
+    """
+    n = covar.shape[-1]
+    largest = np.diagonal(covar, axis1=-2, axis2=-1).max(axis=-1)
+    jitter = 1e-8 * np.maximum(largest, 1e-290)  # a normal float for all-zero matrices
+    try:
+        np.linalg.cholesky(covar + jitter[..., None, None] * np.eye(n))
+        return None
+    except np.linalg.LinAlgError:
+        pass
+    eig, vec = np.linalg.eigh(covar) if vectors else (np.linalg.eigvalsh(covar), None)
+    scale = np.maximum(np.abs(eig).max(axis=-1, keepdims=True), 1e-300)
+    bad = eig < -1e-8 * scale
+    return (bad, eig, vec) if bad.any() else None
+
+
+def clip_indefinite(covar: np.ndarray) -> np.ndarray:
+    """``covar (..., n, n)`` with the matrices that roundoff made
+    :func:`indefinite` (what the LQR's input check refuses) replaced by
+    their eigenvalues clipped at zero; the others returned untouched, bit for bit.
 
     A residual covariance ``S_bb - A S_aa A^T`` of nearly deterministic
     dynamics is a difference of two close matrices, and can come out slightly
     indefinite when ``S_aa`` is ill-conditioned.
     """
-    eig, vec = np.linalg.eigh(covar)
-    scale = np.maximum(np.abs(eig).max(axis=-1, keepdims=True), 1e-300)
-    bad = (eig < -tolerance * scale).any(axis=-1)
-    if not bad.any():
+    found = indefinite(covar, vectors=True)
+    if found is None:
         return covar
+    bad_eig, eig, vec = found
+    bad = bad_eig.any(axis=-1)
     out = covar.copy()
-    clipped = np.maximum(eig[bad], 0.0)
-    out[bad] = _sym(np.einsum("...ij,...j,...kj->...ik", vec[bad], clipped, vec[bad]))
+    out[bad] = _sym(np.einsum("...ij,...j,...kj->...ik", vec[bad], np.maximum(eig[bad], 0.0), vec[bad]))
     return out
 
 

@@ -49,7 +49,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from memgps.core import compiled
-from memgps.core.dynamics import LinearGaussianDynamics, check_finite
+from memgps.core.dynamics import LinearGaussianDynamics, check_finite, indefinite
 from memgps.core.lingauss import LinearGaussianController
 
 
@@ -746,33 +746,16 @@ def _check_search_settings(eta_min, eta_max, tol, max_iterations, pd_initial_inc
 
 
 def _check_covariance(name: str, covar: np.ndarray) -> None:
-    """Symmetric positive semi-definite up to round-off, else ``ValueError``
-    (``covar`` finite).
-
-    The test is ``lambda_min >= -1e-8 max |lambda|`` per matrix. It is run
-    first as a Cholesky factorization of ``covar + 1e-8 d I``, ``d`` the largest
-    diagonal entry: ``d`` is at most the largest eigenvalue, so a factorization
-    that succeeds proves the test passes (both read the lower triangle);
-    only when it fails are the eigenvalues computed, which is several times
-    slower.
-    """
+    """Symmetric positive semi-definite up to round-off
+    (:func:`~memgps.core.dynamics.indefinite`), else ``ValueError`` (``covar`` finite)."""
     covar = np.asarray(covar, dtype=float)
     transposed = covar.swapaxes(-1, -2)
     # np.allclose(covar, transposed, rtol=1e-8, atol=1e-12) for finite input
     if not (np.abs(covar - transposed) <= 1e-12 + 1e-8 * np.abs(transposed)).all():
         raise ValueError(f"{name} must be symmetric")
-    n = covar.shape[-1]
-    largest = np.diagonal(covar, axis1=-2, axis2=-1).max(axis=-1)
-    jitter = 1e-8 * np.maximum(largest, 1e-290)  # a normal float for all-zero matrices
-    try:
-        np.linalg.cholesky(covar + jitter[..., None, None] * np.eye(n))
-        return
-    except np.linalg.LinAlgError:
-        pass
-    eig = np.linalg.eigvalsh(covar)
-    scale = np.maximum(np.abs(eig).max(axis=-1, keepdims=True), 1e-300)
-    bad = eig < -1e-8 * scale
-    if bad.any():
+    found = indefinite(covar)
+    if found is not None:
+        bad, eig, _ = found
         index = tuple(int(i) for i in np.argwhere(bad.any(axis=-1))[0])
         raise ValueError(
             f"{name} must be positive semi-definite; at index {index} its smallest eigenvalue is "

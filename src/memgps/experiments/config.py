@@ -186,7 +186,8 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
         raise ConfigError(f"task_options must be a table of the task's options; got {options!r}")
     task_layer, options_layer = task_defaults(task, options)
     method_layer = METHODS[method].defaults if method in METHODS else {}  # else an error below
-    K = merge(merge(merge(task_layer, method_layer), options_layer), user).get("train_conditions", 0)
+    K = next((layer["train_conditions"] for layer in (user, options_layer, method_layer, task_layer)
+              if "train_conditions" in layer), 0)
     drawn = isinstance(K, int) and not isinstance(K, bool) and K > 0
     generalization_layer, fresh_share = generalization_defaults(task) if drawn else ({}, 0.0)
     data: dict[str, Any] = {}
@@ -194,8 +195,7 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
         data = merge(data, layer)
     data.setdefault("task", task)
     data.setdefault("method", method)
-    if drawn and "fresh_conditions" not in data and method in METHODS \
-            and hasattr(METHODS[method].algorithm_class(), "replace_conditions"):
+    if drawn and "fresh_conditions" not in data and method in METHODS and METHODS[method].replaces_conditions:
         data["fresh_conditions"] = int(K * fresh_share)
     config = from_dict(RunConfig, data)
     check_task_options(config)

@@ -77,18 +77,17 @@ def conditions_met(config):
     conditions and, with ``fresh_conditions``, every fresh draw."""
     from memgps.experiments.config import run_task_options
     from memgps.experiments.runner import refreshes_before
-    from memgps.tasks.registry import build_task, draw_conditions, task_distribution
+    from memgps.tasks.registry import build_task, fresh_draws, task_distribution
 
     options = run_task_options(config)
     fresh = [i for i in range(config.iterations) if refreshes_before(config, i)]
     if not fresh:
         return build_task(config.task, options)
-    key = task_distribution(config.task, config.task_options).key
-    listed = list(options[key])
+    key = task_distribution(config.task, options).key
+    met = list(options[key])
     for i in fresh:
-        listed += draw_conditions(config.task, config.fresh_conditions, config.seed, config.task_options,
-                                  purpose="fresh", index=i)[key]
-    return build_task(config.task, {**options, key: listed})
+        met += fresh_draws(config.task, options, config.fresh_conditions, config.seed, i)
+    return build_task(config.task, {**options, key: met})
 
 
 def evaluate_run(run_dir: str | Path, conditions: int = DEFAULT_CONDITIONS, seed: int = 0) -> dict[str, Any]:

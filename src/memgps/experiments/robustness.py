@@ -168,12 +168,14 @@ def render_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_results_section(path: str | Path, markdown: str) -> None:
-    """Replace the generated block of ``path`` (between ``RESULTS_BEGIN`` and
-    ``RESULTS_END``) with ``markdown``; the rest of the file is kept."""
+def write_results_section(path: str | Path, markdown: str, begin: str = RESULTS_BEGIN, end: str = RESULTS_END,
+                          what: str = "robustness") -> None:
+    """Replace the generated block of ``path`` (between the markers ``begin``
+    and ``end``, the robustness block's by default) with ``markdown``; the
+    rest of the file is kept."""
     path = Path(path)
     text = path.read_text()
-    start, end = text.find(RESULTS_BEGIN), text.find(RESULTS_END)
-    if start < 0 or end < start:
-        raise ValueError(f"{path} has no generated robustness block ({RESULTS_BEGIN!r} ... {RESULTS_END!r})")
-    path.write_text(text[: start + len(RESULTS_BEGIN)] + "\n" + markdown + text[end:])
+    start, stop = text.find(begin), text.find(end)
+    if start < 0 or stop < start:
+        raise ValueError(f"{path} has no generated {what} block ({begin!r} ... {end!r})")
+    path.write_text(text[: start + len(begin)] + "\n" + markdown + text[stop:])

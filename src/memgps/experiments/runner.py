@@ -181,10 +181,11 @@ class Run:
         self.task_options = run_task_options(self.config)
         self.task = build_task(self.config.task, self.task_options)
         self.layout = layout_for(self.task, self.config.memory_dim, self.config.memory.noise_var)
-        self.algorithm = get_method(self.config.method).build(self.config, self.task, self.layout)
-        if self.config.fresh_conditions and not hasattr(self.algorithm, "replace_conditions"):
+        method = get_method(self.config.method)
+        if self.config.fresh_conditions and not method.replaces_conditions:
             raise ConfigError(f"fresh_conditions needs a method with teachers and a policy; {self.config.method!r} "
                               "cannot replace its conditions")
+        self.algorithm = method.build(self.config, self.task, self.layout)
         self.results["conditions"] = self.task.condition_names()
         self.results["thresholds"] = self.task.thresholds(np.arange(self.task.num_conditions)).tolist()
 

@@ -170,15 +170,21 @@ def draw_conditions(name: str, count: int, seed: int, task_options: Mapping[str,
     return distribution.draw(np.random.default_rng(np.random.SeedSequence(key)), int(count), dict(task_options or {}))
 
 
+def fresh_draws(name: str, task_options: Mapping[str, Any], count: int, seed: int, index: int) -> list:
+    """The ``count`` conditions a run with ``seed`` draws fresh before
+    iteration ``index`` (stream ``"fresh"``): entries of the distribution's ``key``."""
+    key = task_distribution(name, task_options).key
+    return list(draw_conditions(name, count, seed, task_options, purpose="fresh", index=index)[key])
+
+
 def replace_conditions(name: str, task_options: Mapping[str, Any], slots, seed: int, index: int) -> dict[str, Any]:
     """``task_options`` (of drawn conditions) with the conditions ``slots``
-    replaced by fresh draws (stream ``"fresh"``, ``index`` the iteration)."""
-    distribution = task_distribution(name, task_options)
-    fresh = draw_conditions(name, len(slots), seed, task_options, purpose="fresh", index=index)
-    listed = list(task_options[distribution.key])
-    for slot, new in zip(slots, fresh[distribution.key]):
+    replaced by :func:`fresh_draws` (``index`` the iteration)."""
+    key = task_distribution(name, task_options).key
+    listed = list(task_options[key])
+    for slot, new in zip(slots, fresh_draws(name, task_options, len(slots), seed, index)):
         listed[slot] = new
-    return {**dict(task_options), distribution.key: listed}
+    return {**dict(task_options), key: listed}
 
 
 def register_envs() -> None:
