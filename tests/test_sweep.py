@@ -31,7 +31,8 @@ def test_a_failing_run_is_recorded_and_the_others_go_on(tmp_path):
     good, bad, locked = rows
     assert good["status"] == "complete" and good["iterations"] == 3
     assert bad["status"] == "failed" and "regularization > 0" in bad["error"]
-    assert read_results(tmp_path / "singular")["status"] == "failed"
+    # It failed in its first iteration: it keeps nothing, so the next sweep starts it afresh.
+    assert not RunFolder(tmp_path / "singular").holds_run()
     assert locked["status"] == "failed" and "in use by another memgps process" in locked["error"]
     text = format_summary(rows)
     assert "singular failed: ValueError" in text and "| failed |" in text and "| complete |" in text

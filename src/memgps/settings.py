@@ -20,8 +20,8 @@ The pieces:
   each value by the field's type (nested dataclasses, ``Literal``, tuples,
   numbers, strings, booleans);
 * the validators a dataclass calls in ``__post_init__`` (:func:`check_finite`,
-  :func:`check_positive`, :func:`check_non_negative`, :func:`check_integer`,
-  :func:`check_choice`, :func:`require`) raise :class:`SettingError`, which
+  :func:`check_positive`, :func:`check_non_negative`, :func:`check_at_most`,
+  :func:`check_integer`, :func:`check_choice`, :func:`require`) raise :class:`SettingError`, which
   names the field; :func:`read_dataclass` rewrites it with the field's path;
 * :func:`merge` layers tables of settings (defaults, a file, flags).
 
@@ -47,6 +47,7 @@ from memgps.errors import ConfigError
 __all__ = [
     "SettingError",
     "Table",
+    "check_at_most",
     "check_choice",
     "check_finite",
     "check_integer",
@@ -69,10 +70,16 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     (``what`` says what the file is: "config file", "task file", ...)."""
     path = Path(path)
     if not path.is_file():
-        reason = "is a folder, not a file" if path.is_dir() else "does not exist"
+        if path.is_dir():
+            reason = "is a folder, not a file"
+        elif path.exists():
+            reason = "is not a regular file (a pipe, socket or device?); give a TOML file"
+        else:
+            reason = "does not exist"
         raise ConfigError(f"{what} {str(path)!r} {reason}")
     try:
-        return tomllib.loads(path.read_bytes().decode("utf-8"))
+        # A byte-order mark (what some Windows editors write first) is not TOML; it is dropped.
+        return tomllib.loads(path.read_bytes().decode("utf-8").removeprefix("\ufeff"))
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{what} {str(path)!r} is not UTF-8 text (byte {exc.start}); TOML files must be UTF-8") from exc
     except tomllib.TOMLDecodeError as exc:
@@ -166,6 +173,19 @@ def check_non_negative(obj, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
         require(obj, name, _is_number(value) and math.isfinite(value) and value >= 0, "a finite number >= 0")
+
+
+def _number_text(value: float) -> str:
+    """``1e6`` for 1000000.0, ``0.5`` for 0.5: a bound as a reader writes it."""
+    return f"{value:g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
+
+
+def check_at_most(obj, name: str, maximum: float, why: str = "") -> None:
+    """The field ``name`` is at most ``maximum`` (``why`` says, in a few words,
+    what the bound protects: ``"larger steps overflow"``)."""
+    value = getattr(obj, name)
+    reason = f" ({why})" if why else ""
+    require(obj, name, _is_number(value) and value <= maximum, f"at most {_number_text(maximum)}{reason}")
 
 
 def check_integer(obj, name: str, minimum: int | None = None, maximum: int | None = None) -> None:

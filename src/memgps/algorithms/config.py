@@ -10,7 +10,24 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from memgps.settings import check_choice, check_finite, check_non_negative, check_positive, require
+from memgps.settings import check_at_most, check_choice, check_finite, check_non_negative, check_positive, require
+
+
+MAX_SMOOTH_NOISE_SIGMA = 1000.0
+"""The widest noise smoothing, in time steps: the filter is 8 sigma + 1 steps
+long, so wider than any horizon at 1000 (the noise is then one constant per
+episode), and beyond that it only costs memory (1e10 asked for 600 GB)."""
+
+MAX_PRIOR_STRENGTH = 1e6
+"""The largest weight of a GMM prior, in pseudo-samples: a million times the
+5-20 samples a condition is fitted to is already the prior alone; beyond
+about 1e300 its sufficient statistics overflow."""
+
+MAX_VARIANCE = 1e6
+"""The largest variance a variance setting may have (state and memory
+units squared): a standard deviation of 1000 is far beyond any task's scale,
+and variances are squared and inverted in the Gaussian algebra, which
+overflowed from about 1e100 (memory writes) and 1e300 (the initial state)."""
 
 
 @dataclass(frozen=True)
@@ -20,7 +37,8 @@ class SamplingConfig:
     Attributes:
         samples_per_condition: ``N`` rollouts of each condition's teacher per iteration.
         smooth_noise_sigma: temporal smoothing of the exploration noise, in
-            time steps (0: white noise).
+            time steps (0: white noise); at most 1000, wider than any horizon
+            (:data:`MAX_SMOOTH_NOISE_SIGMA`).
         renormalize_noise: rescale smoothed noise to unit variance.
     """
 
@@ -33,6 +51,8 @@ class SamplingConfig:
         require(self, "samples_per_condition", self.samples_per_condition >= 2,
                 ">= 2 (dynamics are fitted per condition)")
         check_non_negative(self, "smooth_noise_sigma")
+        check_at_most(self, "smooth_noise_sigma", MAX_SMOOTH_NOISE_SIGMA,
+                      "time steps; a wider filter makes the noise constant over any horizon")
 
 
 @dataclass(frozen=True)
@@ -45,13 +65,15 @@ class DynamicsConfig:
         max_trajectories: trajectories the prior's buffer keeps.
         min_samples_per_cluster: points per GMM cluster when choosing ``K``.
         max_clusters: upper bound on ``K``.
-        prior_strength: weight of the prior in pseudo-samples.
+        prior_strength: weight of the prior in pseudo-samples; at most 1e6,
+            already the prior alone (:data:`MAX_PRIOR_STRENGTH`).
         max_em_iterations: EM iterations per refit at most.
         em_tol: relative log-likelihood change that stops EM. On the peg
             task the fitted dynamics predict held-out transitions equally well
             at 1e-2 (2-3 EM iterations per refit) as at 1e-5 (20-50): one-step
             error 6.0-6.6e-4 either way, against 8.5e-2 without the prior.
-        initial_state_var: floor on the initial-state variance.
+        initial_state_var: floor on the initial-state variance; at most 1e6,
+            so that the Gaussian algebra stays finite (:data:`MAX_VARIANCE`).
     """
 
     use_prior: bool = True
@@ -69,6 +91,15 @@ class DynamicsConfig:
         check_positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "prior_strength",
                   "max_em_iterations", "em_tol", "initial_state_var")
         check_non_negative(self, "regularization")
+        check_at_most(self, "prior_strength", MAX_PRIOR_STRENGTH, "pseudo-samples")
+        check_at_most(self, "initial_state_var", MAX_VARIANCE, "a variance")
+
+
+MAX_KL_STEP = 1e6
+"""The largest ``trajopt.kl_step`` and ``trajopt.max_step_mult``: a KL of a
+million nats per step is no constraint at all (the step is the unconstrained
+LQR optimum, eta at eta_min, from a few nats on), and the bounds keep the
+budget ``kl_step * step_mult * T`` finite for any horizon (1e308 overflowed)."""
 
 
 @dataclass(frozen=True)
@@ -76,9 +107,12 @@ class TrajOptConfig:
     """The KL-constrained LQR step and its step-size rule.
 
     Attributes:
-        kl_step: KL budget per time step; ``epsilon = kl_step * step_mult * T``.
+        kl_step: KL budget per time step, in nats; ``epsilon = kl_step *
+            step_mult * T``; at most 1e6, so that ``epsilon`` stays finite
+            (a step of more than a few nats is already unconstrained; :data:`MAX_KL_STEP`).
         initial_step_mult: ``step_mult`` at the first iteration.
-        min_step_mult, max_step_mult: bounds of ``step_mult``.
+        min_step_mult: lower bound of ``step_mult``.
+        max_step_mult: upper bound of ``step_mult``; at most 1e6, as ``kl_step``.
         initial_eta: warm start of the dual search at the first iteration.
         eta_tol: the search stops when ``|KL - epsilon| <= eta_tol * epsilon``.
         max_eta_iterations: eta values tried per condition at most.
@@ -100,6 +134,8 @@ class TrajOptConfig:
         check_positive(self, "kl_step", "initial_step_mult", "min_step_mult", "max_step_mult", "initial_eta",
                   "eta_tol", "max_eta_iterations", "eta_min", "eta_max")
         require(self, "eta_max", self.eta_min < self.eta_max, f"> eta_min ({self.eta_min})")
+        check_at_most(self, "kl_step", MAX_KL_STEP, "nats per time step; the budget kl_step * step_mult * T must stay finite")
+        check_at_most(self, "max_step_mult", MAX_KL_STEP, "the budget kl_step * step_mult * T must stay finite")
         require(self, "initial_step_mult", self.min_step_mult <= self.initial_step_mult <= self.max_step_mult,
                 f"within [min_step_mult, max_step_mult] = [{self.min_step_mult}, {self.max_step_mult}]")
 
@@ -116,9 +152,11 @@ class MemoryConfig:
             The teachers' write noise stays near this level for the whole run
             (a small write cost barely shrinks it), so it also sets how noisy the
             memory the policy reads is: nav2d uses 0.01 and peg_sort 1e-3
-            (docs/robustness.md).
+            (docs/robustness.md). At most 1e6, so that the Gaussian algebra
+            stays finite (:data:`MAX_VARIANCE`).
         noise_var: ``sigma^2`` of the memory dynamics ``h' = h + a + N(0, sigma^2 I)``
-            (the paper: 1e-6), in the samples and in the teachers' model.
+            (the paper: 1e-6), in the samples and in the teachers' model; at
+            most 1e6, as ``initial_action_var``.
     """
 
     dim: int = 4
@@ -130,6 +168,8 @@ class MemoryConfig:
         check_finite(self)
         check_non_negative(self, "dim", "action_cost")
         check_positive(self, "initial_action_var", "noise_var")
+        check_at_most(self, "initial_action_var", MAX_VARIANCE, "a variance")
+        check_at_most(self, "noise_var", MAX_VARIANCE, "a variance")
 
 
 @dataclass(frozen=True)
@@ -140,8 +180,9 @@ class PolicyPriorConfig:
         mode: ``"replace"`` fits the GMM to the current samples only; ``"add"``
             keeps the last ``max_trajectories`` (re-evaluating the policy on them).
         max_trajectories: buffer length in ``"add"`` mode.
-        min_samples_per_cluster, max_clusters, strength, max_em_iterations, em_tol:
+        min_samples_per_cluster, max_clusters, max_em_iterations, em_tol:
             as in :class:`DynamicsConfig`.
+        strength: as ``prior_strength`` in :class:`DynamicsConfig` (at most 1e6).
         regularization: ridge on the state block when conditioning.
     """
 
@@ -160,6 +201,15 @@ class PolicyPriorConfig:
         check_positive(self, "max_trajectories", "min_samples_per_cluster", "max_clusters", "strength",
                   "max_em_iterations", "em_tol")
         check_non_negative(self, "regularization")
+        check_at_most(self, "strength", MAX_PRIOR_STRENGTH, "pseudo-samples")
+
+
+MAX_POLICY_DUAL_RATE = 1e3
+"""The largest ``badmm.policy_dual_rate``: each inner iteration moves the
+policy's targets by about ``rate * Sigma_p`` times the gap between policy and
+teacher actions, so rates far above ``1 / Sigma_p`` overshoot (1e6 drove the
+distances to 1e10, 1e308 to non-finite multipliers); 1e3 is 10,000 times the
+default."""
 
 
 @dataclass(frozen=True)
@@ -171,7 +221,8 @@ class BADMMConfig:
         init_policy_weight: initial ``nu_t``, the weight of ``KL(p || pi)`` in
             the teachers' objective.
         policy_dual_rate: step size of the Lagrange multipliers ``lambda_t`` on
-            the mean actions.
+            the mean actions; at most 1e3: larger steps overshoot and overflow
+            the multipliers (:data:`MAX_POLICY_DUAL_RATE`).
         policy_weight_update: how ``nu_t`` changes on the last inner iteration:
             ``"exp_step"`` (the reference's mode 3: double ``nu_t`` where the
             policy KL is high, halve it where low, relative to its mean over
@@ -231,6 +282,7 @@ class BADMMConfig:
         check_positive(self, "inner_iterations", "init_policy_weight", "exp_step_increase", "exp_step_decrease",
                   "max_policy_weight")
         check_non_negative(self, "policy_dual_rate", "policy_weight_step", "exp_step_upper", "exp_step_lower")
+        check_at_most(self, "policy_dual_rate", MAX_POLICY_DUAL_RATE, "larger steps overshoot and overflow the multipliers")
         require(self, "policy_averaging", 0.0 <= self.policy_averaging < 1.0, "in [0, 1)")
         check_choice(self, "policy_row_weights", ("nu", "uniform"))
         check_choice(self, "policy_weight_update", ("exp_step", "dual_gradient"))
@@ -258,7 +310,7 @@ class RWRConfig:
         variance_floor: the policy's variance (refitted each iteration as the
             weighted variance of the actions about the new mean) is kept at
             least this fraction of its initial value, so that exploration
-            never stops entirely.
+            never stops entirely; in (0, 1].
     """
 
     policy: Literal["linear", "mlp"] = "linear"
@@ -272,3 +324,42 @@ class RWRConfig:
         require(self, "ess_fraction", 0.0 < self.ess_fraction < 1.0, "in (0, 1)")
         check_non_negative(self, "ridge")
         check_positive(self, "variance_floor")
+        check_at_most(self, "variance_floor", 1.0, "a fraction of the initial variance")
+
+
+@dataclass(frozen=True)
+class MDGPSConfig:
+    """Mirror descent guided policy search (Montgomery and Levine 2016) with
+    memory states: the teachers take a KL step from the policy's
+    linearization, then the policy imitates them (:mod:`memgps.algorithms.mdgps`).
+    The KL step's size and bounds are ``trajopt``'s.
+
+    Attributes:
+        step_rule: how the KL step multiplier, one for all conditions,
+            adapts from the gain the previous C-step predicted and the gain
+            that followed (both averaged over the conditions): ``"laplace"``
+            compares Laplace estimates under the local models, the previous
+            policy linearization against the previous C-step's teachers
+            (predicted) and against the current policy linearization
+            (actual); ``"mc"`` starts both gains from the previous samples'
+            mean cost and takes the actual one to the current samples' mean cost.
+        ent_reg_schedule: the policy's variance penalty over the run, as
+            ``badmm.ent_reg_schedule``; the reference's MDGPS trains with a
+            constant 0 (the policy's variance is then the reciprocal of the
+            teachers' mean action precision at the samples).
+        policy_averaging: as ``badmm.policy_averaging``; 0 (default)
+            delivers the last trained network.
+        policy_prior: the linearization's GMM prior.
+    """
+
+    step_rule: Literal["laplace", "mc"] = "laplace"
+    ent_reg_schedule: tuple[float, ...] = (0.0,)
+    policy_averaging: float = 0.0
+    policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
+
+    def __post_init__(self) -> None:
+        check_finite(self)
+        check_choice(self, "step_rule", ("laplace", "mc"))
+        require(self, "policy_averaging", 0.0 <= self.policy_averaging < 1.0, "in [0, 1)")
+        require(self, "ent_reg_schedule", len(self.ent_reg_schedule) > 0 and all(v >= 0 for v in self.ent_reg_schedule),
+                "a non-empty list of numbers >= 0")

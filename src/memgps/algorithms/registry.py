@@ -120,6 +120,7 @@ def get_method(name: str) -> Method:
 
 
 BADMM = "memgps.algorithms.badmm:BADMMAlgorithm"
+MDGPS = "memgps.algorithms.mdgps:MDGPSAlgorithm"
 
 for _method in (
     Method("memory", BADMM, "mlp", True, "BADMM guided policy search, an MLP with memory states (the paper's method)"),
@@ -133,5 +134,8 @@ for _method in (
            "reward-weighted regression of a policy with memory states (no teachers)", {"iterations": 50}),
     Method("trajopt", "memgps.algorithms.trajopt:TrajOptAlgorithm", None, False,
            "linear-Gaussian teachers alone (trajectory optimization, no policy)"),
+    Method("mdgps", MDGPS, "mlp", True, "mirror descent guided policy search (MDGPS), an MLP with memory states"),
+    Method("mdgps_feedforward", MDGPS, "mlp", False, "the same MDGPS, without memory states"),
+    Method("mdgps_lstm", MDGPS, "lstm", False, "the same MDGPS loop training an LSTM policy through time"),
 ):
     register_method(_method)

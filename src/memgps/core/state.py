@@ -96,12 +96,17 @@ def atomic_file(path: str | Path) -> Iterator[BinaryIO]:
     """A binary file to write ``path``'s new content into: a temporary file,
     renamed to ``path`` when the block ends without an error, so that readers
     (and a process killed mid-write) see the old or the new content, never a
-    part."""
+    part. If the writing fails (a full disk, an error in the block), the
+    temporary file is removed and ``path`` keeps its old content."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as file:
-        yield file
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as file:
+            yield file
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_atomic(path: str | Path, data: bytes | str) -> None:
@@ -126,7 +131,7 @@ def load_tree(path: str | Path) -> Any:
 
     Raises:
         ValueError: the file is not such an archive (truncated, corrupt, or
-            another file), naming it.
+            another file), naming it and why (:func:`npz_refusal`).
     """
     path = Path(path)
     try:
@@ -135,7 +140,25 @@ def load_tree(path: str | Path) -> Any:
         structure = json.loads(bytes(arrays.pop(TREE_MEMBER)).decode())
         return unflatten_tree(structure, arrays)
     except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{path} is not a readable memgps state file ({type(exc).__name__}: {exc})") from exc
+        raise ValueError(f"{path} is not a memgps state file, or is damaged ({npz_refusal(exc)})") from exc
+
+
+def npz_refusal(exc: BaseException) -> str:
+    """Why ``np.load(..., allow_pickle=False)`` (or reading the archive's
+    members) refused a file, in a few words: never NumPy's advice to load
+    it with ``allow_pickle``, which would run whatever code the file holds."""
+    text = str(exc).strip()
+    if "Object arrays" in text:
+        return "it holds an object array, which is pickled data: it was not loaded, and must not be loaded unsafely"
+    if "pickle" in text:
+        return ("it is not an .npz archive (NumPy would read it as pickled data): it was not loaded, "
+                "and must not be loaded unsafely")
+    if isinstance(exc, KeyError):
+        return f"an .npz archive without the member {text}: not written by memgps"
+    if isinstance(exc, EOFError) or not text:
+        return "it is empty or truncated"
+    first = text.splitlines()[0]
+    return f"{type(exc).__name__}: {first}"
 
 
 # --------------------------------------------------------------------------- #

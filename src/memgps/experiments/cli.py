@@ -26,10 +26,9 @@ from memgps.algorithms.registry import METHODS
 from memgps.experiments.config import ConfigError, resolve
 from memgps.experiments.run_folder import RESULTS_FILE
 from memgps.experiments.signals import exit_code, signals_interrupt
+from memgps.tasks.registry import FILE_TASK
 
 
-FILE_TASK = "mujoco"
-"""The registered task that runs a task file (``--task-file``)."""
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -40,7 +39,9 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
             raise ConfigError(f"give --task or --task-file, not both (--task {args.task} --task-file {task_file})")
         path = Path(task_file).expanduser()
         if not path.is_file():
-            raise ConfigError(f"--task-file {task_file!r}: no such file")
+            what = "a folder, not a file" if path.is_dir() else "not a regular file" if path.exists() else "no such file"
+            raise ConfigError(f"--task-file {task_file!r}: {what}")
+        _check_config_has_no_task_options(getattr(args, "config", None))
         out["task"] = FILE_TASK
         out["task_options"] = {"file": str(path.resolve())}
     elif getattr(args, "task", None) is not None:
@@ -58,6 +59,20 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
     if getattr(args, "train_conditions", None) is not None:
         out["train_conditions"] = args.train_conditions
     return out
+
+
+def _check_config_has_no_task_options(config_file: str | None) -> None:
+    """``--task-file`` gives the whole ``task_options`` (``{file = ...}``); a
+    ``--config`` file's ``[task_options]`` would be dropped without a word."""
+    if config_file is None:
+        return
+    from memgps.settings import read_toml
+
+    options = read_toml(config_file, "config file").get("task_options")
+    if options is not None:
+        keys = ", ".join(options) if isinstance(options, dict) else repr(options)
+        raise ConfigError(f"--task-file replaces the task_options of --config {config_file!r} ({keys}); "
+                          "remove [task_options] from that file, or name the task file there as task_options.file")
 
 
 def _check_policy_flag(args: argparse.Namespace, config) -> None:
@@ -120,8 +135,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     except KeyboardInterrupt as exc:
         print(f"\n{_stopped(out, run, config)}", file=sys.stderr)
         return exit_code(exc)
-    except RunFolderError:
-        raise
+    except (RunFolderError, ConfigError):
+        raise  # one line from main: the folder, or a setting, is wrong
     except Exception as exc:
         if run is None or os.environ.get("MEMGPS_DEBUG"):
             raise
@@ -163,10 +178,14 @@ def _stopped(out: Path, run, config) -> str:
 def _where_results_are(out: Path, run, config) -> str:
     if run.restored:
         return f"the run stopped before its first iteration finished; the run it was replacing is back in {out}"
-    done = run.finished_iterations
+    if run.cleared:
+        return (f"the run stopped before its first iteration finished and kept nothing in {out}; "
+                "the same command starts it again")
+    done = run.saved_iterations
     if done == 0:
         status = run.results.get("status")
-        return f"the run stopped before its first iteration finished ({out / RESULTS_FILE} marks it {status!r})"
+        return (f"the run stopped before its first iteration finished ({out / RESULTS_FILE} marks it {status!r}); "
+                f"start it again with: memgps train --resume {out}")
     return (
         f"{done} of {config.iterations} iterations are in {out / RESULTS_FILE}; "
         f"continue with: memgps train --resume {out}"
@@ -190,8 +209,6 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    import json
-
     from memgps.experiments.generalization import evaluate_run, format_report, plot_generalization
 
     report = evaluate_run(args.run_dir, conditions=args.conditions, seed=args.seed)
@@ -200,8 +217,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(f"picture: {plot_generalization(report, picture)}")
     if args.json:
         from memgps.core.state import write_atomic
+        from memgps.experiments.run_folder import strict_json
 
-        write_atomic(args.json, json.dumps(report, indent=1))
+        write_atomic(args.json, strict_json(report))
         print(f"report: {args.json}")
     return 0
 
@@ -287,7 +305,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         )
     print(format_summary(summary))
     print(f"results: {out / 'results_figure.png'}, {out / 'traces.png'}, {out / 'summary.md'}, {out / 'summary.json'}")
-    return 0 if not summary.get("failed_runs") else 1
+    return 0 if not (summary.get("failed_runs") or summary.get("missing_runs")) else 1
 
 
 def cmd_config(args: argparse.Namespace) -> int:

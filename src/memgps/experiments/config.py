@@ -35,6 +35,7 @@ from memgps.algorithms.registry import METHODS
 from memgps.algorithms.config import (
     BADMMConfig,
     DynamicsConfig,
+    MDGPSConfig,
     MemoryConfig,
     RWRConfig,
     SamplingConfig,
@@ -42,7 +43,8 @@ from memgps.algorithms.config import (
 )
 from memgps.errors import ConfigError
 from memgps.policies.config import PolicyConfig
-from memgps.settings import check_integer, merge, plain, read_dataclass, read_toml, require
+from memgps.settings import check_integer, close_match_hint, merge, plain, read_dataclass, read_toml, require
+from memgps.tasks.registry import FILE_TASK, NOT_TRAINING_DEFAULTS
 
 __all__ = ["RunConfig", "ConfigError", "resolve", "load_config", "save_config", "from_dict", "to_dict"]
 
@@ -96,6 +98,7 @@ class RunConfig:
             classes (``rwr`` is read by the ``"rwr"`` method only; ``policy``
             configures every network, ``lstm_size`` and the sequence settings
             the recurrent ones).
+        mdgps: see its class; read by the ``"mdgps*"`` methods only.
         torch_threads: threads PyTorch may use (small networks run fastest on one).
         blas_threads: threads NumPy's BLAS may use during the run. The core's
             matrices are small, and thread hand-offs cost more than they save
@@ -117,6 +120,7 @@ class RunConfig:
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     rwr: RWRConfig = field(default_factory=RWRConfig)
+    mdgps: MDGPSConfig = field(default_factory=MDGPSConfig)
     torch_threads: int = 1
     blas_threads: int = 1
 
@@ -184,7 +188,11 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
     options = user.get("task_options")
     if options is not None and not isinstance(options, Mapping):
         raise ConfigError(f"task_options must be a table of the task's options; got {options!r}")
+    if task == FILE_TASK and not (options and "file" in options):
+        raise ConfigError(f"--task {FILE_TASK} needs task_options.file, a task file; use --task-file FILE")
     task_layer, options_layer = task_defaults(task, options)
+    if task == FILE_TASK and isinstance(options.get("file"), str):
+        check_training_table(options_layer, f"task file {options['file']!r}")
     method_layer = METHODS[method].defaults if method in METHODS else {}  # else an error below
     K = next((layer["train_conditions"] for layer in (user, options_layer, method_layer, task_layer)
               if "train_conditions" in layer), 0)
@@ -200,6 +208,29 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
     config = from_dict(RunConfig, data)
     check_task_options(config)
     return config
+
+
+def check_training_table(training: Mapping[str, Any], source: str) -> None:
+    """Every key of a task file's ``[training]`` table (``source`` names the
+    file) is a RunConfig setting, at any depth: an unknown key is an error
+    naming ``training.KEY`` and the closest setting, rather than one that
+    names neither the file nor the table (or is dropped by a merge)."""
+
+    def walk(cls, table: Mapping[str, Any], where: str, excluded: tuple[str, ...] = ()) -> None:
+        hints = typing.get_type_hints(cls)
+        names = [f.name for f in dataclasses.fields(cls) if f.init and f.name not in excluded]
+        for key, value in table.items():
+            path = f"{where}.{key}"
+            if key == "methods" and cls is RunConfig:
+                raise ConfigError(f"{source}: {path} is not a known key: a [training] table has no per-method tables "
+                                  f"(its settings apply to every method; --config or flags set one run's)")
+            if key not in names:
+                hint = close_match_hint(key, names) or f"; valid keys here: {', '.join(sorted(names))}"
+                raise ConfigError(f"{source}: {path} is not a known key{hint}")
+            if dataclasses.is_dataclass(hints[key]) and isinstance(value, Mapping):
+                walk(hints[key], value, path)
+
+    walk(RunConfig, training, "training", NOT_TRAINING_DEFAULTS)
 
 
 def run_task_options(config: RunConfig) -> dict[str, Any]:
@@ -266,6 +297,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "policy.weight_clip": 2.0,
     "badmm.policy_averaging": 0.0,
     "badmm.policy_row_weights": "nu",
+    "mdgps": to_dict(MDGPSConfig()),
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only

@@ -16,10 +16,23 @@ noise-free unless a generator is passed.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from memgps.core.memory import MemoryLayout
+from memgps.errors import RunFolderError
+
+
+def run_folder_argument(run_dir) -> Path:
+    """``run_dir`` as a run folder. A file there (``RUN/policy.npz``,
+    ``RUN/policy.pt``, ``RUN/results.json``) is a :class:`RunFolderError`
+    saying to give the folder, rather than looking for ``policy.pt/config.toml``."""
+    path = Path(run_dir)
+    if path.is_file():
+        raise RunFolderError(f"{str(path)!r} is a file: give the run folder ({str(path.parent)!r}), "
+                             f"not the {path.name} in it")
+    return path
 
 
 class TrainedPolicy:
@@ -74,6 +87,29 @@ class TrainedPolicy:
         return self.network.mean(aug_obs)
 
 
+def check_env_for_policy(policy: TrainedPolicy, env) -> None:
+    """``env`` is a memgps env of the task ``policy`` was trained on: an env of
+    another package has no ``info["state"]`` or metric, and one of another
+    task with the same shapes would run without a word. ``ValueError`` otherwise."""
+    from memgps.tasks.env import TaskEnv
+    from memgps.tasks.registry import TASKS
+
+    inner = getattr(env, "unwrapped", env)
+    spec = getattr(env, "spec", None)
+    label = spec.id if spec is not None else type(inner).__name__
+    trained_on = getattr(policy, "task_name", None)
+    wanted = repr(TASKS[trained_on].env_id) if trained_on in TASKS else f"the env of task {trained_on!r}"
+    if not isinstance(inner, TaskEnv):
+        raise ValueError(f"env {label!r} is not a memgps env (its info has no state or task metric); "
+                         f"this policy runs in {wanted}")
+    env_task = getattr(inner, "registered_task", None)
+    if env_task is None and getattr(inner.task, "name", None) in TASKS and trained_on != "mujoco":
+        env_task = inner.task.name  # a TaskEnv made directly from a registered task
+    if trained_on is not None and env_task is not None and env_task != trained_on:
+        raise ValueError(f"env {label!r} runs task {env_task!r}, but this policy was trained on task "
+                         f"{trained_on!r}: roll it out in {wanted}")
+
+
 @dataclass(frozen=True)
 class EpisodeResult:
     """One episode of a policy in an environment.
@@ -119,6 +155,7 @@ def rollout_policy_in_env(
         The :class:`EpisodeResult`, whose ``distance`` and ``success`` are the
         task metric.
     """
+    check_env_for_policy(policy, env)
     options = None if condition is None else {"condition": condition}  # the env checks it
     obs, info = env.reset(seed=seed, options=options)
     policy.reset()

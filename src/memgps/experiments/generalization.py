@@ -92,9 +92,12 @@ def conditions_met(config):
 
 def evaluate_run(run_dir: str | Path, conditions: int = DEFAULT_CONDITIONS, seed: int = 0) -> dict[str, Any]:
     """The generalization report of a run folder's delivered policy (see the module docstring)."""
-    from memgps.experiments.runner import load_policy, load_run_config
+    from memgps.experiments.evaluation import run_folder_argument
+    from memgps.experiments.runner import load_policy
+    from memgps.experiments.run_folder import load_folder_config
 
-    config = load_run_config(run_dir)
+    run_dir = run_folder_argument(run_dir)
+    config = load_folder_config(run_dir)
     trained = load_policy(run_dir)
     report = evaluate_policy(config, trained.network, trained.layout, conditions, seed)
     return {"run": str(run_dir), "method": config.method, "run_seed": config.seed, **report}

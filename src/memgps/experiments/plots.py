@@ -22,19 +22,21 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from memgps.errors import RunFolderError  # noqa: E402
+
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
 
 def plot_run(run_dir: str | Path) -> list[Path]:
     """Draw both figures of ``run_dir``; returns their paths."""
-    from memgps.experiments.run_folder import ROLLOUTS_FILE, load_results, load_run_config
+    from memgps.experiments.evaluation import run_folder_argument
+    from memgps.experiments.run_folder import RESULTS_FILE, ROLLOUTS_FILE, load_folder_config, load_results
 
-    run_dir = Path(run_dir)
+    run_dir = run_folder_argument(run_dir)  # RUN/results.json: "give the run folder"
     results = load_results(run_dir)
     if not results["iterations"]:
-        from memgps.errors import RunFolderError
-
         raise RunFolderError(f"{run_dir} has no finished iteration to plot (status {results.get('status')!r})")
+    check_plotted_results(results, run_dir / RESULTS_FILE)
     paths = [
         plot_distance_vs_samples(results, run_dir / "distance_vs_samples.png"),
         plot_cost_vs_samples(results, run_dir / "cost_vs_samples.png"),
@@ -43,21 +45,96 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     if rollouts.is_file():
         from memgps.experiments.config import build_run_task
 
-        task = build_run_task(load_run_config(run_dir))
-        with np.load(rollouts) as data:
-            traces = data["trace_points"]
-            iteration = int(data["iteration"])
+        task = build_run_task(load_folder_config(run_dir))
+        traces, iteration = _read_rollouts(rollouts)
+        if len(traces) != len(results["iterations"][-1]["distance"]):
+            raise RunFolderError(f"{rollouts} holds the traces of {len(traces)} conditions and {run_dir / RESULTS_FILE} "
+                                 f"the distances of {len(results['iterations'][-1]['distance'])}: one of them is damaged")
         landmarks = task.landmarks() if hasattr(task, "landmarks") else {}
         title = f"{results['task']} / {results['method']} / seed {results['seed']}: iteration {iteration}"
         paths.append(plot_trajectories(traces, landmarks, results, title, run_dir / "trajectories.png"))
     return paths
 
 
+def _read_rollouts(path: Path) -> tuple[np.ndarray, int]:
+    """``trace_points`` and ``iteration`` of a run's rollouts file (errors name it)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            traces, iteration = np.asarray(data["trace_points"], dtype=float), int(data["iteration"])
+    except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
+        from memgps.core.state import npz_refusal
+
+        raise RunFolderError(f"{path} is not a memgps rollouts file, or is damaged ({npz_refusal(exc)})") from None
+    if traces.ndim != 3 or traces.shape[-1] not in (2, 3):
+        raise RunFolderError(f"{path}: trace_points must be (conditions, steps, 2 or 3); got shape {traces.shape} (the file is damaged)")
+    return traces, iteration
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def check_plotted_results(results: dict, path: Path) -> None:
+    """What the plots read of ``results.json`` (``path``), checked: a file
+    that parses but is damaged (an entry missing, of the wrong type, of the
+    wrong length) is a :class:`~memgps.errors.RunFolderError` naming the file
+    and the entry, not a traceback. Numbers may be null (what is written for
+    a non-finite number): they are drawn as gaps."""
+
+    missing = object()
+
+    def fail(where: str, expected: str, value) -> None:
+        shown = repr(value)
+        shown = "is missing" if value is missing else f"got {shown if len(shown) <= 60 else shown[:57] + '...'}"
+        raise RunFolderError(f"{path}: {where} must be {expected}; {shown} (the file is damaged)")
+
+    for key, ok, expected in (("task", str, "a string"), ("method", str, "a string"), ("seed", int, "an integer")):
+        if not isinstance(results.get(key), ok) or isinstance(results.get(key), bool):
+            fail(key, expected, results.get(key, missing))
+    count = None
+    for i, row in enumerate(results["iterations"]):
+        if not isinstance(row, dict):
+            fail(f"iterations[{i}]", "a table", row)
+        if not _is_number(row.get("samples")):
+            fail(f"iterations[{i}].samples", "a number", row.get("samples", missing))
+        for key in ("distance", "sample_cost"):
+            values = row.get(key, missing)
+            count = len(values) if count is None and isinstance(values, list) else count
+            if not (isinstance(values, list) and len(values) == count and count > 0
+                    and all(v is None or _is_number(v) for v in values)):
+                fail(f"iterations[{i}].{key}", f"a list of {count or 'one or more'} numbers, one per condition", values)
+    final = results.get("final")
+    if final is not None and not isinstance(final, dict):
+        fail("final", "a table", final)
+    success = (final or {}).get("success")
+    if success is not None and not (isinstance(success, list) and len(success) == count
+                                    and all(isinstance(v, bool) for v in success)):
+        fail("final.success", f"a list of {count} true or false, one per condition", success)
+    thresholds = results.get("thresholds", [])
+    if not (isinstance(thresholds, list) and all(v is None or _is_number(v) for v in thresholds)):
+        fail("thresholds", "a list of numbers", thresholds)
+    names = results.get("conditions", [])
+    if names is not None and not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+        fail("conditions", "a list of condition names", names)
+
+
+def _save(fig, path: Path, dpi: int) -> Path:
+    """``fig`` written to ``path`` and closed; a folder that cannot be written
+    is a :class:`~memgps.errors.RunFolderError` naming the file."""
+    try:
+        fig.savefig(path, dpi=dpi)
+    except OSError as exc:
+        raise RunFolderError(f"{path} cannot be written ({exc.strerror or exc}); is its folder read-only?") from None
+    finally:
+        plt.close(fig)
+    return path
+
+
 def _per_condition_lines(results: dict, key: str, ylabel: str, title: str, path: Path, extra=None) -> Path:
     """One line per condition of ``results["iterations"][*][key]`` against samples."""
     rows = results["iterations"]
     samples = [r["samples"] for r in rows]
-    values = np.array([r[key] for r in rows])
+    values = np.array([[np.nan if v is None else v for v in r[key]] for r in rows], dtype=float)  # null: not finite
     names = _condition_names(results, values.shape[1])
     fig, ax = plt.subplots(figsize=(6, 4))
     for m in range(values.shape[1]):
@@ -72,9 +149,7 @@ def _per_condition_lines(results: dict, key: str, ylabel: str, title: str, path:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=120)
 
 
 def _condition_names(results: dict, count: int) -> list[str]:
@@ -88,7 +163,8 @@ def _run_title(results: dict) -> str:
 
 def plot_distance_vs_samples(results: dict, path: Path) -> Path:
     """The policy's distance per condition against samples, the threshold dashed."""
-    thresholds = np.asarray(results.get("thresholds", []), dtype=float)
+    thresholds = np.array([np.nan if v is None else v for v in results.get("thresholds") or []], dtype=float)
+    thresholds = thresholds[np.isfinite(thresholds)]
 
     def draw_thresholds(ax):
         if thresholds.size:
@@ -134,9 +210,7 @@ def plot_trajectories(traces: np.ndarray, landmarks: dict, results: dict, title:
     axes[0][0].legend(fontsize=7)
     fig.suptitle(title + "  (o start, x end)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=120)
 
 
 def plot_comparison(summary: Sequence[dict], path: Path) -> Path:
@@ -217,7 +291,7 @@ def plot_reproduction_traces(by_task: dict, path: Path) -> Path:
     traces of every condition at its last iteration (3D traces in the y-z
     side view), with the task's landmarks."""
     from memgps.experiments.config import build_run_task
-    from memgps.experiments.run_folder import ROLLOUTS_FILE, load_run_config
+    from memgps.experiments.run_folder import ROLLOUTS_FILE, load_folder_config
 
     tasks = [t for t, runs in by_task.items() if runs]
     cols = max(len(by_task[t]) for t in tasks)
@@ -235,7 +309,7 @@ def plot_reproduction_traces(by_task: dict, path: Path) -> Path:
                 continue
             with np.load(rollouts) as data:
                 traces = data["trace_points"]
-            config = load_run_config(runs.run_dirs[0])
+            config = load_folder_config(runs.run_dirs[0])
             landmarks = build_run_task(config).landmarks()
             _draw_traces(ax, traces, landmarks, runs.results[0])
             ax.set_title(f"{task}: {runs.label} (seed {runs.results[0]['seed']})", fontsize=8)

@@ -17,12 +17,19 @@ draws and writes, from the run folders' files only,
   used and the wall time.
 
 ``DIR/reproduction.json`` records what was asked (tasks, methods, seeds);
-:func:`report` redraws everything from the folder.
+:func:`report` redraws everything from the folder. Every summary lists the
+runs that were asked for but are not complete (``missing_runs``: not
+started, interrupted, failed, or killed while running), so that a report of
+an interrupted reproduction says what it leaves out.
+
+One process at a time writes the folder: the reproduction, and a report
+alone, lock it (:func:`memgps.experiments.sweep.lock_folder`).
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from memgps.errors import ConfigError
+from memgps.errors import ConfigError, RunFolderError
 from memgps.settings import merge
 
 
@@ -112,24 +119,51 @@ def run_reproduction(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train every run (resumably) and write the figures and summaries.
-    Returns the summary (the content of ``summary.json``)."""
-    from memgps.experiments.sweep import run_jobs
+    A task, variant or seed named twice runs once. Returns the summary (the
+    content of ``summary.json``).
 
+    Raises:
+        RunFolderError: another process is using ``out_dir``.
+        ConfigError: ``tasks``, ``variants`` or ``seeds`` is empty, two
+            variants share a label with different settings, or a setting is
+            wrong.
+    """
+    from memgps.experiments.sweep import lock_folder, run_jobs, unique
+
+    tasks, seeds = unique(tasks, "tasks"), [int(s) for s in unique(seeds, "seeds")]
+    variants = _unique_variants(variants)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = reproduction_jobs(tasks, variants, seeds, out, overrides, config_file)
-    manifest = {
-        "tasks": list(tasks),
-        "methods": [{"label": v.label, "method": v.method, "overrides": dict(v.overrides)} for v in variants],
-        "seeds": [int(s) for s in seeds],
-    }
-    earlier = _tasks_already_in(out, manifest)
-    manifest["tasks"] = earlier + [t for t in manifest["tasks"] if t not in earlier]
-    (out / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1))
-    rows = run_jobs(jobs, workers=workers, backend=backend, progress=progress)
-    failed = [{"run_dir": r["run_dir"], "status": r["status"], "error": r.get("error")}
-              for r in rows if r["status"] != "complete"]
-    return report(out, failed)
+    with lock_folder(out, "reproduction folder"):
+        jobs = reproduction_jobs(tasks, variants, seeds, out, overrides, config_file)
+        manifest = {
+            "tasks": list(tasks),
+            "methods": [{"label": v.label, "method": v.method, "overrides": dict(v.overrides)} for v in variants],
+            "seeds": seeds,
+        }
+        earlier = _tasks_already_in(out, manifest)
+        manifest["tasks"] = earlier + [t for t in manifest["tasks"] if t not in earlier]
+        (out / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1))
+        rows = run_jobs(jobs, workers=workers, backend=backend, progress=progress)
+        failed = [{"run_dir": r["run_dir"], "status": r["status"], "error": r.get("error")}
+                  for r in rows if r["status"] != "complete"]
+        return _write_report(out, failed)
+
+
+def _unique_variants(variants: Sequence[Variant]) -> list[Variant]:
+    """``variants`` with each label once (in their order); two variants of one
+    label with different settings would share run folders, and are an error."""
+    if not variants:
+        raise ConfigError("variants is empty; expected at least one")
+    by_label: dict[str, Variant] = {}
+    for variant in variants:
+        earlier = by_label.setdefault(variant.label, variant)
+        if earlier != variant:
+            raise ConfigError(
+                f"variants: two variants are labelled {variant.label!r}, with different settings; "
+                "expected one label per variant"
+            )
+    return list(by_label.values())
 
 
 def _tasks_already_in(out: Path, manifest: dict[str, Any]) -> list[str]:
@@ -168,7 +202,8 @@ class MethodRuns:
         """``samples (I,)`` and ``distance (S, I, M)`` over the iterations every seed finished."""
         length = min(len(r["iterations"]) for r in self.results)
         rows = self.results[0]["iterations"][:length]
-        distance = np.array([[it["distance"] for it in r["iterations"][:length]] for r in self.results])
+        # dtype float: a distance results.json holds as null (not finite) is NaN here
+        distance = np.array([[it["distance"] for it in r["iterations"][:length]] for r in self.results], dtype=float)
         return np.array([it["samples"] for it in rows]), distance
 
 
@@ -177,10 +212,7 @@ def read_runs(out_dir: str | Path) -> tuple[dict, dict[str, list[MethodRuns]]]:
     from memgps.experiments.runner import load_results
 
     out = Path(out_dir)
-    path = out / MANIFEST_FILE
-    if not path.is_file():
-        raise ConfigError(f"{path} does not exist: is {str(out)!r} a memgps reproduce folder?")
-    manifest = json.loads(path.read_text())
+    manifest = json.loads(_manifest_path(out).read_text())
     by_task: dict[str, list[MethodRuns]] = {}
     for task in manifest["tasks"]:
         methods = []
@@ -192,6 +224,58 @@ def read_runs(out_dir: str | Path) -> tuple[dict, dict[str, list[MethodRuns]]]:
                 methods.append(MethodRuns(entry["label"], [d for d, _ in found], [r for _, r in found]))
         by_task[task] = methods
     return manifest, by_task
+
+
+def _manifest_path(out: Path) -> Path:
+    """``out/reproduction.json``; a ConfigError if there is none."""
+    path = out / MANIFEST_FILE
+    if not path.is_file():
+        raise ConfigError(f"{path} does not exist: is {str(out)!r} a memgps reproduce folder?")
+    return path
+
+
+def missing_runs(out_dir: str | Path, manifest: dict, known: Sequence[dict] = ()) -> list[dict]:
+    """Every run the manifest asks for that is not complete, from its folder:
+    ``run_dir``, ``task``, ``method`` (the variant's label), ``seed``,
+    ``status``, ``iterations`` (finished), ``expected_iterations`` (from its
+    ``config.toml``; ``None`` without one) and ``error``.
+
+    ``status`` is ``"not started"`` (no ``results.json``), ``"unreadable"``
+    (a damaged one), or what its ``results.json`` says: ``"interrupted"``,
+    ``"failed"``, or ``"running"`` (killed, or running now). ``known``: rows
+    (``run_dir``, ``status``, ``error``) of runs just trained, which tell the
+    status of a run that kept no files (one that failed in its first iteration).
+    """
+    from memgps.experiments.runner import load_results, load_run_config
+
+    out = Path(out_dir)
+    told = {str(r["run_dir"]): r for r in known}
+    missing = []
+    for task in manifest["tasks"]:
+        for entry in manifest["methods"]:
+            for seed in manifest["seeds"]:
+                run_dir = out / task / f"{entry['label']}-seed{seed}"
+                status, error, iterations = "not started", None, 0
+                if (run_dir / "results.json").is_file():
+                    try:
+                        results = load_results(run_dir)
+                    except RunFolderError as exc:
+                        status, error = "unreadable", str(exc)
+                    else:
+                        status, error = results.get("status"), results.get("error")
+                        iterations = len(results["iterations"])
+                if status == "complete":
+                    continue
+                if status == "not started" and str(run_dir) in told:
+                    status, error = told[str(run_dir)]["status"], told[str(run_dir)].get("error")
+                try:
+                    expected = load_run_config(run_dir).iterations
+                except (ConfigError, RunFolderError, OSError):
+                    expected = None
+                missing.append({"run_dir": str(run_dir), "task": task, "method": entry["label"], "seed": seed,
+                                "status": status, "iterations": iterations, "expected_iterations": expected,
+                                "error": error})
+    return missing
 
 
 def summarize(manifest: dict, by_task: dict[str, list[MethodRuns]]) -> dict[str, Any]:
@@ -240,23 +324,83 @@ def format_summary(summary: dict) -> str:
                 f"| {label} | " + " | ".join(cells)
                 + f" | {e['all_conditions_seeds']}/{n} | {e['samples']} | {e['median_wall_s']:.1f} |"
             )
+    missing = summary.get("missing_runs", [])
+    if missing:
+        lines += ["", "## Missing runs", "", f"{len(missing)} of {summary.get('expected_runs', '?')} runs are not "
+                  "complete: the tables above leave out the ones without a finished iteration and show the "
+                  "others at their last finished iteration.", "", "| run | status | iterations |", "|---|---|---|"]
+        lines += [f"| {_run_name(run)} | {run['status']} | {_iterations(run)} |" for run in missing]
     for run in summary.get("failed_runs", []):
-        lines.append(f"\n{run['run_dir']} {run['status']}: {run['error']}")
+        if run.get("error"):
+            lines.append(f"\n{run['run_dir']} {run['status']}: {run['error']}")
     return "\n".join(lines)
 
 
-def report(out_dir: str | Path, failed: list[dict] | None = None) -> dict[str, Any]:
+def _run_name(run: dict) -> str:
+    return f"{run['task']}/{Path(run['run_dir']).name}"
+
+
+def _iterations(run: dict) -> str:
+    expected = run.get("expected_iterations")
+    return f"{run['iterations']} of {expected}" if expected is not None else str(run["iterations"])
+
+
+def format_missing(summary: dict) -> str:
+    """A few lines for the terminal: which runs the summary misses, and how
+    to train them (empty if none)."""
+    missing = summary.get("missing_runs", [])
+    if not missing:
+        return ""
+    lines = [f"memgps reproduce: {len(missing)} of {summary.get('expected_runs', '?')} runs are not complete "
+             "(the summary leaves them out or shows their last finished iteration):"]
+    lines += [f"  {_run_name(run)}: {run['status']}, {_iterations(run)} iterations" for run in missing]
+    lines.append("run the reproduction again to train them (complete runs are reused, stopped ones resumed)")
+    return "\n".join(lines)
+
+
+def report(out_dir: str | Path, failed: list[dict] | None = None, *, notify: bool = True) -> dict[str, Any]:
     """Read the folder's runs; write ``summary.json``, ``summary.md``,
-    ``results_figure.png`` and ``traces.png``. Returns the summary
-    (``failed``: the runs that did not complete, recorded in it)."""
-    from memgps.experiments.plots import plot_reproduction_results, plot_reproduction_traces
+    ``results_figure.png`` and ``traces.png``, with the folder locked.
+    Returns the summary.
+
+    Args:
+        out_dir: a reproduction folder (with its ``reproduction.json``).
+        failed: the runs that did not complete (``run_dir``, ``status``,
+            ``error``), recorded in the summary as ``failed_runs``; ``None``
+            (a report of the folder alone): every run the manifest asks for
+            that is not complete, as its folder shows.
+        notify: say on stderr which runs are not complete, if any.
+
+    Raises:
+        ConfigError: ``out_dir`` has no ``reproduction.json``.
+        RunFolderError: another process is using ``out_dir``.
+    """
+    from memgps.experiments.sweep import lock_folder
 
     out = Path(out_dir)
+    _manifest_path(out)
+    with lock_folder(out, "reproduction folder"):
+        return _write_report(out, failed, notify=notify)
+
+
+def _write_report(out: Path, failed: list[dict] | None, *, notify: bool = True) -> dict[str, Any]:
+    """:func:`report` in a folder this process has locked."""
+    from memgps.experiments.plots import plot_reproduction_results, plot_reproduction_traces
+
     manifest, by_task = read_runs(out)
-    summary = {**summarize(manifest, by_task), "failed_runs": list(failed or [])}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    missing = missing_runs(out, manifest, failed or ())
+    if failed is None:
+        failed = [{"run_dir": r["run_dir"], "status": r["status"], "error": r["error"]} for r in missing]
+    expected = len(manifest["tasks"]) * len(manifest["methods"]) * len(manifest["seeds"])
+    summary = {**summarize(manifest, by_task), "failed_runs": list(failed), "expected_runs": expected,
+               "missing_runs": missing}
+    from memgps.experiments.run_folder import strict_json
+
+    (out / "summary.json").write_text(strict_json(summary))
     (out / "summary.md").write_text(format_summary(summary) + "\n")
     if any(by_task.values()):
         plot_reproduction_results(by_task, out / "results_figure.png")
         plot_reproduction_traces(by_task, out / "traces.png")
+    if notify and missing:
+        print(format_missing(summary), file=sys.stderr)
     return summary

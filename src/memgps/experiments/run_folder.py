@@ -22,6 +22,7 @@ from __future__ import annotations
 import errno
 import json
 import fcntl
+import math
 import os
 import shutil
 from pathlib import Path
@@ -40,9 +41,51 @@ ROLLOUTS_FILE = "final_rollouts.npz"
 CHECKPOINT_FILE = "checkpoint.npz"
 LOCK_FILE = ".lock"
 REPLACED_DIR = ".replaced"
+TASK_COPY_DIR = "task"
+"""A task-file run's copy of its task (:mod:`memgps.experiments.task_copy`)."""
 RUN_MARKERS = (CONFIG_FILE, RESULTS_FILE, CHECKPOINT_FILE)
+RUN_FILES = (CONFIG_FILE, RESULTS_FILE, PROGRESS_FILE, POLICY_FILE, LEGACY_POLICY_FILE, ROLLOUTS_FILE,
+             CHECKPOINT_FILE, TASK_COPY_DIR, "distance_vs_samples.png", "cost_vs_samples.png", "trajectories.png")
+"""What a run writes into its folder (a run that keeps nothing removes these, and nothing else)."""
+WRITE_PROBE = ".write-probe"
 
 Mode = Literal["new", "overwrite", "resume"]
+
+
+def acquire_lock(folder: Path, name: str, what: str) -> int:
+    """An exclusive, non-blocking ``fcntl.flock`` on ``folder/name``, which
+    then holds this process's pid; returns its file descriptor (for
+    :func:`release_lock`). The kernel drops the lock when the process ends,
+    however it ends, so a stale lock never blocks the next writer. ``what``
+    names the folder in errors ("run folder", "sweep folder").
+
+    Raises:
+        RunFolderError: another process holds the lock (naming its pid), or
+            the lock file cannot be created.
+    """
+    try:
+        fd = os.open(folder / name, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise RunFolderError(f"{what} {str(folder)!r} is not writable ({exc.strerror or exc}); choose another folder") from exc
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        if exc.errno in (errno.EAGAIN, errno.EACCES):
+            raise RunFolderError(
+                f"{what} {str(folder)!r} is in use by another memgps process (pid {owner}); "
+                "wait for it to finish or choose another folder"
+            ) from exc
+        raise RunFolderError(f"cannot lock {what} {str(folder)!r}: {exc.strerror or exc}") from exc
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def release_lock(fd: int) -> None:
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    os.close(fd)
 
 
 class RunFolder:
@@ -93,8 +136,7 @@ class RunFolder:
 
     def close(self) -> None:
         if self._lock_fd is not None:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
+            release_lock(self._lock_fd)
             self._lock_fd = None
 
     def _create(self) -> None:
@@ -106,29 +148,10 @@ class RunFolder:
             raise RunFolderError(f"cannot create run folder {str(self.path)!r}: {exc.strerror or exc}") from exc
 
     def _lock(self) -> None:
-        lock_path = self.path / LOCK_FILE
-        try:
-            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise RunFolderError(
-                f"run folder {str(self.path)!r} is not writable ({exc.strerror or exc}); choose another folder"
-            ) from exc
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-            os.close(fd)
-            if exc.errno in (errno.EAGAIN, errno.EACCES):
-                raise RunFolderError(
-                    f"run folder {str(self.path)!r} is in use by another memgps process (pid {owner}); "
-                    "wait for it to finish or choose another folder"
-                ) from exc
-            raise RunFolderError(f"cannot lock run folder {str(self.path)!r}: {exc.strerror or exc}") from exc
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        self._lock_fd = fd
+        self._lock_fd = acquire_lock(self.path, LOCK_FILE, "run folder")
 
     def _prepare(self) -> None:
+        self._check_writable()
         if self.replaced.exists() and (self.path / CHECKPOINT_FILE).exists():
             # The run that replaced the old one finished an iteration, but was
             # killed before it could delete it.
@@ -142,6 +165,28 @@ class RunFolder:
             raise RunFolderError(f"run folder {str(self.path)!r} holds no run to resume (no {CONFIG_FILE})")
         if self.mode == "overwrite" and self.holds_run():
             self._move_aside()
+
+    def _check_writable(self) -> None:
+        """A folder where the run's files cannot be created, or where one of
+        them is a folder, is refused before the run starts."""
+        for name in RUN_FILES:
+            path = self.path / name
+            if name != TASK_COPY_DIR and (path.is_dir() or (path.exists() and not path.is_file())):
+                raise RunFolderError(f"{path} is not a regular file; a run folder's {name} must be one "
+                                     "(move it away, or choose another folder)")
+        probe = self.path / WRITE_PROBE
+        try:
+            os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644))
+            probe.unlink()
+        except OSError as exc:
+            raise RunFolderError(
+                f"run folder {str(self.path)!r} is not writable ({exc.strerror or exc}); choose another folder"
+            ) from exc
+
+    def remove_run_files(self) -> None:
+        """Remove what a run wrote here (:data:`RUN_FILES`), leaving anything else."""
+        self._remove([self.path / name for name in RUN_FILES if (self.path / name).exists()
+                      or (self.path / name).is_symlink()])
 
     # ------------------------------------------------------------ replacing
     def _entries(self) -> list[Path]:
@@ -183,6 +228,23 @@ class RunFolder:
                 entry.unlink()
 
 
+def strict_json(data: Any) -> str:
+    """``data`` as strict JSON (what every JSON reader accepts): a number
+    that is not finite (a diverged run's distance) is written ``null``, not
+    as Python's bare ``NaN`` / ``Infinity`` tokens."""
+    return json.dumps(_finite_or_none(data), indent=1, allow_nan=False)
+
+
+def _finite_or_none(data: Any) -> Any:
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {key: _finite_or_none(value) for key, value in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [_finite_or_none(value) for value in data]
+    return data
+
+
 def _run_file(run_dir: str | Path, name: str) -> Path:
     """``run_dir/name``, which must exist."""
     path = Path(run_dir) / name
@@ -192,7 +254,19 @@ def _run_file(run_dir: str | Path, name: str) -> Path:
 
 
 def load_run_config(run_dir: str | Path) -> RunConfig:
+    """The run's configuration as it asked for it (a task file by its source
+    path); :func:`load_folder_config` for the one that reads the folder's copy."""
     return load_config(_run_file(run_dir, CONFIG_FILE))
+
+
+def load_folder_config(run_dir: str | Path) -> RunConfig:
+    """The run's configuration reading its task from the folder (a task
+    file's copy, :func:`memgps.experiments.task_copy.folder_config`): what
+    plots, ``load_policy`` and ``memgps evaluate`` build the task from, so a
+    run folder stays usable after its task file moved or changed."""
+    from memgps.experiments.task_copy import folder_config
+
+    return folder_config(load_run_config(run_dir), run_dir)
 
 
 def load_results(run_dir: str | Path) -> dict[str, Any]:

@@ -23,11 +23,17 @@ A run folder holds
   algorithm's state tree, the generators, the results so far), written last
   in every iteration: :func:`resume` continues from it with the numbers an
   uninterrupted run would have given;
+* ``task/`` -- a task-file run's copy of its task file and MJCF files, which
+  it reads instead of the originals (:mod:`memgps.experiments.task_copy`);
 * ``distance_vs_samples.png``, ``cost_vs_samples.png``, ``trajectories.png``
   -- the paper's plots, drawn from the files above only
   (:mod:`memgps.experiments.plots`);
 * ``.lock`` (and, while a run replaces another, ``.replaced/``): see
   :mod:`memgps.experiments.run_folder`.
+
+A run that stops before it has finished its first iteration keeps nothing:
+its files are removed (or the run it was replacing is put back), so the
+same command starts it again.
 """
 
 from __future__ import annotations
@@ -64,8 +70,10 @@ from memgps.experiments.run_folder import (  # noqa: F401  (file names and loade
     RunFolder,
     load_results,
     load_run_config,
+    strict_json as results_json,
 )
 from memgps.experiments.signals import deferred_stop, signals_interrupt
+from memgps.experiments.task_copy import copy_task_files, folder_config, is_task_file_run, source_changes
 from memgps.policies.files import load_policy_file, save_policy_file
 from memgps.sampling import run_augmented, run_policy
 from memgps.tasks.registry import build_task
@@ -163,6 +171,8 @@ class Run:
 
     def __init__(self, config: RunConfig, folder: RunFolder, *, progress: bool = True, plots: bool = True):
         self.config = config
+        self.task_config = config
+        """``config`` reading a task file from the run folder's copy (:mod:`memgps.experiments.task_copy`)."""
         self.folder = folder
         self.progress = progress
         self.plots = plots
@@ -173,12 +183,17 @@ class Run:
         self.results = _new_results(config)
         self.timing = {"sampling": 0.0, "evaluation": 0.0, "wall": 0.0}  # earlier sessions' wall time in "wall"
         self.restored = False
+        self.cleared = False
+        self.saved_iterations = 0
+        """Iterations on disk (in results.json and the checkpoint)."""
         self._start = time.perf_counter()
         self._bar = None
+        if folder.mode == "resume":
+            self._check_task_sources()  # before anything says the run is resuming
 
     def _setup(self) -> None:
         """Build the task, the algorithm and the network."""
-        self.task_options = run_task_options(self.config)
+        self.task_options = run_task_options(self.task_config)
         self.task = build_task(self.config.task, self.task_options)
         self.layout = layout_for(self.task, self.config.memory_dim, self.config.memory.noise_var)
         method = get_method(self.config.method)
@@ -194,10 +209,15 @@ class Run:
         resuming = self.folder.mode == "resume"
         if resuming:
             # Errors here leave the folder as it was: nothing is written yet.
+            self.task_config = folder_config(self.config, self.folder.path)
             self._setup()
             self._restore()
         try:
             if not resuming:
+                record = copy_task_files(self.config, self.folder.path)
+                if record is not None:
+                    self.results["task_file"] = record
+                    self.task_config = folder_config(self.config, self.folder.path)
                 self._setup()
                 save_config(self.config, self.folder.file(CONFIG_FILE))
             self._start = time.perf_counter()
@@ -227,9 +247,9 @@ class Run:
         from memgps.tasks.registry import task_distribution
 
         policy = self.algorithm.delivered_policy
-        if policy is None or task_distribution(self.config.task, self.config.task_options) is None:
+        if policy is None or task_distribution(self.task_config.task, self.task_config.task_options) is None:
             return
-        report = evaluate_policy(self.config, policy, self.layout, RUN_END_CONDITIONS, seed=0, trained=self.task)
+        report = evaluate_policy(self.task_config, policy, self.layout, RUN_END_CONDITIONS, seed=0, trained=self.task)
         self.results["generalization"] = {k: report[k] for k in
                                           ("conditions", "seed", "success_rate", "interval_95", "distance_median")}
 
@@ -294,12 +314,18 @@ class Run:
 
     # ---------------------------------------------------------- stopping
     def _stop(self, status: str, exc: BaseException | None) -> None:
-        """Save a run that stopped early; before its first iteration, bring
-        back the run it was replacing, if any, instead."""
-        if self.finished_iterations == 0 and self.folder.restore_replaced():
-            self.restored = True
+        """Save a run that stopped early. A new run that stopped before its
+        first iteration keeps nothing: the run it was replacing comes back,
+        or its files are removed (the folder holds no run, and the same
+        command starts it again)."""
+        if self.finished_iterations == 0 and self.folder.mode != "resume":
             if self._bar is not None:
                 self._bar.close()
+            if self.folder.restore_replaced():
+                self.restored = True
+            else:
+                self.folder.remove_run_files()
+                self.cleared = True
             return
         if exc is not None:
             self.results["error"] = f"{type(exc).__name__}: {exc}"
@@ -313,7 +339,7 @@ class Run:
         self.results["status"] = status
         self._update_timing()
         # results.json first: a second Ctrl-C during the plots loses only plots.
-        write_atomic(self.folder.file(RESULTS_FILE), json.dumps(self.results, indent=1))
+        self._write(RESULTS_FILE, results_json(self.results))
         if self.plots and self.results["iterations"]:
             from memgps.experiments.plots import plot_run
 
@@ -330,8 +356,8 @@ class Run:
     # ------------------------------------------------------- checkpoints
     def _write_iteration_files(self, states: np.ndarray) -> None:
         folder, task = self.folder, self.task
-        write_atomic(folder.file(RESULTS_FILE), json.dumps(self.results, indent=1))
-        write_atomic(folder.file(PROGRESS_FILE), _progress_csv(self.results))
+        self._write(RESULTS_FILE, results_json(self.results))
+        self._write(PROGRESS_FILE, _progress_csv(self.results))
         if self.algorithm.delivered_policy is not None:
             save_policy_file(self.algorithm.delivered_policy, folder.file(POLICY_FILE))
             folder.file(LEGACY_POLICY_FILE).unlink(missing_ok=True)  # a resumed run's old policy.pt
@@ -346,7 +372,23 @@ class Run:
         write_atomic(folder.file(ROLLOUTS_FILE), buf.getvalue())
         # Last: a run killed before this line resumes from the previous
         # iteration and redoes this one, identically.
-        save_tree(folder.file(CHECKPOINT_FILE), self.checkpoint())
+        try:
+            save_tree(folder.file(CHECKPOINT_FILE), self.checkpoint())
+        except OSError as exc:
+            raise self._write_error(CHECKPOINT_FILE, exc) from exc
+        self.saved_iterations = self.finished_iterations
+
+    def _write(self, name: str, text: str) -> None:
+        try:
+            write_atomic(self.folder.file(name), text)
+        except OSError as exc:
+            raise self._write_error(name, exc) from exc
+
+    def _write_error(self, name: str, exc: OSError) -> RunFolderError:
+        return RunFolderError(
+            f"cannot write {self.folder.file(name)} ({exc.strerror or exc}); "
+            f"{self.saved_iterations} of {self.config.iterations} iterations are saved in {self.folder.path}"
+        )
 
     def checkpoint(self) -> dict[str, Any]:
         """The state tree of ``checkpoint.npz``."""
@@ -365,6 +407,19 @@ class Run:
             "algorithm": self.algorithm.state_dict(),
             "task_options": self.task_options if self.config.fresh_conditions else None,
         }
+
+    def _check_task_sources(self) -> None:
+        """Refuse to resume a task-file run whose task file (or an MJCF file
+        it names) changed since the run copied it: the run would go on, from
+        its copy, with a task that is no longer the user's."""
+        changes = source_changes(self.folder.path) if is_task_file_run(self.config) else None
+        if changes:
+            source = self.config.task_options["file"]
+            raise RunFolderError(
+                f"the task of the run in {str(self.folder.path)!r} {changes.describe()}\n"
+                f"put the file back as it was (the run's copy is in {self.folder.file('task')}) to resume, "
+                f"or start over on the edited file: memgps train --task-file {source} --out {self.folder.path} --overwrite"
+            )
 
     def _restore(self) -> None:
         """Load the folder's checkpoint (none: the run stopped in its first
@@ -390,13 +445,20 @@ class Run:
         if state.get("format") != CHECKPOINT_FORMAT or saved != _plain(to_dict(self.config)):
             raise RunFolderError(f"{path} was not written by this run's configuration; replace the run with --overwrite")
         try:
+            mismatch = _shape_mismatch(self.algorithm.state_dict(), state["algorithm"], "algorithm")
+            if mismatch:
+                raise ValueError(mismatch)
             self._load_checkpoint(state)
         except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
-            raise RunFolderError(f"{path} does not fit this run ({type(exc).__name__}: {exc})") from exc
+            raise RunFolderError(f"{path} is damaged: it does not fit this run ({type(exc).__name__}: {exc}); "
+                                 "replace the run with --overwrite") from exc
+        self.saved_iterations = self.finished_iterations
 
     def _load_checkpoint(self, state: dict[str, Any]) -> None:
         if state.get("task_options") is not None:  # the conditions of the last iteration (fresh_conditions)
-            self.task_options = state["task_options"]
+            self.task_options = dict(state["task_options"])
+            if is_task_file_run(self.task_config):  # the copy where the folder is now
+                self.task_options["file"] = self.task_config.task_options["file"]
             self.task = build_task(self.config.task, self.task_options)
             self.algorithm.task = self.task
         self.algorithm.load_state_dict(state["algorithm"])
@@ -409,6 +471,25 @@ class Run:
         timing = state["timing"]
         self.timing = {"sampling": timing["sampling"], "evaluation": timing["evaluation"], "wall": timing["wall"]}
         self.algorithm.clock.totals.update(timing["clock"])
+
+
+def _shape_mismatch(expected: Any, saved: Any, where: str) -> str | None:
+    """Where ``saved`` (a checkpoint's state tree) holds an array of another
+    shape than the same entry of ``expected`` (a freshly built one), if anywhere."""
+    if isinstance(expected, np.ndarray) and isinstance(saved, np.ndarray):
+        if expected.shape != saved.shape:
+            return f"{where} has shape {saved.shape}, expected {expected.shape}"
+    elif isinstance(expected, dict) and isinstance(saved, dict):
+        for key in expected.keys() & saved.keys():
+            found = _shape_mismatch(expected[key], saved[key], f"{where}/{key}")
+            if found:
+                return found
+    elif isinstance(expected, (list, tuple)) and isinstance(saved, (list, tuple)) and len(expected) == len(saved):
+        for i, (e, v) in enumerate(zip(expected, saved)):
+            found = _shape_mismatch(e, v, f"{where}/{i}")
+            if found:
+                return found
+    return None
 
 
 def same_config(a: RunConfig, b: RunConfig) -> bool:
@@ -490,8 +571,10 @@ def _progress_csv(results: dict) -> str:
 def load_policy(run_dir: str | Path) -> TrainedPolicy:
     """The trained policy of a run folder, ready for
     :func:`~memgps.experiments.evaluation.rollout_policy_in_env`."""
-    run_dir = Path(run_dir)
-    config = load_run_config(run_dir)
+    from memgps.experiments.evaluation import run_folder_argument
+
+    run_dir = run_folder_argument(run_dir)
+    config = folder_config(load_run_config(run_dir), run_dir)
     if get_method(config.method).policy_kind(config) is None:
         raise RunFolderError(f"{str(run_dir)!r} is a {config.method} run: it trained linear-Gaussian teachers, no policy")
     policy_path = run_dir / POLICY_FILE

@@ -4,7 +4,26 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from memgps.settings import check_finite, check_integer, check_non_negative, check_positive, require
+from memgps.settings import check_at_most, check_finite, check_integer, check_non_negative, check_positive, require
+
+
+MAX_LEARNING_RATE = 1.0
+"""The largest Adam step size: Adam moves every weight by about
+``learning_rate`` per step, so at 1 a step is already ten times the initial
+weights' scale (``init_weight_std`` 0.1); 1e10 broke the fitted policy's
+Cholesky factor and 1e300 made its outputs non-finite."""
+
+MAX_INIT_WEIGHT_STD = 1.0
+"""The largest initial weight scale: a layer multiplies its inputs' scale by
+about ``init_weight_std * sqrt(width)``, so at 1 a 40-wide network's initial
+actions are already 40 times its inputs (its distances diverged), at 10 they
+were 1e49 and at 1e10 not finite."""
+
+MAX_MEMORY_INPUT_SCALE = 1e3
+"""The largest factor on memory inputs: memory values are of the order of
+the teachers' writes (standard deviation 0.03-0.3), so 1e3 already makes
+them larger than any observation; at 1e10 the rollouts' distances were 1e104
+and at 1e308 not finite."""
 
 
 @dataclass(frozen=True)
@@ -18,16 +37,19 @@ class PolicyConfig:
         train_iterations: Adam steps per training call (the network is
             warm-started across calls, never re-initialized).
         batch_size: rows per Adam step (0: all rows).
-        learning_rate: Adam step size.
+        learning_rate: Adam step size; at most 1 (Adam moves every weight by
+            about this much per step; :data:`MAX_LEARNING_RATE`).
         weight_decay: ``0.5 * weight_decay * |theta|^2`` added to the loss.
         obs_std_floor: physical observation dimensions are standardized with
             statistics frozen at the first training call; their standard
             deviation is floored at this value.
         memory_input_scale: memory inputs ``h`` are multiplied by this fixed
             factor instead of being standardized: memory is nearly constant
-            early in training, and standardizing it would blow it up.
+            early in training, and standardizing it would blow it up. At most
+            1e3 (:data:`MAX_MEMORY_INPUT_SCALE`).
         init_weight_std: standard deviation of the initial weights of the
-            feedforward layers (biases start at 0).
+            feedforward layers (biases start at 0); at most 1, beyond which the
+            initial outputs blow up layer by layer (:data:`MAX_INIT_WEIGHT_STD`).
         lstm_size: width of the LSTM layer of the recurrent policies
             (methods ``lstm`` and ``hybrid``); 0 means the width of the first
             hidden layer. ``lstm``: the LSTM replaces the first hidden layer;
@@ -62,6 +84,9 @@ class PolicyConfig:
         check_finite(self)
         require(self, "hidden_sizes", all(int(h) >= 1 for h in self.hidden_sizes), "a list of positive widths")
         check_positive(self, "init_var", "learning_rate", "obs_std_floor", "memory_input_scale", "init_weight_std")
+        check_at_most(self, "learning_rate", MAX_LEARNING_RATE, "Adam moves every weight by about this much per step")
+        check_at_most(self, "init_weight_std", MAX_INIT_WEIGHT_STD, "larger initial weights blow the outputs up layer by layer")
+        check_at_most(self, "memory_input_scale", MAX_MEMORY_INPUT_SCALE, "memory inputs would dwarf every observation")
         check_integer(self, "train_iterations", minimum=1)
         check_integer(self, "batch_size", minimum=0)
         check_non_negative(self, "weight_decay", "max_grad_norm")

@@ -146,12 +146,26 @@ def _numpy_array_globals() -> list:
     return names + [np.dtypes.Float64DType] if hasattr(np, "dtypes") else names
 
 
+_TORCH_ADVICE = ("weights_only", "Weights only load failed", "Check the documentation", "Please file an issue",
+                 "safe_globals", "trust")
+"""Sentences of torch's refusals that advise loading the file anyway (with
+``weights_only=False``, which runs any code in it, or by allowing more
+globals): never shown, the file must not be loaded unsafely."""
+
+
 def _refusal(exc: BaseException) -> str:
-    """Why torch refused a file: its unpickler's own line if it gives one (not
-    its advice to load the file unsafely), else the first sentence."""
-    advice = ("Weights only load failed", "Check the documentation", "Please file an issue")
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip() and not any(a in line for a in advice)]
-    return lines[0].rstrip(".") if lines else _first_line(exc).split(". ")[0]
+    """Why torch refused a file: the first sentence of its unpickler's reason
+    (``Unsupported global: GLOBAL os.system ...``), never its advice to load
+    the file unsafely (:data:`_TORCH_ADVICE`); else the exception's type."""
+    import re
+
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))  # torch bolds its advice with terminal escapes
+    for line in text.splitlines():
+        line = line.split("WeightsUnpickler error:", 1)[-1].strip()
+        sentence = line.split(". ", 1)[0].strip().rstrip(".")
+        if sentence and not any(a in sentence for a in _TORCH_ADVICE):
+            return sentence
+    return f"torch could not read it: {type(exc).__name__}" if not isinstance(exc, EOFError) else "it is empty or truncated"
 
 
 def _first_line(exc: BaseException) -> str:

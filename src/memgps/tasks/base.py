@@ -38,6 +38,13 @@ from memgps.core.initialization import constant_controller
 from memgps.core.lingauss import LinearGaussianController
 from memgps.settings import require
 
+MAX_DT = 1.0
+"""The longest control step of the Python tasks (nav2d, pointmass), in
+seconds. Their episodes are a few seconds at 10-20 steps a second (``T * dt``
+is 4 s on nav2d, 2.5 s on pointmass); a step of more than a second is no
+control step, and the point mass's initial LQR gains grow like ``dt^2``: its
+distances were 1e39 at ``dt = 100`` and NaN at ``dt = 1e6``."""
+
 ActFn = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 """``act(t, x (B, dX), o (B, dO)) -> u (B, dU)``: the controller in a rollout."""
 

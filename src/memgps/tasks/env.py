@@ -42,7 +42,9 @@ def make_env(task: str, render_mode: str | None = None, width: int | None = None
             raise ValueError(f"task {task!r} renders at one size; width and height apply to the MuJoCo tasks")
         h, w = built.render_size
         built.render_size = _checked_size(built, int(width or w), int(height or h))
-    return TaskEnv(built, render_mode=render_mode)
+    env = TaskEnv(built, render_mode=render_mode)
+    env.registered_task = task
+    return env
 
 
 def _checked_size(task, width: int, height: int) -> tuple[int, int]:
@@ -66,6 +68,7 @@ class TaskEnv(gym.Env):
                 f"render_mode must be one of {self.metadata['render_modes']} or None; got {render_mode!r}"
             )
         self.task = task
+        self.registered_task: str | None = None  # the registry name, when made by make_env
         self.render_mode = render_mode
         low, high = task_action_bounds(task)
         self.action_space = gym.spaces.Box(low=low, high=high, dtype=np.float64)
@@ -105,7 +108,14 @@ class TaskEnv(gym.Env):
     def step(self, action):
         if self._t >= self.task.horizon:
             raise RuntimeError("step() called after the episode ended; call reset()")
-        u = np.asarray(action, dtype=np.float64).reshape(1, self.task.action_dim)
+        dU = self.task.action_dim
+        try:
+            u = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be {dU} numbers, shape ({dU},); got {action!r}") from None
+        if u.size != dU:
+            raise ValueError(f"action must have shape ({dU},) (this task has {dU} action dimensions); got shape {u.shape}")
+        u = u.reshape(1, dU)
         if not np.all(np.isfinite(u)):
             raise ValueError(f"action has non-finite entries: {u[0]}")
         t = self._t

@@ -700,9 +700,12 @@ class MujocoTask(Task):
         names = model_names(compiled, "joint")
         one_dof = np.isin(compiled.jnt_type, (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE))
         if not np.all(one_dof):
-            bad = [names[j] for j in range(compiled.njnt) if not one_dof[j]]
-            self.fail(where, f"has joints that are not hinges or slides: {bad}; memgps's MuJoCo tasks take "
-                      "hinge and slide joints only (one qpos and one dof each; no free or ball joints)")
+            kinds = {int(mujoco.mjtJoint.mjJNT_FREE): "free", int(mujoco.mjtJoint.mjJNT_BALL): "ball"}
+            bad = [f"{kinds.get(int(compiled.jnt_type[j]), 'unsupported')} joint {repr(names[j]) if names[j] else f'number {j} (unnamed)'}"
+                   for j in range(compiled.njnt) if not one_dof[j]]
+            self.fail(where, f"has a {bad[0]}{f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''}: free and ball "
+                      "joints are not supported; memgps's MuJoCo tasks take hinge and slide joints only "
+                      "(one qpos and one dof each)")
         joints = list(model.joints) if model.joints is not None else names
         for j, name in enumerate(joints):
             self._check_name(f"{where}.joints[{j}]", name, names, "joint")

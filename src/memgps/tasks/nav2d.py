@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
-from memgps.settings import check_integer, check_non_negative, check_positive, require
-from memgps.tasks.base import BatchedSystem, StartsInAnnulus, Task, as_points
+from memgps.settings import check_at_most, check_integer, check_non_negative, check_positive, require
+from memgps.tasks.base import MAX_DT, BatchedSystem, StartsInAnnulus, Task, as_points
 
 _R = np.sqrt(0.5)
 DEFAULT_STARTS = ((_R, _R), (-_R, _R), (-_R, -_R), (_R, -_R))
@@ -79,7 +79,7 @@ class Nav2DTask(Task):
         starts: one start position per condition (``(M, 2)``; stored as an array).
         target: the shared target position.
         horizon: ``T`` (even; the second half starts at ``T/2``).
-        dt: seconds per step.
+        dt: seconds per step, at most 1 (:data:`~memgps.tasks.base.MAX_DT`).
         position_weight: weight of the squared distance to the current goal.
         switch_weight: extra weight on the distance to the target at the last
             step of the first half. Without it the teachers, which see the
@@ -118,6 +118,7 @@ class Nav2DTask(Task):
         starts = as_points(self, "starts")
         target = as_points(self, "target", count=1)
         check_positive(self, "dt", "max_speed", "initial_action_var")
+        check_at_most(self, "dt", MAX_DT, "seconds per control step")
         check_non_negative(self, "position_weight", "switch_weight", "action_weight")
         check_integer(self, "horizon", minimum=2)
         require(self, "horizon", self.horizon % 2 == 0, "an even number >= 2")

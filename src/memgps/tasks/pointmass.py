@@ -21,8 +21,8 @@ import numpy as np
 
 from memgps.core.costs import ActionCost, Cost, Penalty, Ramp, StateCost
 from memgps.core.initialization import init_lqr
-from memgps.settings import check_integer, check_non_negative, check_positive
-from memgps.tasks.base import BatchedSystem, StartsInAnnulus, Task, as_points
+from memgps.settings import check_at_most, check_integer, check_non_negative, check_positive
+from memgps.tasks.base import MAX_DT, BatchedSystem, StartsInAnnulus, Task, as_points
 
 DEFAULT_STARTS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
 
@@ -59,7 +59,7 @@ class PointMassTask(Task):
         starts: one start position per condition.
         goal: the goal position.
         horizon: ``T``.
-        dt: seconds per step.
+        dt: seconds per step, at most 1 (:data:`~memgps.tasks.base.MAX_DT`).
         position_weight, final_weight, velocity_weight, action_weight: cost weights.
         initial_action_var: exploration variance of the initial controllers,
             LQR stabilizers around the start (:func:`~memgps.core.initialization.init_lqr`).
@@ -83,6 +83,7 @@ class PointMassTask(Task):
 
     def __post_init__(self):
         check_positive(self, "dt", "initial_action_var")
+        check_at_most(self, "dt", MAX_DT, "seconds per control step")
         check_non_negative(self, "position_weight", "final_weight", "velocity_weight", "action_weight")
         check_integer(self, "horizon", minimum=2)
         starts = as_points(self, "starts")

@@ -27,6 +27,13 @@ from memgps.errors import ConfigError
 from memgps.settings import close_match_hint, read_dataclass
 from memgps.tasks.base import Task
 
+FILE_TASK = "mujoco"
+"""The registered task that runs a task file (``memgps train --task-file``)."""
+
+NOT_TRAINING_DEFAULTS = ("task", "task_options", "method", "seed")
+"""Run settings a task file's ``[training]`` table cannot set (it holds run
+settings for its task; these are the run's own)."""
+
 
 def _load(target: str):
     module, name = target.split(":")
@@ -284,7 +291,7 @@ for _entry in (
         defaults={**ARM_DEFAULTS, "iterations": 20},
     ),
     TaskEntry(
-        name="mujoco",
+        name=FILE_TASK,
         options="memgps.tasks.task_file:TaskFileOptions",
         build="memgps.tasks.task_file:build",
         env_id="memgps/MujocoTask-v0",

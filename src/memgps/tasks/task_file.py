@@ -27,6 +27,7 @@ import numpy as np
 from memgps.errors import ConfigError
 from memgps.settings import read_dataclass, read_toml
 from memgps.tasks.base import ConditionDistribution
+from memgps.tasks.registry import NOT_TRAINING_DEFAULTS
 from memgps.tasks.mujoco_task import (
     ASSET_PREFIX,
     ConditionSpec,
@@ -71,8 +72,14 @@ def load_task_file(file: str | os.PathLike) -> MujocoTaskSpec:
     return dataclasses.replace(spec, model=_resolved(spec.model, path.parent, f"{source}: model"), conditions=conditions)
 
 
-NOT_TRAINING_DEFAULTS = ("task", "task_options", "method", "seed")
-"""Run settings a task's ``[training]`` table cannot set."""
+def model_file_path(text: str, folder: Path) -> Path:
+    """The file a task file's ``model.file`` or ``model.scene`` names: a
+    ``memgps:`` asset, an absolute path, or a path relative to ``folder``
+    (the task file's)."""
+    if text.startswith(ASSET_PREFIX):
+        return Path(asset_path(text[len(ASSET_PREFIX):]))
+    p = Path(os.path.expanduser(text))
+    return p if p.is_absolute() else folder / p
 
 
 def _resolved(model: ModelSpec, folder: Path, where: str) -> ModelSpec:
@@ -81,11 +88,7 @@ def _resolved(model: ModelSpec, folder: Path, where: str) -> ModelSpec:
     for key in ("file", "scene"):
         text = getattr(model, key)
         if text is not None:
-            if text.startswith(ASSET_PREFIX):
-                resolved = Path(asset_path(text[len(ASSET_PREFIX):]))
-            else:
-                p = Path(os.path.expanduser(text))
-                resolved = p if p.is_absolute() else folder / p
+            resolved = model_file_path(text, folder)
             if not resolved.is_file():
                 raise ConfigError(f"{where}.{key} is {text!r}; no such file ({resolved})")
             changes[key] = str(resolved)
