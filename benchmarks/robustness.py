@@ -32,9 +32,10 @@ resumes.
 Usage::
 
     python benchmarks/robustness.py --json OUT.json [--cases nav2d_memory peg_memory]
-        [--split eval|tune] [--workers 2] [--backend local|ray] [--runs DIR]
+        [--split eval|tune] [--algorithm badmm|mdgps] [--workers 2] [--backend local|ray] [--runs DIR]
         [--set policy.train_iterations=1000 ...] [--markdown docs/results.md]
     python benchmarks/robustness.py --json OUT.json --from-json --markdown docs/results.md
+    python benchmarks/robustness.py --compare BADMM=a.json MDGPS=b.json --markdown docs/results.md
 
 ``--markdown`` rewrites the generated block of docs/results.md (between its
 ``robustness:begin`` and ``robustness:end`` markers) from the report.
@@ -49,7 +50,16 @@ import time
 import tomllib
 
 from memgps.experiments.runner import environment
-from memgps.experiments.robustness import CASES, DEFAULT_CASES, render_markdown, run_cases, write_results_section
+from memgps.experiments.robustness import (
+    CASES,
+    COMPARISON_BEGIN,
+    COMPARISON_END,
+    DEFAULT_CASES,
+    render_comparison,
+    render_markdown,
+    run_cases,
+    write_results_section,
+)
 from memgps.settings import merge
 
 
@@ -73,11 +83,16 @@ def parse_set(items: list[str]) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--json", required=True, help="output file (input with --from-json)")
+    parser.add_argument("--json", help="output file (input with --from-json)")
+    parser.add_argument("--compare", nargs="+", metavar="LABEL=JSON",
+                        help="do not run: a table of several reports of the same cases side by side "
+                        "(e.g. BADMM=a.json MDGPS=b.json), into --markdown's algorithms block")
     parser.add_argument("--from-json", action="store_true", help="do not run: read --json and only print/render it")
     parser.add_argument("--markdown", help="write the report into the generated block of this file (docs/results.md)")
     parser.add_argument("--cases", nargs="+", choices=sorted(CASES), default=DEFAULT_CASES)
     parser.add_argument("--split", choices=["eval", "tune"], default="eval")
+    parser.add_argument("--algorithm", choices=["badmm", "mdgps"], default="badmm",
+                        help="the GPS variant the cases run (mdgps: mirror-descent GPS, the same policies)")
     parser.add_argument("--seeds", help="override the cases' seeds, e.g. 100-104 (memgps sweep syntax)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--backend", choices=["local", "ray"], default="local")
@@ -94,6 +109,21 @@ def main() -> None:
 
     from memgps.experiments.sweep import parse_seeds
 
+    if args.compare:
+        reports = {}
+        for item in args.compare:
+            label, sep, path = item.partition("=")
+            if not sep:
+                raise SystemExit(f"--compare expects LABEL=JSON; got {item!r}")
+            with open(path) as f:
+                reports[label] = json.load(f)
+        table = render_comparison(reports)
+        if args.markdown:
+            write_results_section(args.markdown, table, COMPARISON_BEGIN, COMPARISON_END, "algorithms")
+        print(table)
+        return
+    if not args.json:
+        raise SystemExit("--json is required (the report to write, or to read with --from-json)")
     if args.from_json:
         with open(args.json) as f:
             report = json.load(f)
@@ -102,9 +132,10 @@ def main() -> None:
         seeds = parse_seeds(args.seeds) if args.seeds else None
         start = time.perf_counter()
         cases = run_cases(args.cases, args.split, args.runs, overrides, seeds, workers=args.workers,
-                          backend=args.backend)
+                          backend=args.backend, algorithm=args.algorithm)
         report = {
             "split": args.split,
+            "algorithm": args.algorithm,
             "settings": overrides,
             "workers": args.workers,
             "backend": args.backend,

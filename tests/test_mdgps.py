@@ -140,8 +140,8 @@ def test_step_rule_on_hand_computed_improvements():
     assert gains == pytest.approx((1.0, -1.0))
     np.testing.assert_allclose(mult, [0.25, 0.5, 0.125, 1.0])
     # The factor is clipped to [0.1, 5], the multiplier to [min_step_mult, max_step_mult].
-    mult, _ = step(algorithm, prev, teachers, [1.8] * 4, start=[1.0, 1.9, 3.0, 0.01])  # delivered more than predicted
-    np.testing.assert_allclose(mult, [5.0, 9.5, cfg.trajopt.max_step_mult, 0.05])
+    mult, _ = step(algorithm, prev, teachers, [1.8] * 4, start=[1.0, 1.9, 3.0, 0.05])  # delivered more than predicted
+    np.testing.assert_allclose(mult, [5.0, 9.5, cfg.trajopt.max_step_mult, 0.25])
     mult, _ = step(algorithm, prev, teachers, [100.0] * 4, start=[1.0, 0.05, 0.01, 2.0])  # far worse
     np.testing.assert_allclose(mult, [0.1, cfg.trajopt.min_step_mult, cfg.trajopt.min_step_mult, 0.2])
 

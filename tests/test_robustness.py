@@ -84,6 +84,38 @@ def test_results_block_is_rewritten_from_a_report_and_the_rest_kept(tmp_path):
         write_results_section(_plain(tmp_path), "x")
 
 
+def test_samples_to_first_all_condition_success(tmp_path):
+    from memgps.experiments.robustness import case_jobs, first_all_success_samples
+
+    row = {"success_per_iteration": [0, 1, 2, 1, 2], "success": [True, True], "iterations": 5, "samples": 200}
+    assert first_all_success_samples(row) == 120  # the third iteration, 40 samples each
+    assert first_all_success_samples({**row, "success_per_iteration": [0, 1, 1, 1, 1]}) is None
+    summary = case_summary([{**row, "seed": 0, "distance": [0.0, 0.0], "all_success": True, "stable": False,
+                             "wall_s": 1.0}, {**row, "seed": 1, "success_per_iteration": [2, 2, 2, 2, 2],
+                                              "distance": [0.0, 0.0], "all_success": True, "stable": True,
+                                              "wall_s": 1.0}])
+    assert summary["first_all_success_samples_median"] == 80 and summary["first_all_success_runs"] == 2
+    # The same case with mirror-descent GPS: the same policy, the other algorithm.
+    [(_, badmm)], [(_, mdgps)] = (case_jobs("nav2d_feedforward", "eval", tmp_path, {}, [100], a)
+                                  for a in ("badmm", "mdgps"))
+    assert (badmm.method, mdgps.method, mdgps.memory_dim) == ("feedforward", "mdgps_feedforward", 0)
+    with pytest.raises(ValueError, match="algorithm must be one of 'badmm', 'mdgps'"):
+        case_jobs("nav2d_memory", "eval", tmp_path, {}, [100], "admm")
+
+
+def test_two_algorithms_side_by_side():
+    from memgps.experiments.robustness import render_comparison
+
+    def report(stable, first):
+        case = {"runs": 2, "all_success_rate": 1.0, "stable_rate": stable, "wall_s_median": 9.87,
+                "first_all_success_samples_median": first, "first_all_success_runs": 2 if first else 0}
+        return {"cases": {"nav2d_memory": case}}
+
+    table = render_comparison({"BADMM": report(1.0, 220), "MDGPS": report(0.5, None)})
+    assert "| `nav2d_memory` | BADMM | 2 | 1.00 | 1.00 | 220 (2) | 9.9 |" in table
+    assert "| `nav2d_memory` | MDGPS | 2 | 1.00 | 0.50 | never | 9.9 |" in table
+
+
 def _plain(tmp_path):
     path = tmp_path / "plain.md"
     path.write_text("# no markers\n")

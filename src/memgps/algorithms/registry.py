@@ -121,6 +121,18 @@ def get_method(name: str) -> Method:
 
 BADMM = "memgps.algorithms.badmm:BADMMAlgorithm"
 MDGPS = "memgps.algorithms.mdgps:MDGPSAlgorithm"
+MDGPS_DEFAULTS: dict[str, Any] = {
+    "policy": {"train_iterations": 1200},
+    "sampling": {"samples_per_condition": 10},
+    "trajopt": {"min_step_mult": 0.1},
+}
+"""What MDGPS needs beyond the tasks' settings (measured on tuning seeds,
+docs/algorithm.md): its S-step is the only policy update of an iteration,
+so it gets the policy training BADMM spreads over its 4 inner iterations
+(1,200 Adam steps); the policy's linearization, the centre of every KL step,
+is fitted from twice the samples; and the step multiplier stops at 0.1,
+since the predicted gain of a step exceeds what the policy realizes of it
+and the step would otherwise shrink to nothing."""
 
 for _method in (
     Method("memory", BADMM, "mlp", True, "BADMM guided policy search, an MLP with memory states (the paper's method)"),
@@ -134,8 +146,10 @@ for _method in (
            "reward-weighted regression of a policy with memory states (no teachers)", {"iterations": 50}),
     Method("trajopt", "memgps.algorithms.trajopt:TrajOptAlgorithm", None, False,
            "linear-Gaussian teachers alone (trajectory optimization, no policy)"),
-    Method("mdgps", MDGPS, "mlp", True, "mirror descent guided policy search (MDGPS), an MLP with memory states"),
-    Method("mdgps_feedforward", MDGPS, "mlp", False, "the same MDGPS, without memory states"),
-    Method("mdgps_lstm", MDGPS, "lstm", False, "the same MDGPS loop training an LSTM policy through time"),
+    Method("mdgps", MDGPS, "mlp", True, "mirror descent guided policy search (MDGPS), an MLP with memory states",
+           MDGPS_DEFAULTS),
+    Method("mdgps_feedforward", MDGPS, "mlp", False, "the same MDGPS, without memory states", MDGPS_DEFAULTS),
+    Method("mdgps_lstm", MDGPS, "lstm", False, "the same MDGPS loop training an LSTM policy through time",
+           MDGPS_DEFAULTS),
 ):
     register_method(_method)

@@ -240,8 +240,9 @@ def _integer_at_least(minimum: int):
 
 
 def cmd_methods(args: argparse.Namespace) -> int:
+    width = max(len(name) for name in METHODS)
     for method in METHODS.values():
-        print(f"{method.name:12s} {method.description}")
+        print(f"{method.name:{width}s}  {method.description}")
     return 0
 
 

@@ -69,7 +69,9 @@ class RunConfig:
             ``"hybrid"`` (a ReLU and an LSTM branch side by side as the first
             layer, trained like ``"lstm"``), ``"rwr"`` (reward-weighted
             regression of a policy with memory states, no teachers; see
-            ``rwr``) or ``"trajopt"`` (linear-Gaussian teachers alone, no policy).
+            ``rwr``), ``"trajopt"`` (linear-Gaussian teachers alone, no
+            policy), or ``"mdgps"`` / ``"mdgps_feedforward"`` /
+            ``"mdgps_lstm"`` (mirror-descent GPS instead of BADMM; see ``mdgps``).
         seed: seeds sampling, the GMMs and the network; the same seed gives
             the same numbers.
         iterations: outer iterations.
