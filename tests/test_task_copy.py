@@ -236,6 +236,12 @@ def test_a_folder_whose_results_file_is_a_folder_is_refused_before_the_run(tmp_p
     assert "results.json is not a regular file" in capsys.readouterr().err
 
 
+def test_a_lock_file_that_is_a_folder_is_named(tmp_path, capsys):
+    (tmp_path / ".lock").mkdir()
+    assert cli_main(["train", *NAV, "--out", str(tmp_path)]) == 2
+    assert f"{tmp_path / '.lock'} is a folder; the lock file of a run folder must be a file" in capsys.readouterr().err
+
+
 def test_a_folder_where_files_cannot_be_created_is_refused(tmp_path, monkeypatch):
     import errno
     import os

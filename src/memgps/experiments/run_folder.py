@@ -63,6 +63,9 @@ def acquire_lock(folder: Path, name: str, what: str) -> int:
         RunFolderError: another process holds the lock (naming its pid), or
             the lock file cannot be created.
     """
+    if (folder / name).is_dir():
+        raise RunFolderError(f"{folder / name} is a folder; the lock file of a {what} must be a file "
+                             "(move it away, or choose another folder)")
     try:
         fd = os.open(folder / name, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as exc:
