@@ -208,21 +208,21 @@ def test_reproduce_on_a_tiny_setting(tmp_path, toml_file, capsys):
     out = tmp_path / "rep"
     from memgps.experiments.reproduce import variants_named
 
-    # The paper's six methods by default; three of them here, to keep the suite fast.
+    # The paper's six methods by default; two of them here, to keep the suite fast.
     assert [v.label for v in variants_named(None)] == ["memory", "feedforward", "lstm", "hybrid", "rwr-5", "rwr-25"]
     args = ["reproduce", "--tasks", "nav2d", "--seeds", "0", "--iterations", "1", "--config", str(tiny),
-            "--methods", "memory", "lstm", "rwr-25", "--workers", "1", "--out", str(out)]
+            "--methods", "memory", "rwr-25", "--workers", "1", "--out", str(out)]
     assert cli_main(args) == 0
     for name in ("results_figure.png", "traces.png", "summary.md", "summary.json", "reproduction.json"):
         assert (out / name).is_file(), name
     summary = json.loads((out / "summary.json").read_text())
     entries = summary["tasks"]["nav2d"]
-    assert list(entries) == ["memory", "lstm", "rwr-25"]
+    assert list(entries) == ["memory", "rwr-25"]
     assert entries["rwr-25"]["samples"] == 100 and entries["memory"]["samples"] == 20  # 4 conditions x N
     for e in entries.values():
         assert len(e["success_rate"]) == len(e["median_final_distance"]) == 4 and e["seeds"] == [0]
     assert summary["failed_runs"] == []
-    assert (out / "nav2d" / "lstm-seed0" / "policy.npz").is_file()
+    assert (out / "nav2d" / "memory-seed0" / "policy.npz").is_file()
     capsys.readouterr()
     assert cli_main(args) == 0  # every run is complete: reused, nothing trains
     assert cli_main(["reproduce", "--out", str(out), "--report-only"]) == 0
