@@ -107,7 +107,10 @@ LONG_SWEEP = ["sweep", "--task", "pointmass", "--methods", "trajopt", "--seeds",
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+# SIGTERM of a sweep is also tests/test_sweep_reliability.py's stopped sweep (runs saved, no traceback):
+# that case runs with the slow suite, to keep the default one under 3 minutes.
+@pytest.mark.parametrize("sig", [signal.SIGKILL, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)],
+                         ids=["SIGKILL", "SIGTERM"])
 def test_stopping_the_sweep_process_stops_its_workers(tmp_path, sig):
     out = tmp_path / "sweep"
     proc = memgps_process(*LONG_SWEEP, "--out", str(out))
@@ -144,6 +147,7 @@ def test_failed_row_without_results():
 
 
 @pytest.mark.ray
+@pytest.mark.slow  # 8 s, most of it starting Ray: with the slow suite, so the default one stays under 3 minutes
 def test_ray_backend_runs_a_two_run_pointmass_sweep(tmp_path):
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
