@@ -47,6 +47,20 @@ def interrupted_then_resumed(config, tmp_path: Path, monkeypatch, interrupt_at_s
     return uninterrupted, runner.resume(tmp_path / "b", progress=False, plots=False)
 
 
+def stop_on_call(monkeypatch, target, name, n, exc):
+    """Make ``target.name`` raise ``exc`` on its ``n``-th call."""
+    real = getattr(target, name)
+    calls = {"n": 0}
+
+    def wrapper(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise exc
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(target, name, wrapper)
+
+
 def read_results(run_dir: Path) -> dict:
     return json.loads((Path(run_dir) / "results.json").read_text())
 

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import finish, finished_iterations, memgps_process, read_results, wait_for
+from conftest import finish, finished_iterations, memgps_process, read_results, stop_on_call, wait_for
 
 import memgps
 from memgps.algorithms import local_models
@@ -30,15 +30,8 @@ def fast(**kw):
 
 
 def fail_on_call(monkeypatch, n, exc):
-    real, calls = local_models.sample_teachers, {"n": 0}
-
-    def wrapper(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == n:
-            raise exc
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(local_models, "sample_teachers", wrapper)
+    """``exc`` raised in the ``n``-th sampling of the teachers."""
+    stop_on_call(monkeypatch, local_models, "sample_teachers", n, exc)
 
 
 # --------------------------------------------------------------------------- #

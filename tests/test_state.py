@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import finish, finished_iterations, memgps_process, numbers, read_results, wait_for
+from conftest import finish, finished_iterations, memgps_process, numbers, read_results, stop_on_call, wait_for
 
 from memgps.algorithms import local_models
 from memgps.algorithms.registry import get_method
@@ -199,20 +199,6 @@ def test_algorithm_state_continues_identically(tmp_path, method):
 # --------------------------------------------------------------------------- #
 # Runs: stop, resume, compare with the uninterrupted run
 # --------------------------------------------------------------------------- #
-def stop_on_call(monkeypatch, target, name, n, exc):
-    """Make ``target.name`` raise ``exc`` on its ``n``-th call."""
-    real = getattr(target, name)
-    calls = {"n": 0}
-
-    def wrapper(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == n:
-            raise exc
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(target, name, wrapper)
-
-
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("uninterrupted")

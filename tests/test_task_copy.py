@@ -6,6 +6,7 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import stop_on_call
 
 import memgps
 from memgps.algorithms import local_models
@@ -99,15 +100,7 @@ def puck(tmp_path):
 
 def stop_in_sampling(monkeypatch, n, exc):
     """``exc`` raised in the ``n``-th sampling of the teachers."""
-    real, calls = local_models.sample_teachers, {"n": 0}
-
-    def wrapper(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == n:
-            raise exc
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(local_models, "sample_teachers", wrapper)
+    stop_on_call(monkeypatch, local_models, "sample_teachers", n, exc)
 
 
 def interrupted_run(puck, run, monkeypatch, capsys, after=1):

@@ -120,13 +120,17 @@ class BADMMAlgorithm:
         self._average_mass = 0.0
         self.clock = Stopwatch()
 
+    SETTINGS = "badmm"
+    """The table of the run config that holds this algorithm's settings."""
+
     @classmethod
     def build(cls, config, task: Task, layout: MemoryLayout, policy_kind: str) -> BADMMAlgorithm:
         """The algorithm of the run ``config``, training a fresh network of
         ``policy_kind`` (see :mod:`memgps.algorithms.registry`)."""
         policy = make_policy(policy_kind, layout, config.policy, config.seed, config.torch_threads)
         return cls(task, policy, initial_teachers(task, layout, config.memory.initial_action_var),
-                   memory_action_cost=config.memory.action_cost, config=config.badmm, trajopt=config.trajopt,
+                   memory_action_cost=config.memory.action_cost, config=getattr(config, cls.SETTINGS),
+                   trajopt=config.trajopt,
                    dynamics=config.dynamics, iterations=config.iterations, seed=config.seed, layout=layout,
                    sampling=config.sampling)
 

@@ -50,13 +50,12 @@ import numpy as np
 
 from memgps.algorithms.badmm import BADMMAlgorithm, _Previous, policy_kl
 from memgps.algorithms.config import BADMMConfig, DynamicsConfig, MDGPSConfig, SamplingConfig, TrajOptConfig
-from memgps.algorithms.local_models import evaluate_costs, initial_teachers, kl_step, laplace_cost, trajopt_record
+from memgps.algorithms.local_models import evaluate_costs, kl_step, laplace_cost, trajopt_record
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
 from memgps.core.lqr import QuadraticTerm, TrajOptReport, adapt_step_multiplier
 from memgps.core.memory import MemoryLayout
 from memgps.core.state import optional
-from memgps.policies import make_policy
 from memgps.sampling import SampleBatch
 from memgps.tasks.base import Task
 
@@ -106,15 +105,7 @@ class MDGPSAlgorithm(BADMMAlgorithm):
         self.mdgps = config
         self.previous_sample_cost: np.ndarray | None = None  # (M,) the previous samples' mean cost ("mc")
 
-    @classmethod
-    def build(cls, config, task: Task, layout: MemoryLayout, policy_kind: str) -> MDGPSAlgorithm:
-        """The algorithm of the run ``config``, training a fresh network of
-        ``policy_kind`` (see :mod:`memgps.algorithms.registry`)."""
-        policy = make_policy(policy_kind, layout, config.policy, config.seed, config.torch_threads)
-        return cls(task, policy, initial_teachers(task, layout, config.memory.initial_action_var),
-                   memory_action_cost=config.memory.action_cost, config=config.mdgps, trajopt=config.trajopt,
-                   dynamics=config.dynamics, iterations=config.iterations, seed=config.seed, layout=layout,
-                   sampling=config.sampling)
+    SETTINGS = "mdgps"  # BADMMAlgorithm.build passes the run's [mdgps] table as ``config``
 
     def iteration_record(self, info: dict) -> dict:
         """The iteration's fields in results.json: sample costs, the KL steps

@@ -42,7 +42,7 @@ import tomli_w
 
 from memgps.errors import ConfigError, RunFolderError
 from memgps.experiments.run_folder import TASK_COPY_DIR as COPY_DIR
-from memgps.settings import read_toml
+from memgps.settings import plain, read_toml
 from memgps.tasks.mujoco_task import ASSET_PREFIX
 from memgps.tasks.registry import FILE_TASK
 
@@ -211,7 +211,7 @@ def copy_task_files(config, run_dir: str | Path) -> dict[str, Any] | None:
 
 def _loadable(data: dict, source: Path, files: list[SourceFile]) -> dict:
     """The task file's data with its model paths pointing at the copies."""
-    out = json.loads(json.dumps(data, default=str))
+    out = plain(data)  # a copy: the model tables are edited below
     out.setdefault("name", source.stem)
     copies = {f.role: f.copy for f in files}
     for where, table in _model_tables(out):
