@@ -68,7 +68,7 @@ def variant(tmp_path: Path, old: str, new: str, count: int = 1) -> Path:
         ("targets = { tip = { body = \"target\" } }", "targets = { }", r"conditions\[0\]\.targets has no target for site 'tip'"),
         ('kind = "lqr"', 'kind = "ilqr"', r"teacher\.kind must be one of 'lqr', 'pd'"),
         ("weights = 0.05 ", "weights = [0.05] ", r"cost\.action\.weights must have 2 entries"),
-        ("[training]", "[trainin]", r"trainin is not a known key; did you mean 'training'"),
+        ("[render]", "[trainin]\niterations = 3\n[render]", r"trainin is not a known key; did you mean 'training'"),
     ],
 )
 def test_errors_name_the_key(tmp_path, old, new, message):
@@ -208,10 +208,17 @@ def test_render(tmp_path):
     env.close()
 
 
-def test_config_reads_training_table():
+def test_config_reads_training_table(tmp_path):
+    from memgps.tasks.registry import FILE_TASK_DEFAULTS
+
     config = resolve({"task": "mujoco", "task_options": {"file": str(REACHER)}, "method": "memory"})
-    assert config.iterations == 30 and config.memory.dim == 4 and config.badmm.max_policy_weight == 1.0
-    config = resolve({"task": "mujoco", "task_options": {"file": str(REACHER)}, "iterations": 3})
+    assert config.iterations == FILE_TASK_DEFAULTS["iterations"]  # no [training] table: the task-file defaults
+    assert config.trajopt.min_step_mult == FILE_TASK_DEFAULTS["trajopt"]["min_step_mult"]
+    path = tmp_path / "reacher.toml"
+    path.write_text(REACHER.read_text() + "\n[training]\niterations = 12\nbadmm = { max_policy_weight = 1.0 }\n")
+    config = resolve({"task": "mujoco", "task_options": {"file": str(path)}, "method": "memory"})
+    assert config.iterations == 12 and config.badmm.max_policy_weight == 1.0 and config.memory.action_cost == 0.1
+    config = resolve({"task": "mujoco", "task_options": {"file": str(path)}, "iterations": 3})
     assert config.iterations == 3
 
 

@@ -6,6 +6,7 @@
     memgps sweep --task nav2d --methods memory feedforward --seeds 0-4
     memgps reproduce --quick                                     # the paper's comparison, small
     memgps plot runs/nav2d-memory-seed0                          # redraw plots
+    memgps diagnose runs/nav2d-memory-seed0                      # why a condition fails, what to try
     memgps config --task peg_sort --method memory                # the settings a run would use
     memgps tasks                                                 # what can be trained
     memgps methods                                               # how it can be trained
@@ -156,7 +157,26 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"results: {out / RESULTS_FILE}")
     if not args.no_plots:
         print(f"plots: {out / 'distance_vs_samples.png'}, {out / 'cost_vs_samples.png'}, {out / 'trajectories.png'}")
+    if not final["all_success"]:
+        _print_diagnosis(run)
     return 0
+
+
+def _print_diagnosis(run) -> None:
+    """After a run that failed a condition: why, and what to try (``memgps diagnose``).
+    The run is saved whatever happens here, so a diagnosis that fails says so and
+    the command still succeeds."""
+    from memgps.experiments.diagnose import diagnose_finished_run
+
+    try:
+        report = diagnose_finished_run(run)
+    except Exception as exc:  # noqa: BLE001
+        if os.environ.get("MEMGPS_DEBUG"):
+            raise
+        print(f"(no diagnosis: {type(exc).__name__}: {exc}; try memgps diagnose {run.folder.path})", file=sys.stderr)
+        return
+    print()
+    print(report.text(), flush=True)
 
 
 def _is_complete(out: Path, config) -> bool:
@@ -197,6 +217,20 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     for path in plot_run(args.run_dir):  # errors (a damaged results.json, no iteration) name the file
         print(path)
+    return 0
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    from memgps.experiments.diagnose import diagnose
+
+    report = diagnose(args.run_dir)  # a bad folder is a one-line error naming it (rc 2)
+    print(report.text())
+    if args.json:
+        from memgps.core.state import write_atomic
+        from memgps.experiments.run_folder import strict_json
+
+        write_atomic(args.json, strict_json(report.to_dict()))
+        print(f"report: {args.json}")
     return 0
 
 
@@ -402,6 +436,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", default=None, metavar="OUT", help="write the report (rates, interval, distances, coordinates) to OUT")
     ev.add_argument("--plot", default=None, metavar="PNG", help="the picture of success over the condition space (default RUN/generalization.png)")
     ev.set_defaults(func=cmd_evaluate)
+
+    diag = sub.add_parser("diagnose", help="why a run fails a condition (teachers, imitation, memory, task) and what to try")
+    diag.add_argument("run_dir")
+    diag.add_argument("--json", default=None, metavar="OUT", help="also write the diagnosis (findings, numbers, suggestions) to OUT")
+    diag.set_defaults(func=cmd_diagnose)
 
     plot = sub.add_parser("plot", help="redraw the plots of a run folder")
     plot.add_argument("run_dir")

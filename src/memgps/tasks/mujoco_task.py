@@ -341,14 +341,21 @@ class TeacherSpec:
         kind: ``"lqr"`` (:func:`~memgps.core.initialization.init_lqr` holding
             ``x_0``) or ``"pd"`` (:func:`~memgps.core.initialization.init_pd`).
         init_var: their exploration variance (at most).
-        gains: lqr: guessed action-to-acceleration gains, per actuator or one number.
+        gains: lqr: the action-to-acceleration gains the initial teachers
+            assume, per actuator or one number; ``"model"`` (the default)
+            measures them from the model at each condition's ``x_0``:
+            actuator ``i``'s gear over the joint-space inertia ``M_ii``
+            (damping and coupling ignored). A guessed number is often off by
+            orders of magnitude (Reacher's 200 is about 10 times too large
+            for Pusher's wrist and 200 times for its shoulder), and then the
+            first teachers either barely move or overshoot.
         stiffness, stiffness_vel, final_weight: lqr's cost weights.
         pos_gains, vel_gains_mult: pd's gains.
     """
 
     kind: Literal["lqr", "pd"] = "lqr"
     init_var: float = 1.0
-    gains: float | Vector = 1.0
+    gains: float | Vector | Literal["model"] = "model"
     stiffness: float = 1.0
     stiffness_vel: float = 0.5
     final_weight: float = 1.0
@@ -660,7 +667,7 @@ class MujocoTask(Task):
         self._build_cost()
         self._build_metric()
         self.initial_action_var = spec.teacher.init_var
-        if spec.teacher.kind == "lqr":
+        if spec.teacher.kind == "lqr" and spec.teacher.gains != "model":
             self._check_length("teacher.gains", spec.teacher.gains, self.action_dim)
 
     # ------------------------------------------------------------ checks
@@ -964,9 +971,31 @@ class MujocoTask(Task):
         if te.kind == "lqr":
             return init_lqr(x0, self.action_dim, self.horizon, self.dt, init_var=te.init_var, stiffness=te.stiffness,
                             stiffness_vel=te.stiffness_vel, final_weight=te.final_weight,
-                            init_gains=self._check_length("teacher.gains", te.gains, self.action_dim))
+                            init_gains=self.teacher_gains(condition))
         return init_pd(x0, self.action_dim, self.horizon, init_var=te.init_var, pos_gains=te.pos_gains,
                        vel_gains_mult=te.vel_gains_mult)
+
+    def teacher_gains(self, condition: int) -> np.ndarray:
+        """``(dU,)``: the action-to-acceleration gains the initial teachers assume
+        (``teacher.gains``; ``"model"``: gear over ``M_ii`` at ``x_0``)."""
+        gains = self.spec.teacher.gains
+        if gains != "model":
+            return self._check_length("teacher.gains", gains, self.action_dim)
+        return self.model_gains(condition)
+
+    def model_gains(self, condition: int) -> np.ndarray:
+        """``(dU,)``: each actuator's gear over its joint's inertia ``M_ii`` at
+        condition ``condition``'s start: the joint's acceleration per unit of
+        action, damping and coupling to the other joints ignored."""
+        self._check_condition(condition)
+        model = self.models[condition if self._per_condition else 0]
+        data = mujoco.MjData(model)
+        data.qpos[:] = self.initial_qpos[condition]
+        mujoco.mj_forward(model, data)
+        inertia = np.zeros((model.nv, model.nv))
+        mujoco.mj_fullM(model, data, inertia)
+        dof = model.jnt_dofadr[model.actuator_trnid[:, 0]]
+        return model.actuator_gear[:, 0] / inertia[dof, dof]
 
     def condition_names(self) -> list[str]:
         return list(self._condition_names)

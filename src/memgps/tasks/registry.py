@@ -213,6 +213,41 @@ network, and memory writes explored with variance 1e-3, not 0.1: the
 teachers' write noise stays near its initial level for the whole run, and at
 0.1 it drowned the cue's code (docs/robustness.md, docs/tasks/cubby.md)."""
 
+FILE_TASK_DEFAULTS = {
+    "iterations": 30,
+    "trajopt": {"kl_step": 1.0, "min_step_mult": 0.5},
+    "memory": {"dim": 4, "action_cost": 0.1, "initial_action_var": 0.01},
+    "badmm": {"max_policy_weight": 0.1},
+    "policy": {"hidden_sizes": [40, 40]},
+}
+"""The settings of every task file without a ``[training]`` table: one set,
+chosen on the tuning seeds 0-4 of five task files on five models (a 7-joint
+Pusher arm, a puck on two slides, a 3-link arm through slots in a wall, a
+2-link arm under gravity, the Reacher; docs/tasks/mujoco_task.md, "Settings
+that transfer"), none tuned for one file. Against the library defaults:
+
+* ``trajopt.min_step_mult`` 0.5 (0.01): BADMM's step rule judges a teacher's
+  step on its cost *plus* its KL to the policy, and while the policy still
+  changes a lot that sum rarely improves as predicted, so the step
+  multiplier fell to its floor and froze teachers short of the goal (the
+  Pusher's lowest point: 0.18 m away for 20 iterations). A floor of 0.5 keeps
+  them moving; ``kl_step`` 1.0 (0.2) lets them reach in 30 iterations.
+* ``memory.initial_action_var`` 0.01 (0.1) and ``memory.action_cost`` 0.1
+  (1e-3): small, cheap-to-hold memory writes; with the library's values the
+  policy's memory drifted away from the teachers' on its own rollout (memory
+  gap 2-9 against 0.1-0.3 on the solved conditions).
+* ``badmm.max_policy_weight`` 0.1 (0.3): a looser hold of the teachers to
+  the policy; at 0.3 the Pusher's teachers stopped short of its lowest point
+  and the slot arm's policy merged two slots (stable runs on seeds 0-9 of
+  those two files: 8 of 20 at 0.3, 13 at 0.1, 14 at 0.03, but 0.03 lost
+  runs on the other three files: 19 of 30 against 25 at 0.1).
+* 30 iterations (15): the teachers of the 7-joint arm need 10-15 iterations
+  to reach; the policy then needs the rest to settle.
+
+Measured on the tuning seeds: 2 of 15 runs stable with the library's values
+on the three hardest files, 10 of 15 with these but ``max_policy_weight``;
+38 of 50 with all of them on seeds 0-9 of the five files."""
+
 for _entry in (
     TaskEntry(
         name="pointmass",
@@ -297,7 +332,7 @@ for _entry in (
         env_id="memgps/MujocoTask-v0",
         description="a MuJoCo memory task declared in a TOML file (memgps train --task-file FILE)",
         reproduce=False,
-        defaults={"iterations": 15, "policy": {"hidden_sizes": [40, 40]}},
+        defaults=FILE_TASK_DEFAULTS,
         options_defaults="memgps.tasks.task_file:training_defaults",
         distribution="memgps.tasks.task_file:distribution",
     ),

@@ -1,0 +1,81 @@
+"""The task-file suite (``memgps.experiments.task_suite``, issue 25): every
+file of ``examples/task_suite/`` and the Reacher cue task, trained with the
+task-file defaults (no ``[training]`` table), memory and the feedforward
+control, on seeds 100-104 (``--split eval``, the default) or 0-4
+(``--split tune``, where settings may be chosen).
+
+Usage::
+
+    python benchmarks/task_suite.py --json OUT.json [--tasks pusher_reach puck_goals ...]
+        [--split eval|tune] [--seeds 105-109] [--methods memory feedforward] [--workers 2] [--backend local|ray]
+        [--runs DIR] [--markdown docs/results.md]
+    python benchmarks/task_suite.py --json OUT.json --from-json --markdown docs/results.md
+
+The JSON holds per case (``FILE/METHOD``) the all-success and stable rates
+and per run the conditions succeeding at every iteration; run folders go to
+``--runs`` and are reused when complete, so an interrupted benchmark resumes.
+``--markdown`` rewrites the generated block of docs/results.md (between its
+``task-suite:begin`` and ``task-suite:end`` markers).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+from memgps.experiments.robustness import write_results_section
+from memgps.experiments.runner import environment
+from memgps.experiments.task_suite import (
+    CHECKING, METHODS, SECTION_BEGIN, SECTION_END, SPLITS, SUITE, render_markdown, run_task_suite, verdict,
+)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", required=True, help="output file (input with --from-json)")
+    parser.add_argument("--from-json", action="store_true", help="do not run: read --json and only print/render it")
+    parser.add_argument("--markdown", help="write the report into the generated block of this file (docs/results.md)")
+    parser.add_argument("--tasks", nargs="+", choices=[*SUITE, *CHECKING], default=None)
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument("--split", choices=sorted(SPLITS), default="eval")
+    parser.add_argument("--seeds", help="override the split's seeds, e.g. 105-109 (memgps sweep syntax)")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--backend", choices=["local", "ray"], default="local")
+    parser.add_argument("--runs", default="runs/task_suite", help="folder of the run folders")
+    args = parser.parse_args()
+    if args.from_json:
+        with open(args.json) as f:
+            report = json.load(f)
+    else:
+        from memgps.experiments.sweep import parse_seeds
+
+        seeds = parse_seeds(args.seeds) if args.seeds else list(SPLITS[args.split])
+        start = time.perf_counter()
+        cases = run_task_suite(args.tasks, args.split, args.runs, args.methods, workers=args.workers,
+                               backend=args.backend, seeds=seeds)
+        report = {
+            "split": args.split,
+            "seeds": f"{min(seeds)}-{max(seeds)}" if seeds == list(range(min(seeds), max(seeds) + 1)) else seeds,
+            "workers": args.workers,
+            "backend": args.backend,
+            "machine": platform.platform(),
+            "environment": environment(),
+            "wall_s": round(time.perf_counter() - start, 1),
+            "cases": cases,
+        }
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+    if args.markdown:
+        write_results_section(args.markdown, render_markdown(report), SECTION_BEGIN, SECTION_END, "task-suite")
+    for case, summary in report["cases"].items():
+        met = "met" if verdict(case, summary) else "NOT MET"
+        print(f"{case:28s} all_success {summary['all_success_rate']:.2f}  stable {summary['stable_rate']:.2f}  "
+              f"bar {met if report['split'] == 'eval' else '-'}")
+        for run in summary["per_run"]:
+            print(f"    seed {run['seed']:4d} " + "".join(map(str, run["success_per_iteration"])))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,273 @@
+"""Issue 25, items 3-4: ``memgps diagnose RUN`` says per condition why a run
+fails (the teachers, the policy's imitation, its memory, the task itself)
+and what to try; ``memgps train`` prints the same when a condition fails.
+
+The runs here are a puck on two slides (docs/architecture.md's task file,
+20 steps), trained for a few iterations, mostly by trajectory optimization
+alone: the teachers are what most findings are about, and they train in a
+fraction of a second."""
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_validation import one_line_error
+
+from memgps.experiments.cli import main as cli_main
+from memgps.experiments.diagnose import diagnose, model_gains
+
+EXAMPLES = Path(__file__).parent.parent / "examples"
+
+PUCK = '''name = "{name}"
+
+[model]
+xml = """
+<mujoco model="puck">
+  <option timestep="0.02" gravity="0 0 0"/>
+  <worldbody>
+    <body name="puck">
+      <joint name="x" type="slide" axis="1 0 0" damping="1"/>
+      <joint name="y" type="slide" axis="0 1 0" damping="1"/>
+      <geom type="sphere" size="0.03" mass="0.5"/>
+      <site name="center"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="x" ctrlrange="-2 2" ctrllimited="true"/>
+    <motor joint="y" ctrlrange="-2 2" ctrllimited="true"/>
+  </actuator>
+</mujoco>
+"""
+
+[time]
+horizon = 20
+substeps = 2
+
+[state]
+sites = ["center"]
+
+[observation]
+state = ["qpos", "qvel"]
+cue = "{cue}"
+
+[[conditions]]
+name = "east"
+cue = {east_cue}
+targets = {{ center = [{east_x}, 0.0, 0.0] }}
+
+[[conditions]]
+name = "west"
+cue = {west_cue}
+targets = {{ center = [-0.3, 0.0, 0.0] }}
+
+[[cost.points]]
+sites = ["center"]
+weights = [1.0, 1.0, 0.0]
+penalty = "{penalty}"
+l2 = 10.0
+l1 = {l1}
+
+[cost.action]
+weights = {action_weight}
+
+[metric]
+site = "center"
+threshold = 0.03
+
+[teacher]
+init_var = 0.5
+gains = 2.0
+'''
+
+
+def puck_file(folder: Path, name: str, *, cue: str = "first_step", east_cue: str = "[0.3, 0.0]",
+              west_cue: str = "[-0.3, 0.0]", east_x: float = 0.3, penalty: str = "l1l2", l1: float = 0.1,
+              action_weight: float = 0.01) -> Path:
+    path = folder / f"{name}.toml"
+    path.write_text(PUCK.format(name=name, cue=cue, east_cue=east_cue, west_cue=west_cue, east_x=east_x,
+                                penalty=penalty, l1=l1, action_weight=action_weight))
+    return path
+
+
+def train(folder: Path, task: Path, method: str, iterations: int) -> tuple[Path, str]:
+    """Train through the CLI; the run folder and what ``memgps train`` printed."""
+    out = folder / f"{task.stem}-{method}"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        rc = cli_main(["train", "--task-file", str(task), "--method", method, "--iterations", str(iterations),
+                       "--seed", "0", "--out", str(out), "--no-plots", "--no-progress"])
+    assert rc == 0, printed.getvalue()
+    return out, printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The runs several tests read: trained once."""
+    folder = tmp_path_factory.mktemp("diagnose")
+    return {
+        # East's goal is 10 m away and the motors give 2 N: no teacher gets there.
+        "far": train(folder, puck_file(folder, "far", east_x=10.0), "trajopt", 8),
+        # Both conditions show the same cue: nothing tells them apart.
+        "same": train(folder, puck_file(folder, "same", east_cue="[1.0, 0.0]", west_cue="[1.0, 0.0]"), "trajopt", 3),
+        # The cue at every step: a policy without memory sees which goal.
+        "always": train(folder, puck_file(folder, "always", cue="always"), "trajopt", 3),
+        # The cue at the first step only, an easy task: every condition succeeds.
+        "cue": train(folder, puck_file(folder, "cue"), "trajopt", 5),
+    }
+
+
+def test_unreachable_goal_the_teachers_saturate_and_still_approach(runs):
+    run, _ = runs["far"]
+    report = diagnose(run)
+    east, west = report.condition("east"), report.condition("west")
+    assert not east.success and east.teacher_reaches is False
+    assert east.causes[0] == "torque_limits", east.causes
+    assert east.measurements["saturation"] >= 0.5 and east.measurements["late_progress"] >= 0.05
+    assert east.findings[0].startswith("teachers: do not reach the goal")
+    assert "actuator limits" in east.findings[1] and "out of reach" in east.findings[1]
+    assert west.success and west.causes == () and west.teacher_reaches
+    assert report.memory is None  # trajectory optimization: no memory states
+    settings = {s.setting: s for s in report.suggestions}
+    assert settings["model.torque_limits"].value == 4.0 and settings["model.torque_limits"].in_task_file
+    assert "[model] torque_limits = 4.0" in report.text()
+
+
+def test_a_run_whose_failing_condition_stays_flat_stopped_improving(runs):
+    run, _ = runs["far"]
+    report = diagnose(run)
+    assert report.stalled is True
+    assert "stopped improving" in report.progress
+    assert not any(s.setting == "iterations" for s in report.suggestions)  # more of the same would not help
+
+
+def test_a_cue_that_is_never_shown_cannot_be_told_apart(runs):
+    report = diagnose(runs["same"][0])
+    assert report.task_kind == "indistinguishable"
+    assert "no policy can tell east and west apart" in report.text()
+    assert "cue never reaches the policy" in report.text()
+    assert report.suggestions == ()  # no run setting helps; the task must change
+
+
+def test_a_cue_shown_at_every_step_needs_no_memory(runs):
+    report = diagnose(runs["always"][0])
+    assert report.task_kind == "reactive"
+    assert "memory is not needed" in report.text() and "--method feedforward can succeed" in report.text()
+    # The same task with the cue at the first step only needs memory.
+    first_step = diagnose(runs["cue"][0])
+    assert first_step.task_kind == "memory_needed"
+    assert "only the cue at step 0 tells them apart" in first_step.task_findings[0]
+
+
+def test_train_prints_the_diagnosis_when_a_condition_fails_and_not_otherwise(runs):
+    _, failed = runs["far"]
+    assert "diagnosis of" in failed and "east  FAILS" in failed and "[model] torque_limits = 4.0" in failed
+    _, succeeded = runs["cue"]
+    assert "success 2/2" in succeeded and "diagnosis" not in succeeded
+
+
+def test_cli_diagnose_prints_each_condition_and_writes_json(runs, capsys, tmp_path):
+    run, _ = runs["far"]
+    out = tmp_path / "diagnosis.json"
+    assert cli_main(["diagnose", str(run), "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    lines = printed.splitlines()
+    assert lines[0].startswith(f"diagnosis of {run}")
+    assert any(line.startswith("east  FAILS") for line in lines)
+    assert any(line.startswith("west  succeeds") for line in lines)
+    data = json.loads(out.read_text())
+    assert [c["name"] for c in data["conditions"]] == ["east", "west"]
+    assert data["conditions"][0]["causes"][0] == "torque_limits" and data["text"] in printed
+
+
+def test_cli_diagnose_bad_run_folders_are_one_line_errors(capsys, tmp_path, runs):
+    missing = tmp_path / "nothing"
+    assert str(missing) in one_line_error(capsys, ["diagnose", str(missing)])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert f"{empty / 'results.json'} does not exist" in one_line_error(capsys, ["diagnose", str(empty)])
+    started = tmp_path / "started"  # killed during its first iteration: only config.toml
+    started.mkdir()
+    (started / "config.toml").write_text((runs["cue"][0] / "config.toml").read_text())
+    assert "has not finished its first iteration" in one_line_error(capsys, ["diagnose", str(started)])
+    stopped = tmp_path / "stopped"
+    stopped.mkdir()
+    (stopped / "results.json").write_text(json.dumps({"status": "failed", "iterations": []}))
+    err = one_line_error(capsys, ["diagnose", str(stopped)])
+    assert str(stopped) in err and "no finished iteration" in err
+    results = runs["cue"][0] / "results.json"
+    assert "give the run folder" in one_line_error(capsys, ["diagnose", str(results)])
+
+
+def test_a_costly_action_makes_the_teachers_stop_short(tmp_path):
+    # An action 200 times dearer and no l1 term: pushing to the goal costs more than stopping short.
+    task = puck_file(tmp_path, "costly", penalty="l2", l1=0.0, action_weight=2.0)
+    run, _ = train(tmp_path, task, "trajopt", 4)
+    report = diagnose(run)
+    for name in ("east", "west"):
+        c = report.condition(name)
+        assert not c.success and "cost_scale" in c.causes, c.findings
+        assert c.measurements["cost_probe"]["cost"] > c.measurements["cost_probe"]["teacher_cost"]
+    assert report.suggestions[0].setting == "cost.action.weights" and report.suggestions[0].value == 0.2
+
+
+def test_a_policy_without_memory_on_a_memory_task(tmp_path):
+    run, printed = train(tmp_path, puck_file(tmp_path, "cue"), "feedforward", 3)
+    report = diagnose(run)
+    assert report.task_kind == "memory_needed" and report.failing
+    for c in report.failing:
+        assert "no_memory" in c.causes
+    assert report.suggestions[0].setting == "method" and report.suggestions[0].value == "memory"
+    assert "--method memory" in printed  # the end of train printed it too
+
+
+def test_the_policy_findings_are_the_runs_own_diagnostics(tmp_path):
+    """A short memory run: what a failing condition's findings quote is what
+    results.json recorded, and the memory of a condition is compared with the others'."""
+    run, _ = train(tmp_path, puck_file(tmp_path, "cue"), "memory", 3)
+    report = diagnose(run)
+    last = json.loads((run / "results.json").read_text())["iterations"][-1]["diagnostics"]
+    assert report.memory.startswith(("the conditions' memories separate", "some conditions' memories merge"))
+    checked = [m for m, c in enumerate(report.conditions) if not c.success and c.teacher_reaches]
+    assert checked, "3 iterations: the teachers reach, the policy not yet (the test needs such a condition)"
+    for m in checked:
+        c = report.conditions[m]
+        assert c.measurements["imitation_error_samples"] == pytest.approx(last["imitation_error_samples"][m])
+        assert c.measurements["imitation_error_rollout"] == pytest.approx(last["imitation_error_rollout"][m])
+        assert any(f.startswith("policy:") for f in c.findings)
+        assert any(f.startswith("memory:") for f in c.findings)
+        assert c.measurements["memory_nearest"] in {"east", "west"} - {c.name}
+
+
+def test_model_gains_are_the_models_acceleration_per_unit_of_action(tmp_path):
+    from memgps.tasks.registry import build_task
+
+    task = build_task("mujoco", {"file": str(puck_file(tmp_path, "cue"))})
+    np.testing.assert_allclose(model_gains(task), [2.0, 2.0], rtol=1e-6)  # 1 / mass
+
+
+# --------------------------------------------------------------------------- #
+# Slow: full runs of the task suite
+# --------------------------------------------------------------------------- #
+@pytest.mark.slow
+@pytest.mark.parametrize("task_file", sorted((EXAMPLES / "task_suite").glob("*.toml")), ids=lambda p: p.stem)
+def test_diagnose_a_full_run_of_each_suite_task(task_file, tmp_path):
+    out = tmp_path / "run"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert cli_main(["train", "--task-file", str(task_file), "--method", "memory", "--seed", "0",
+                         "--out", str(out), "--no-plots", "--no-progress"]) == 0
+    report = diagnose(out)
+    assert report.task_kind == "memory_needed"
+    for c in report.conditions:
+        if c.success:
+            assert c.teacher_reaches and c.causes == () and c.findings == (), c
+        else:
+            assert c.findings and c.causes, c
+    if report.failing:
+        assert report.suggestions or report.checks
+        assert "diagnosis of" in printed.getvalue()
+    else:
+        assert "diagnosis" not in printed.getvalue()

@@ -1,0 +1,65 @@
+"""The task-file suite of issue 25 (memgps.experiments.task_suite)."""
+
+from __future__ import annotations
+
+import tomllib
+
+import numpy as np
+import pytest
+
+from memgps.experiments.config import resolve
+from memgps.experiments.task_suite import CHECKING, SUITE, run_task_suite, suite_files, verdict
+from memgps.tasks.registry import FILE_TASK_DEFAULTS, build_task
+
+
+@pytest.mark.parametrize("name", [*SUITE, *CHECKING])
+def test_suite_files_are_memory_tasks_with_the_file_defaults(name):
+    path = suite_files([name])[name]
+    data = tomllib.loads(path.read_text())
+    assert "training" not in data  # the defaults must transfer: no per-file settings
+    assert data["observation"]["cue"] == "first_step" and data["time"]["first_action"] == "zero"
+    task = build_task("mujoco", {"file": str(path)})
+    assert 3 <= task.num_conditions <= 6
+    assert len({tuple(c) for c in task.cues}) == task.num_conditions  # the cue tells every condition apart
+    config = resolve({"task": "mujoco", "task_options": {"file": str(path)}, "method": "memory"})
+    assert config.iterations == FILE_TASK_DEFAULTS["iterations"]
+    assert config.trajopt.min_step_mult == FILE_TASK_DEFAULTS["trajopt"]["min_step_mult"]
+    assert config.memory.initial_action_var == FILE_TASK_DEFAULTS["memory"]["initial_action_var"]
+
+
+def test_model_gains_are_gear_over_inertia():
+    """teacher.gains = "model" (the default): the joint's acceleration per
+    unit of action, checked against MuJoCo's own response to a small control."""
+    import mujoco
+
+    task = build_task("mujoco", {"file": str(SUITE["arm2_gravity"])})
+    model = task.model
+    data = mujoco.MjData(model)
+    data.qpos[:] = task.initial_qpos[0]
+    mujoco.mj_forward(model, data)
+    rest = data.qacc.copy()
+    for i in range(task.action_dim):
+        data.ctrl[:] = 0.0
+        data.ctrl[i] = 1e-3
+        mujoco.mj_forward(model, data)
+        dof = model.jnt_dofadr[model.actuator_trnid[i, 0]]
+        full = (data.qacc[dof] - rest[dof]) / 1e-3  # with the coupling to the other joint
+        # gear / M_ii ignores the coupling, so it is within the diagonal of M^-1's range
+        assert 0.2 * full < task.teacher_gains(0)[i] <= full * (1 + 1e-6)
+    np.testing.assert_allclose(task.teacher_gains(0), task.model_gains(0))
+
+
+def test_verdicts():
+    memory = {"stable_rate": 0.8, "all_success_rate": 1.0, "per_run": []}
+    assert verdict("x/memory", memory) and not verdict("x/memory", {**memory, "stable_rate": 0.6})
+    assert verdict("x/feedforward", {"stable_rate": 0.0, "all_success_rate": 0.0, "per_run": [{"stable": False}]})
+    assert not verdict("x/feedforward", {"stable_rate": 0.0, "all_success_rate": 0.2, "per_run": [{"stable": False}]})
+
+
+@pytest.mark.slow
+def test_task_suite_meets_issue_25s_bar(tmp_path):
+    """Every suite file, without a [training] table: memory stable on at
+    least 4 of seeds 100-104, feedforward failing a condition on each."""
+    cases = run_task_suite(list(SUITE), "eval", tmp_path, progress=False)
+    failed = {case: summary["stable_rate"] for case, summary in cases.items() if not verdict(case, summary)}
+    assert not failed, failed
