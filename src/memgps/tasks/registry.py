@@ -214,7 +214,7 @@ teachers' write noise stays near its initial level for the whole run, and at
 0.1 it drowned the cue's code (docs/robustness.md, docs/tasks/cubby.md)."""
 
 FILE_TASK_DEFAULTS = {
-    "iterations": 30,
+    "iterations": 45,
     "trajopt": {"kl_step": 1.0, "min_step_mult": 0.5},
     "memory": {"dim": 4, "action_cost": 0.1, "initial_action_var": 0.01},
     "badmm": {"max_policy_weight": 0.1},
@@ -241,12 +241,13 @@ that transfer"), none tuned for one file. Against the library defaults:
   and the slot arm's policy merged two slots (stable runs on seeds 0-9 of
   those two files: 8 of 20 at 0.3, 13 at 0.1, 14 at 0.03, but 0.03 lost
   runs on the other three files: 19 of 30 against 25 at 0.1).
-* 30 iterations (15): the teachers of the 7-joint arm need 10-15 iterations
-  to reach; the policy then needs the rest to settle.
+* 45 iterations (15): the teachers of the 7-joint arm need 10-15 iterations
+  to reach its easy points and were still closing in on the hardest at 30.
 
 Measured on the tuning seeds: 2 of 15 runs stable with the library's values
-on the three hardest files, 10 of 15 with these but ``max_policy_weight``;
-38 of 50 with all of them on seeds 0-9 of the five files."""
+on the three hardest files, 10 of 15 with these but ``max_policy_weight``
+and at 30 iterations; on seeds 0-9 of the five files, 38 of 50 at 30
+iterations, 42 of 50 at 45 (``kl_step`` 2 instead: 35)."""
 
 for _entry in (
     TaskEntry(
