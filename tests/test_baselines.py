@@ -12,6 +12,7 @@ from conftest import interrupted_then_resumed, numbers
 import memgps
 from memgps.algorithms import local_models
 from memgps.algorithms.rwr import ess_temperature
+from memgps.errors import ConfigError
 from memgps.experiments import runner
 from memgps.experiments.cli import main as cli_main
 from memgps.experiments.config import resolve
@@ -225,23 +226,38 @@ def test_reproduce_on_a_tiny_setting(tmp_path, toml_file, capsys):
     assert (out / "nav2d" / "memory-seed0" / "policy.npz").is_file()
     capsys.readouterr()
     assert cli_main(args) == 0  # every run is complete: reused, nothing trains
+    # a later invocation with another method adds its runs; the report covers both
+    assert cli_main(args[:args.index("--methods")] + ["--methods", "rwr-5"] + args[args.index("--workers"):]) == 0
     assert cli_main(["reproduce", "--out", str(out), "--report-only"]) == 0
+    assert list(json.loads((out / "summary.json").read_text())["tasks"]["nav2d"]) == ["memory", "rwr-5", "rwr-25"]
     assert "| rwr-25 |" in capsys.readouterr().out
     assert cli_main(["reproduce", "--tasks", "nav3d", "--out", str(out)]) == 2
     assert cli_main(["reproduce", "--methods", "gru", "--out", str(out)]) == 2
 
 
-def test_a_second_reproduction_in_the_same_folder_adds_its_tasks(tmp_path):
-    from memgps.experiments.reproduce import MANIFEST_FILE, _tasks_already_in
+def test_every_invocation_in_a_folder_adds_its_runs_to_the_report(tmp_path):
+    from memgps.experiments.reproduce import MANIFEST_FILE, add_request, asked_runs, read_runs
 
-    methods = [{"label": "memory", "method": "memory", "overrides": {}}]
-    (tmp_path / MANIFEST_FILE).write_text(json.dumps({"tasks": ["nav2d", "peg_sort"], "methods": methods, "seeds": [0, 1]}))
-    assert _tasks_already_in(tmp_path, {"tasks": ["cubby"], "methods": methods, "seeds": [0, 1]}) == ["nav2d", "peg_sort"]
-    # other seeds or methods: a new reproduction, the earlier tasks are not claimed
-    assert _tasks_already_in(tmp_path, {"tasks": ["cubby"], "methods": methods, "seeds": [0]}) == []
-    assert _tasks_already_in(tmp_path, {"tasks": ["cubby"], "methods": [], "seeds": [0, 1]}) == []
+    memory = {"label": "memory", "method": "memory", "overrides": {}}
+    hybrid = {"label": "hybrid", "method": "hybrid", "overrides": {}}
+    # a folder written before requests accumulated: one request, read as such
+    first = {"tasks": ["nav2d", "peg_sort"], "methods": [memory], "seeds": [0, 1]}
+    manifest = add_request(first, {"tasks": ["cubby"], "methods": [memory], "seeds": [0, 1]})
+    manifest = add_request(manifest, {"tasks": ["nav2d"], "methods": [hybrid], "seeds": [0]})
+    manifest = add_request(manifest, {"tasks": ["nav2d"], "methods": [memory], "seeds": [2]})
+    assert add_request(manifest, {"tasks": ["nav2d"], "methods": [hybrid], "seeds": [0]}) == manifest  # once
+    assert [(t, m["label"], s) for t, m, s in asked_runs(manifest)] == [
+        ("nav2d", "memory", 0), ("nav2d", "memory", 1), ("nav2d", "memory", 2), ("nav2d", "hybrid", 0),
+        ("peg_sort", "memory", 0), ("peg_sort", "memory", 1), ("cubby", "memory", 0), ("cubby", "memory", 1)]
+    # a label that meant other settings would share its run folders: refused, naming it
+    with pytest.raises(ConfigError, match="'memory' was run in this folder as"):
+        add_request(manifest, {"tasks": ["nav2d"], "seeds": [0],
+                               "methods": [{"label": "memory", "method": "memory", "overrides": {"iterations": 3}}]})
+    with pytest.raises(ConfigError, match="expected a 'requests' list"):
+        asked_runs({"tasks": ["nav2d"]})
     (tmp_path / MANIFEST_FILE).write_text("{damaged")
-    assert _tasks_already_in(tmp_path, {"tasks": ["cubby"], "methods": methods, "seeds": [0, 1]}) == []
+    with pytest.raises(ConfigError, match="is not JSON"):
+        read_runs(tmp_path)
 
 
 def test_run_folders_from_before_the_new_settings_still_load_and_resume(tmp_path, monkeypatch):

@@ -16,8 +16,11 @@ draws and writes, from the run folders' files only,
   success rate over seeds and the median final distance, with the samples
   used and the wall time.
 
-``DIR/reproduction.json`` records what was asked (tasks, methods, seeds);
-:func:`report` redraws everything from the folder. Every summary lists the
+``DIR/reproduction.json`` records what each invocation asked (its tasks,
+methods and seeds, one request each); the report covers every run any of
+them asked for, so a folder can be filled in parts (``--tasks cubby`` after
+``--tasks nav2d``, ``--methods hybrid`` after the others, more seeds), and
+:func:`report` (``--report-only``) redraws all of it from the folder. Every summary lists the
 runs that were asked for but are not complete (``missing_runs``: not
 started, interrupted, failed, or killed while running), so that a report of
 an interrupted reproduction says what it leaves out.
@@ -136,13 +139,12 @@ def run_reproduction(
     out.mkdir(parents=True, exist_ok=True)
     with lock_folder(out, "reproduction folder"):
         jobs = reproduction_jobs(tasks, variants, seeds, out, overrides, config_file)
-        manifest = {
+        request = {
             "tasks": list(tasks),
             "methods": [{"label": v.label, "method": v.method, "overrides": dict(v.overrides)} for v in variants],
             "seeds": seeds,
         }
-        earlier = _tasks_already_in(out, manifest)
-        manifest["tasks"] = earlier + [t for t in manifest["tasks"] if t not in earlier]
+        manifest = add_request(_earlier_manifest(out), request)
         (out / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1))
         rows = run_jobs(jobs, workers=workers, backend=backend, progress=progress)
         failed = [{"run_dir": r["run_dir"], "status": r["status"], "error": r.get("error")}
@@ -166,19 +168,81 @@ def _unique_variants(variants: Sequence[Variant]) -> list[Variant]:
     return list(by_label.values())
 
 
-def _tasks_already_in(out: Path, manifest: dict[str, Any]) -> list[str]:
-    """The tasks of the folder's earlier reproduction if it had the same
-    methods and seeds: a second call with other ``tasks`` adds them to the
-    folder (its report covers all), rather than hiding the earlier ones."""
+def _earlier_manifest(out: Path) -> dict[str, Any]:
+    """The folder's ``reproduction.json`` (no requests if there is none). One
+    that cannot be read is said on stderr and replaced by this invocation's."""
     path = out / MANIFEST_FILE
     if not path.is_file():
-        return []
+        return {"requests": []}
     try:
-        old = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return []
-    same = isinstance(old, dict) and old.get("methods") == manifest["methods"] and old.get("seeds") == manifest["seeds"]
-    return [t for t in old.get("tasks", []) if isinstance(t, str)] if same else []
+        manifest = json.loads(path.read_text())
+        requests_of(manifest)
+    except (OSError, ValueError, ConfigError) as exc:
+        print(f"memgps reproduce: {path} could not be read ({exc}); it now records this invocation only, "
+              "and the report leaves out the runs only earlier invocations asked for", file=sys.stderr)
+        return {"requests": []}
+    return manifest
+
+
+def requests_of(manifest: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The requests of a manifest: ``{"requests": [...]}``, or the single
+    request (``tasks``, ``methods``, ``seeds``) that folders written before
+    requests accumulated hold.
+
+    Raises:
+        ConfigError: it is neither.
+    """
+    if isinstance(manifest, Mapping) and isinstance(manifest.get("requests"), list):
+        requests = manifest["requests"]
+    elif isinstance(manifest, Mapping) and all(k in manifest for k in ("tasks", "methods", "seeds")):
+        requests = [manifest]
+    else:
+        raise ConfigError(f"{MANIFEST_FILE}: expected a 'requests' list (or 'tasks', 'methods' and 'seeds')")
+    for request in requests:
+        if not (isinstance(request, Mapping) and all(isinstance(request.get(k), list)
+                                                     for k in ("tasks", "methods", "seeds"))):
+            raise ConfigError(f"{MANIFEST_FILE}: every request needs 'tasks', 'methods' and 'seeds' lists")
+    return [{"tasks": list(r["tasks"]), "methods": list(r["methods"]), "seeds": list(r["seeds"])} for r in requests]
+
+
+def add_request(manifest: Mapping[str, Any], request: dict[str, Any]) -> dict[str, Any]:
+    """``manifest`` with ``request`` appended (once: an identical one is not
+    added again).
+
+    Raises:
+        ConfigError: a method label of ``request`` names another method or
+            other settings in an earlier request: both would train into the
+            same run folders.
+    """
+    requests = requests_of(manifest)
+    defined = {m["label"]: m for r in requests for m in r["methods"]}
+    for method in request["methods"]:
+        earlier = defined.get(method["label"])
+        if earlier is not None and earlier != method:
+            raise ConfigError(
+                f"methods: {method['label']!r} was run in this folder as {earlier}, now asked as {method}; "
+                "expected the same method and settings (or another --out folder)")
+    if request not in requests:
+        requests.append(request)
+    return {"requests": requests}
+
+
+def asked_runs(manifest: Mapping[str, Any]) -> list[tuple[str, dict[str, Any], int]]:
+    """``(task, method entry, seed)`` of every run any request of the
+    manifest asks for, each once: by task (in the order tasks were first
+    asked), method (the paper's order, then other labels as first asked) and
+    seed."""
+    requests = requests_of(manifest)
+    tasks = list(dict.fromkeys(t for r in requests for t in r["tasks"]))
+    paper_order = [v.label for v in PAPER_VARIANTS]
+    methods = sorted({m["label"]: m for r in requests for m in r["methods"]}.values(),
+                     key=lambda m: paper_order.index(m["label"]) if m["label"] in paper_order else len(paper_order))
+    runs = []
+    for task in tasks:
+        for method in methods:
+            seeds = {int(s) for r in requests if task in r["tasks"] and method in r["methods"] for s in r["seeds"]}
+            runs += [(task, method, seed) for seed in sorted(seeds)]
+    return runs
 
 
 # --------------------------------------------------------------------------- #
@@ -212,16 +276,21 @@ def read_runs(out_dir: str | Path) -> tuple[dict, dict[str, list[MethodRuns]]]:
     from memgps.experiments.runner import load_results
 
     out = Path(out_dir)
-    manifest = json.loads(_manifest_path(out).read_text())
+    try:
+        manifest = json.loads(_manifest_path(out).read_text())
+    except ValueError as exc:
+        raise ConfigError(f"{out / MANIFEST_FILE} is not JSON ({exc})") from None
     by_task: dict[str, list[MethodRuns]] = {}
-    for task in manifest["tasks"]:
+    dirs: dict[str, dict[str, list[Path]]] = {}
+    for task, entry, seed in asked_runs(manifest):
+        dirs.setdefault(task, {}).setdefault(entry["label"], []).append(out / task / f"{entry['label']}-seed{seed}")
+    for task, by_label in dirs.items():
         methods = []
-        for entry in manifest["methods"]:
-            dirs = [out / task / f"{entry['label']}-seed{seed}" for seed in manifest["seeds"]]
-            found = [(d, load_results(d)) for d in dirs if (d / "results.json").is_file()]
+        for label, run_dirs in by_label.items():
+            found = [(d, load_results(d)) for d in run_dirs if (d / "results.json").is_file()]
             found = [(d, r) for d, r in found if r["iterations"]]
             if found:
-                methods.append(MethodRuns(entry["label"], [d for d, _ in found], [r for _, r in found]))
+                methods.append(MethodRuns(label, [d for d, _ in found], [r for _, r in found]))
         by_task[task] = methods
     return manifest, by_task
 
@@ -251,30 +320,28 @@ def missing_runs(out_dir: str | Path, manifest: dict, known: Sequence[dict] = ()
     out = Path(out_dir)
     told = {str(r["run_dir"]): r for r in known}
     missing = []
-    for task in manifest["tasks"]:
-        for entry in manifest["methods"]:
-            for seed in manifest["seeds"]:
-                run_dir = out / task / f"{entry['label']}-seed{seed}"
-                status, error, iterations = "not started", None, 0
-                if (run_dir / "results.json").is_file():
-                    try:
-                        results = load_results(run_dir)
-                    except RunFolderError as exc:
-                        status, error = "unreadable", str(exc)
-                    else:
-                        status, error = results.get("status"), results.get("error")
-                        iterations = len(results["iterations"])
-                if status == "complete":
-                    continue
-                if status == "not started" and str(run_dir) in told:
-                    status, error = told[str(run_dir)]["status"], told[str(run_dir)].get("error")
-                try:
-                    expected = load_run_config(run_dir).iterations
-                except (ConfigError, RunFolderError, OSError):
-                    expected = None
-                missing.append({"run_dir": str(run_dir), "task": task, "method": entry["label"], "seed": seed,
-                                "status": status, "iterations": iterations, "expected_iterations": expected,
-                                "error": error})
+    for task, entry, seed in asked_runs(manifest):
+        run_dir = out / task / f"{entry['label']}-seed{seed}"
+        status, error, iterations = "not started", None, 0
+        if (run_dir / "results.json").is_file():
+            try:
+                results = load_results(run_dir)
+            except RunFolderError as exc:
+                status, error = "unreadable", str(exc)
+            else:
+                status, error = results.get("status"), results.get("error")
+                iterations = len(results["iterations"])
+        if status == "complete":
+            continue
+        if status == "not started" and str(run_dir) in told:
+            status, error = told[str(run_dir)]["status"], told[str(run_dir)].get("error")
+        try:
+            expected = load_run_config(run_dir).iterations
+        except (ConfigError, RunFolderError, OSError):
+            expected = None
+        missing.append({"run_dir": str(run_dir), "task": task, "method": entry["label"], "seed": seed,
+                        "status": status, "iterations": iterations, "expected_iterations": expected,
+                        "error": error})
     return missing
 
 
@@ -302,7 +369,7 @@ def summarize(manifest: dict, by_task: dict[str, list[MethodRuns]]) -> dict[str,
                 "median_wall_s": float(np.median([r.get("wall_s") or 0.0 for r in runs.results])),
             }
         tasks[task] = entries
-    return {"seeds": manifest["seeds"], "tasks": tasks}
+    return {"seeds": sorted({seed for _, _, seed in asked_runs(manifest)}), "tasks": tasks}
 
 
 def format_summary(summary: dict) -> str:
@@ -391,7 +458,7 @@ def _write_report(out: Path, failed: list[dict] | None, *, notify: bool = True) 
     missing = missing_runs(out, manifest, failed or ())
     if failed is None:
         failed = [{"run_dir": r["run_dir"], "status": r["status"], "error": r["error"]} for r in missing]
-    expected = len(manifest["tasks"]) * len(manifest["methods"]) * len(manifest["seeds"])
+    expected = len(asked_runs(manifest))
     summary = {**summarize(manifest, by_task), "failed_runs": list(failed), "expected_runs": expected,
                "missing_runs": missing}
     from memgps.experiments.run_folder import strict_json
