@@ -68,7 +68,7 @@ ENVS = {
     "peg_sort": EnvCase("memgps/PegSort-v0", budget=3000, eval_every=100, memgps_args=("--task", "peg_sort")),
     "reacher_cue": EnvCase(
         "memgps/MujocoTask-v0",
-        kwargs={"task_file": REACHER_FILE},
+        kwargs={"file": REACHER_FILE},
         budget=6000,
         eval_every=200,
         memgps_args=("--task-file", REACHER_FILE),

@@ -271,3 +271,12 @@ def test_diagnose_a_full_run_of_each_suite_task(task_file, tmp_path):
         assert "diagnosis of" in printed.getvalue()
     else:
         assert "diagnosis" not in printed.getvalue()
+
+
+def test_suggested_commands_name_the_task_file_as_typed_here(tmp_path, monkeypatch):
+    from memgps.experiments.diagnose import shown_path
+
+    (tmp_path / "tasks").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert shown_path(str(tmp_path / "tasks" / "my_task.toml")) == "tasks/my_task.toml"
+    assert shown_path("/elsewhere/my_task.toml") == "/elsewhere/my_task.toml"  # outside the working folder

@@ -349,3 +349,20 @@ def test_a_policy_in_an_env_that_is_not_a_memgps_env():
     with pytest.raises(ValueError, match="env 'CartPole-v1' is not a memgps env.*memgps/Nav2D-v0"):
         rollout_policy_in_env(_policy("nav2d", 3), env, condition=0)
 
+
+
+
+
+def test_a_task_file_policy_in_the_env_of_another_task_file(tmp_path):
+    reacher = Path(__file__).resolve().parents[1] / "examples" / "reacher_cue.toml"
+    renamed = tmp_path / "other.toml"
+    renamed.write_text(reacher.read_text().replace('name = "reacher_cue"', 'name = "other_reach"', 1))
+    env = gym.make("memgps/MujocoTask-v0", file=str(reacher))
+    task = env.unwrapped.task
+    layout = MemoryLayout(task.state_dim, task.obs_dim, task.action_dim, 0)
+    policy = TrainedPolicy(_ZeroNetwork(layout), layout, "mujoco", "reacher_cue")
+    assert np.isfinite(rollout_policy_in_env(policy, env, condition=0).distance)
+    other = gym.make("memgps/MujocoTask-v0", file=str(renamed))  # the same shapes, another task
+    with pytest.raises(ValueError, match="runs the task file 'other_reach', but this policy was trained on "
+                                         "the task file 'reacher_cue'"):
+        rollout_policy_in_env(policy, other, condition=0)

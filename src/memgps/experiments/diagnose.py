@@ -439,8 +439,18 @@ def _task_source(config, results: dict) -> str | None:
         return None
     recorded = results.get("task_file")
     if isinstance(recorded, dict) and recorded.get("source"):
-        return recorded["source"]
-    return config.task_options.get("file")
+        return shown_path(recorded["source"])
+    file = config.task_options.get("file")
+    return shown_path(file) if file else None
+
+
+def shown_path(path: str) -> str:
+    """``path`` as a user would type it here: relative to the working folder
+    when it lies inside it (runs record task files with absolute paths)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except (ValueError, OSError):
+        return str(path)
 
 
 def _rebuild(path: Path, config):

@@ -43,13 +43,16 @@ class TrainedPolicy:
             output ``[u; a]``; the stepping protocol of
             :mod:`memgps.policies.base`).
         layout: the memory layout of the task it was trained on.
-        task_name: registry name of that task.
+        task_name: registry name of that task (``"mujoco"`` for a task file).
+        task_file_name: for a task file, the ``name`` it declares (the env it
+            runs in must be built from a file of that name); else None.
     """
 
-    def __init__(self, network, layout: MemoryLayout, task_name: str):
+    def __init__(self, network, layout: MemoryLayout, task_name: str, task_file_name: str | None = None):
         self.network = network
         self.layout = layout
         self.task_name = task_name
+        self.task_file_name = task_file_name
         self.memory = np.zeros(layout.memory_dim)
         self.hidden = network.initial_state(1)
 
@@ -92,7 +95,7 @@ def check_env_for_policy(policy: TrainedPolicy, env) -> None:
     another package has no ``info["state"]`` or metric, and one of another
     task with the same shapes would run without a word. ``ValueError`` otherwise."""
     from memgps.tasks.env import TaskEnv
-    from memgps.tasks.registry import TASKS
+    from memgps.tasks.registry import FILE_TASK, TASKS
 
     inner = getattr(env, "unwrapped", env)
     spec = getattr(env, "spec", None)
@@ -103,11 +106,16 @@ def check_env_for_policy(policy: TrainedPolicy, env) -> None:
         raise ValueError(f"env {label!r} is not a memgps env (its info has no state or task metric); "
                          f"this policy runs in {wanted}")
     env_task = getattr(inner, "registered_task", None)
-    if env_task is None and getattr(inner.task, "name", None) in TASKS and trained_on != "mujoco":
+    if env_task is None and getattr(inner.task, "name", None) in TASKS and trained_on != FILE_TASK:
         env_task = inner.task.name  # a TaskEnv made directly from a registered task
     if trained_on is not None and env_task is not None and env_task != trained_on:
         raise ValueError(f"env {label!r} runs task {env_task!r}, but this policy was trained on task "
                          f"{trained_on!r}: roll it out in {wanted}")
+    file_name = getattr(policy, "task_file_name", None)
+    env_file_name = getattr(inner.task, "name", None)
+    if file_name is not None and env_task == FILE_TASK and env_file_name != file_name:
+        raise ValueError(f"env {label!r} runs the task file {env_file_name!r}, but this policy was trained on "
+                         f"the task file {file_name!r}: make the env from that file (gym.make({wanted}, file=...))")
 
 
 @dataclass(frozen=True)
