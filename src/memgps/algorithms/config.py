@@ -347,14 +347,20 @@ class MDGPSConfig:
             ``badmm.ent_reg_schedule``; the reference's MDGPS trains with a
             constant 0 (the policy's variance is then the reciprocal of the
             teachers' mean action precision at the samples).
-        policy_averaging: as ``badmm.policy_averaging``; 0 (default)
-            delivers the last trained network.
+        policy_averaging: as ``badmm.policy_averaging``: the delivered
+            policy averages the trained network's weights over about
+            ``1 / (1 - beta)`` iterations; the teachers' KL steps still start
+            from the last trained network. 0.5 on MDGPS's tuning seeds:
+            nav2d's random condition sets 8 of 10 runs stable against 4 of 10
+            without it, nav2d's starts 20 of 20 against 15 of 20, peg_sort
+            and the cubby unchanged (docs/algorithm.md). 0 delivers the last
+            trained network (the reference's behaviour).
         policy_prior: the linearization's GMM prior.
     """
 
     step_rule: Literal["laplace", "mc"] = "laplace"
     ent_reg_schedule: tuple[float, ...] = (0.0,)
-    policy_averaging: float = 0.0
+    policy_averaging: float = 0.5
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
     def __post_init__(self) -> None:
