@@ -226,11 +226,18 @@ def test_reproduce_on_a_tiny_setting(tmp_path, toml_file, capsys):
     assert (out / "nav2d" / "memory-seed0" / "policy.npz").is_file()
     capsys.readouterr()
     assert cli_main(args) == 0  # every run is complete: reused, nothing trains
-    # a later invocation with another method adds its runs; the report covers both
-    assert cli_main(args[:args.index("--methods")] + ["--methods", "rwr-5"] + args[args.index("--workers"):]) == 0
     assert cli_main(["reproduce", "--out", str(out), "--report-only"]) == 0
-    assert list(json.loads((out / "summary.json").read_text())["tasks"]["nav2d"]) == ["memory", "rwr-5", "rwr-25"]
     assert "| rwr-25 |" in capsys.readouterr().out
+    # another invocation's request (another method) joins the folder's: the report covers both
+    from memgps.experiments.reproduce import add_request
+
+    manifest = json.loads((out / "reproduction.json").read_text())
+    rwr5 = {"label": "rwr-5", "method": "rwr", "overrides": {"sampling": {"samples_per_condition": 5}}}
+    (out / "reproduction.json").write_text(json.dumps(add_request(manifest, {**manifest["requests"][0], "methods": [rwr5]})))
+    assert cli_main(["reproduce", "--out", str(out), "--report-only"]) == 1  # rwr-5 not trained
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["tasks"]["nav2d"]) == ["memory", "rwr-25"] and summary["expected_runs"] == 3
+    assert [(r["method"], r["status"]) for r in summary["missing_runs"]] == [("rwr-5", "not started")]
     assert cli_main(["reproduce", "--tasks", "nav3d", "--out", str(out)]) == 2
     assert cli_main(["reproduce", "--methods", "gru", "--out", str(out)]) == 2
 
