@@ -45,16 +45,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 import tomllib
 
-from memgps.experiments.runner import environment
 from memgps.experiments.robustness import (
     CASES,
     COMPARISON_BEGIN,
     COMPARISON_END,
     DEFAULT_CASES,
+    benchmark_report,
     render_comparison,
     render_markdown,
     run_cases,
@@ -133,17 +132,8 @@ def main() -> None:
         start = time.perf_counter()
         cases = run_cases(args.cases, args.split, args.runs, overrides, seeds, workers=args.workers,
                           backend=args.backend, algorithm=args.algorithm)
-        report = {
-            "split": args.split,
-            "algorithm": args.algorithm,
-            "settings": overrides,
-            "workers": args.workers,
-            "backend": args.backend,
-            "machine": platform.platform(),
-            "environment": environment(),
-            "wall_s": round(time.perf_counter() - start, 1),
-            "cases": cases,
-        }
+        report = benchmark_report(cases, time.perf_counter() - start, split=args.split, algorithm=args.algorithm,
+                                  settings=overrides, workers=args.workers, backend=args.backend)
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)
     if args.markdown:

@@ -22,11 +22,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 
-from memgps.experiments.robustness import write_results_section
-from memgps.experiments.runner import environment
+from memgps.experiments.robustness import benchmark_report, write_results_section
 from memgps.experiments.task_suite import (
     CHECKING, METHODS, SECTION_BEGIN, SECTION_END, SPLITS, SUITE, render_markdown, run_task_suite, verdict,
 )
@@ -55,16 +53,10 @@ def main() -> None:
         start = time.perf_counter()
         cases = run_task_suite(args.tasks, args.split, args.runs, args.methods, workers=args.workers,
                                backend=args.backend, seeds=seeds)
-        report = {
-            "split": args.split,
-            "seeds": f"{min(seeds)}-{max(seeds)}" if seeds == list(range(min(seeds), max(seeds) + 1)) else seeds,
-            "workers": args.workers,
-            "backend": args.backend,
-            "machine": platform.platform(),
-            "environment": environment(),
-            "wall_s": round(time.perf_counter() - start, 1),
-            "cases": cases,
-        }
+        contiguous = seeds == list(range(min(seeds), max(seeds) + 1))
+        report = benchmark_report(cases, time.perf_counter() - start, split=args.split,
+                                  seeds=f"{min(seeds)}-{max(seeds)}" if contiguous else seeds,
+                                  workers=args.workers, backend=args.backend)
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)
     if args.markdown:

@@ -629,8 +629,8 @@ def _distance_curve(task, X: np.ndarray) -> np.ndarray | None:
     whose metric is the last state's: the MuJoCo tasks)."""
     if _mujoco_task(task) is None:
         return None
-    conditions = np.arange(X.shape[0])
-    return np.stack([task.distance(X[:, : t + 1], conditions) for t in range(X.shape[1])], axis=1)
+    M, T = X.shape[:2]  # every step as the last state of a one-step episode
+    return task.distance(X.reshape(M * T, 1, -1), np.repeat(np.arange(M), T)).reshape(M, T)
 
 
 def _teacher_series(iterations: list[dict], has_policy: bool) -> np.ndarray | None:
@@ -816,7 +816,7 @@ def _joints_at_limit(task, m: int, X: np.ndarray, U: np.ndarray) -> list[str]:
     mt = _mujoco_task(task)
     if mt is None:
         return []
-    model = mt.models[m] if len(mt.models) == mt.num_conditions else mt.model
+    model = mt.condition_model(m)
     k = max(1, int(round(LATE_FRACTION * len(U))))
     out = []
     for j, name in enumerate(mt.joints):

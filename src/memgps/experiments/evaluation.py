@@ -44,15 +44,16 @@ class TrainedPolicy:
             :mod:`memgps.policies.base`).
         layout: the memory layout of the task it was trained on.
         task_name: registry name of that task (``"mujoco"`` for a task file).
-        task_file_name: for a task file, the ``name`` it declares (the env it
-            runs in must be built from a file of that name); else None.
+        trained_task: the task's own name (``task.name``): the registry name
+            for a registered task (the default), the ``name`` a task file
+            declares. An env must run a task of this name.
     """
 
-    def __init__(self, network, layout: MemoryLayout, task_name: str, task_file_name: str | None = None):
+    def __init__(self, network, layout: MemoryLayout, task_name: str, trained_task: str | None = None):
         self.network = network
         self.layout = layout
         self.task_name = task_name
-        self.task_file_name = task_file_name
+        self.trained_task = task_name if trained_task is None else trained_task
         self.memory = np.zeros(layout.memory_dim)
         self.hidden = network.initial_state(1)
 
@@ -105,17 +106,19 @@ def check_env_for_policy(policy: TrainedPolicy, env) -> None:
     if not isinstance(inner, TaskEnv):
         raise ValueError(f"env {label!r} is not a memgps env (its info has no state or task metric); "
                          f"this policy runs in {wanted}")
+    # Which task the env runs: its registry name (an env of gym.make or
+    # make_env knows it) and the task's own name (a task file's ``name``).
     env_task = getattr(inner, "registered_task", None)
-    if env_task is None and getattr(inner.task, "name", None) in TASKS and trained_on != FILE_TASK:
-        env_task = inner.task.name  # a TaskEnv made directly from a registered task
     if trained_on is not None and env_task is not None and env_task != trained_on:
         raise ValueError(f"env {label!r} runs task {env_task!r}, but this policy was trained on task "
                          f"{trained_on!r}: roll it out in {wanted}")
-    file_name = getattr(policy, "task_file_name", None)
-    env_file_name = getattr(inner.task, "name", None)
-    if file_name is not None and env_task == FILE_TASK and env_file_name != file_name:
-        raise ValueError(f"env {label!r} runs the task file {env_file_name!r}, but this policy was trained on "
-                         f"the task file {file_name!r}: make the env from that file (gym.make({wanted}, file=...))")
+    trained_task, env_name = getattr(policy, "trained_task", trained_on), getattr(inner.task, "name", None)
+    if trained_task is not None and env_name is not None and env_name != trained_task:
+        if trained_on == FILE_TASK:
+            raise ValueError(f"env {label!r} runs the task file {env_name!r}, but this policy was trained on the "
+                             f"task file {trained_task!r}: make the env from that file (gym.make({wanted}, file=...))")
+        raise ValueError(f"env {label!r} runs task {env_name!r}, but this policy was trained on task "
+                         f"{trained_task!r}: roll it out in {wanted}")
 
 
 @dataclass(frozen=True)

@@ -224,6 +224,18 @@ def render_comparison(reports: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def benchmark_report(cases: dict, wall_s: float, **fields) -> dict:
+    """A benchmark's JSON report: ``fields`` (split, seeds, settings, workers,
+    ...), then the machine and the package versions the numbers depend on,
+    the wall time and the ``cases`` (name -> :func:`case_summary`)."""
+    import platform
+
+    from memgps.experiments.runner import environment
+
+    return {**fields, "machine": platform.platform(), "environment": environment(), "wall_s": round(wall_s, 1),
+            "cases": cases}
+
+
 def write_results_section(path: str | Path, markdown: str, begin: str = RESULTS_BEGIN, end: str = RESULTS_END,
                           what: str = "robustness") -> None:
     """Replace the generated block of ``path`` (between the markers ``begin``

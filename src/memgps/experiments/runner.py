@@ -76,7 +76,7 @@ from memgps.experiments.signals import deferred_stop, signals_interrupt
 from memgps.experiments.task_copy import copy_task_files, folder_config, is_task_file_run, source_changes
 from memgps.policies.files import load_policy_file, save_policy_file
 from memgps.sampling import run_augmented, run_policy
-from memgps.tasks.registry import FILE_TASK, build_task
+from memgps.tasks.registry import build_task
 from memgps.tasks.base import Task
 
 CHECKPOINT_FORMAT = 1
@@ -594,4 +594,4 @@ def load_policy(run_dir: str | Path) -> TrainedPolicy:
             f"{policy_path} (inputs, outputs, memory {dims}) does not belong to the run of {run_dir / CONFIG_FILE} "
             f"(which needs {(layout.aug_obs_dim, layout.aug_action_dim, layout.memory_dim)})"
         )
-    return TrainedPolicy(network, layout, config.task, task.name if config.task == FILE_TASK else None)
+    return TrainedPolicy(network, layout, config.task, task.name)

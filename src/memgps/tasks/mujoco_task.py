@@ -815,10 +815,15 @@ class MujocoTask(Task):
     def _vector(self, path: str, value, length: int) -> np.ndarray | None:
         return None if value is None else self._check_length(path, value, length)
 
+    def condition_model(self, m: int) -> mujoco.MjModel:
+        """The compiled model condition ``m`` runs on (one for all conditions
+        unless a condition edits the model)."""
+        return self.models[m if self._per_condition else 0]
+
     def _targets(self, m: int) -> np.ndarray:
         """``(3 S,)``: condition ``m``'s target of every state site (zeros where none)."""
         out = np.zeros(3 * len(self.sites))
-        model = self.models[m if self._per_condition else 0]
+        model = self.condition_model(m)
         data = None
         for site, target in self.spec.conditions[m].targets.items():
             path = f"conditions[{m}].targets.{site}"
@@ -988,7 +993,7 @@ class MujocoTask(Task):
         condition ``condition``'s start: the joint's acceleration per unit of
         action, damping and coupling to the other joints ignored."""
         self._check_condition(condition)
-        model = self.models[condition if self._per_condition else 0]
+        model = self.condition_model(condition)
         data = mujoco.MjData(model)
         data.qpos[:] = self.initial_qpos[condition]
         mujoco.mj_forward(model, data)
