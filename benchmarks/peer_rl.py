@@ -22,8 +22,47 @@ Usage (needs ``pip install -e ".[peers]"``)::
     python benchmarks/peer_rl.py table --json peer.json          # the markdown table
 
 Results accumulate in the JSON file (one entry per method, env, setting and
-seed; an entry already there is not rerun), so the script can be stopped and
-started again.
+seed; a finished entry already there is not rerun), so the script can be
+stopped and started again.
+
+Checkpoints (``ppo`` only). A long run (50,000 Reacher episodes take many
+hours) can outlive a session or a restart of the machine::
+
+    python benchmarks/peer_rl.py ppo --env reacher_cue --settings lr1e-3 --seeds 0 --budget 50000 \
+        --json peer.json --checkpoint runs/peer/ppo-reacher_cue-lr1e-3-seed0
+
+``--checkpoint DIR`` holds one run (one env, one setting, one seed). After
+every evaluation (at the start of the next rollout, once PPO has trained on
+everything collected so far) it saves the model (``model.save``), the
+VecNormalize statistics (``VecNormalize.save``), the training episodes so far,
+the next evaluation's episode count, the evaluation log, the elapsed time and
+the seeds used, into ``DIR/checkpoint.json`` and the files it names. Every file
+is written under a temporary name and moved in place with ``os.replace``, and
+``checkpoint.json`` is replaced last, so a kill at any moment leaves the
+previous checkpoint or the new one, never a mix. Saving took 0.01-0.13 s
+(nav2d, Reacher) against about 20 s of training between two nav2d evaluations,
+so it happens at every evaluation. At each checkpoint the entry is also written into the ``--json``
+file with ``"complete": false`` and ``episodes_trained`` so far (``table``
+shows it as "not finished (N episodes so far)"); the final entry replaces it
+with ``"complete": true``. An unfinished entry is not skipped: it is resumed
+from ``--checkpoint`` (or, without it, rerun from the start). Entries without
+``"complete"`` (older files) are finished ones.
+
+Starting again with the same ``DIR`` loads the checkpoint
+(``RecurrentPPO.load(..., env=...)``, ``VecNormalize.load(..., venv)``) and
+training continues from the saved episode count (``learn`` with
+``reset_num_timesteps=False`` and the timesteps left of the budget), appending
+to the saved log. A checkpoint of another env, setting, seed, budget,
+``eval_every`` or hyperparameters is refused with an error naming the field.
+A finished checkpoint is not trained further (its entry is reused).
+
+A resumed run is not bit-identical to an uninterrupted one: the envs restart
+from a reset (the episodes in progress at the checkpoint are dropped, uncounted;
+their steps count against the timestep budget, as in an uninterrupted run),
+the LSTM state starts from zero, and the random generators (torch, numpy, the
+envs) are reseeded from the run's seed and the episode count (recorded under
+``resumes`` in the entry), instead of continuing their streams. The episode
+counts and the log carry on exactly.
 """
 
 from __future__ import annotations
@@ -134,7 +173,112 @@ def evaluate_ppo(model, env_id: str, kwargs: dict, vecnorm) -> tuple[list[bool],
     return successes, distances
 
 
-def run_ppo(env_name: str, setting: str, seed: int) -> dict:
+class CheckpointError(ValueError):
+    """A ``--checkpoint`` folder that cannot be used for this run."""
+
+
+# What must agree between a checkpoint and the run that would resume it.
+CHECKPOINT_FIELDS = ("method", "env", "setting", "seed", "budget", "eval_every", "params")
+CHECKPOINT_FILE = "checkpoint.json"
+
+
+def ppo_identity(env_name: str, setting: str, seed: int) -> dict:
+    """The fields naming one RecurrentPPO run (those of its JSON entry)."""
+    case, s = ENVS[env_name], SETTINGS[setting]
+    return {
+        "method": "recurrent_ppo",
+        "env": env_name,
+        "setting": setting,
+        "seed": seed,
+        "params": {**s, "n_envs": N_ENVS, "batch_size": s["n_steps"] * N_ENVS // 4, "vecnormalize": True},
+        "budget": case.budget,
+        "eval_every": case.eval_every,
+    }
+
+
+def resume_seed(seed: int, episodes: int) -> int:
+    """The seed of the generators when a run resumes after ``episodes`` episodes."""
+    return int(np.random.SeedSequence([seed, episodes]).generate_state(1)[0]) % 2**31
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def read_checkpoint(folder: Path, identity: dict) -> dict | None:
+    """The checkpoint in ``folder`` (None if there is none); CheckpointError
+    if it belongs to another run."""
+    path = folder / CHECKPOINT_FILE
+    if not path.is_file():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+        run = meta["run"]
+    except (ValueError, KeyError) as exc:
+        raise CheckpointError(f"{path} is not a peer_rl.py checkpoint ({exc})") from None
+    for k in CHECKPOINT_FIELDS:
+        if run.get(k) != identity[k]:
+            raise CheckpointError(
+                f"the checkpoint in {folder} is of another run: {k} = {run.get(k)!r} there, {identity[k]!r} here; "
+                f"give another --checkpoint folder (or delete this one to start over)"
+            )
+    for name in meta.get("files", {}).values():
+        if not (folder / name).is_file():
+            raise CheckpointError(f"the checkpoint in {folder} names {name}, which is missing")
+    return meta
+
+
+def write_checkpoint(folder: Path, meta: dict, model, venv) -> None:
+    """Save ``model``, ``venv``'s statistics and ``meta`` into ``folder`` atomically:
+    new files under new names, then ``checkpoint.json`` (the commit) replaced,
+    then the files it no longer names removed."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tag = f"{meta['timesteps']:012d}"
+    files = {"model": f"model-{tag}.zip", "vecnormalize": f"vecnormalize-{tag}.pkl"}
+    for key, save in (("model", model.save), ("vecnormalize", venv.save)):
+        tmp = folder / f".tmp-{files[key]}"  # keeps the suffix, so model.save adds none
+        save(str(tmp))
+        _fsync(tmp)
+        os.replace(tmp, folder / files[key])
+    meta = {**meta, "files": files}
+    tmp = folder / f".tmp-{CHECKPOINT_FILE}"
+    tmp.write_text(json.dumps(meta, indent=1))
+    _fsync(tmp)
+    os.replace(tmp, folder / CHECKPOINT_FILE)
+    _fsync(folder)
+    for p in folder.iterdir():
+        if p.name.startswith(("model-", "vecnormalize-", ".tmp-")) and p.name not in files.values():
+            p.unlink()
+
+
+def ppo_entry(identity: dict, episodes: int, log: list[dict], wall_s: float, complete: bool, resumes: list[dict]) -> dict:
+    solved = next((e["episodes"] for e in log if all(e["success"])), None)
+    entry = {
+        **identity,
+        "complete": complete,
+        "episodes_trained": episodes,
+        "solved_at": solved,
+        "best_conditions": max((sum(e["success"]) for e in log), default=0),
+        "conditions": len(log[0]["success"]) if log else None,
+        "log": log,
+        "wall_s": round(wall_s, 1),
+    }
+    if resumes:
+        entry["resumes"] = resumes
+    return entry
+
+
+def run_ppo(env_name: str, setting: str, seed: int, checkpoint: Path | None = None, on_checkpoint=None) -> dict:
+    """Train RecurrentPPO to its first all-condition success or the budget; its entry.
+
+    With ``checkpoint`` (a folder), resume from the checkpoint there if any,
+    and save one after every evaluation, then pass the unfinished entry to
+    ``on_checkpoint`` (if given).
+    """
     import gymnasium as gym
     import torch
     from sb3_contrib import RecurrentPPO
@@ -146,29 +290,84 @@ def run_ppo(env_name: str, setting: str, seed: int) -> dict:
 
     torch.set_num_threads(1)
     case, s = ENVS[env_name], SETTINGS[setting]
+    identity = ppo_identity(env_name, setting, seed)
+    meta = read_checkpoint(checkpoint, identity) if checkpoint is not None else None
+    if meta is not None and meta.get("complete"):
+        print(f"  {env_name} {setting} seed {seed}: finished checkpoint in {checkpoint} "
+              f"({meta['episodes']} episodes), not trained further", flush=True)
+        return meta["entry"]
     T = gym.make(case.env_id, **case.kwargs).unwrapped.task.horizon
-    venv = VecNormalize(make_vec_env(case.env_id, n_envs=N_ENVS, seed=seed, env_kwargs=case.kwargs), gamma=0.99)
-    model = RecurrentPPO(
-        "MlpLstmPolicy",
-        venv,
-        learning_rate=s["learning_rate"],
-        n_steps=s["n_steps"],
-        batch_size=s["n_steps"] * N_ENVS // 4,
-        policy_kwargs={"lstm_hidden_size": s["lstm"]},
-        seed=seed,
-        device="cpu",
-        verbose=0,
-    )
-    log: list[dict] = []
+    if meta is None:
+        venv = VecNormalize(make_vec_env(case.env_id, n_envs=N_ENVS, seed=seed, env_kwargs=case.kwargs), gamma=0.99)
+        model = RecurrentPPO(
+            "MlpLstmPolicy",
+            venv,
+            learning_rate=s["learning_rate"],
+            n_steps=s["n_steps"],
+            batch_size=s["n_steps"] * N_ENVS // 4,
+            policy_kwargs={"lstm_hidden_size": s["lstm"]},
+            seed=seed,
+            device="cpu",
+            verbose=0,
+        )
+        episodes, next_eval, log, wall_before, resumes = 0, case.eval_every, [], 0.0, []
+        if checkpoint is not None:
+            print(f"  {env_name} {setting} seed {seed}: no checkpoint in {checkpoint} yet, starting", flush=True)
+    else:
+        episodes, next_eval, log, wall_before = meta["episodes"], meta["next_eval"], meta["log"], meta["wall_s"]
+        seed_now = resume_seed(seed, episodes)
+        venv = make_vec_env(case.env_id, n_envs=N_ENVS, seed=seed_now, env_kwargs=case.kwargs)
+        venv = VecNormalize.load(str(checkpoint / meta["files"]["vecnormalize"]), venv)
+        model = RecurrentPPO.load(str(checkpoint / meta["files"]["model"]), env=venv, device="cpu")
+        model.set_random_seed(seed_now)  # load reseeds with the run's seed: take a fresh stream instead
+        if model.num_timesteps != meta["timesteps"]:
+            raise CheckpointError(f"the model in {checkpoint} has {model.num_timesteps} timesteps, "
+                                  f"{CHECKPOINT_FILE} says {meta['timesteps']}")
+        resumes = [*meta["resumes"], {"episodes": episodes, "timesteps": model.num_timesteps, "seed": seed_now}]
+        print(f"  {env_name} {setting} seed {seed}: resuming from {checkpoint} at {episodes} episodes "
+              f"({model.num_timesteps} timesteps, {len(log)} evaluations)", flush=True)
+    t0 = time.perf_counter()
+
+    def save_checkpoint(complete: bool, entry: dict | None = None) -> float:
+        t = time.perf_counter()
+        state = {
+            "run": identity,
+            "complete": complete,
+            "episodes": callback.episodes,
+            "next_eval": callback.next_eval,
+            "timesteps": model.num_timesteps,
+            "log": log,
+            "wall_s": round(wall_before + time.perf_counter() - t0, 1),
+            "resumes": resumes,
+            "saved_at": time.strftime("%Y-%m-%d %H:%M:%S"),
+        }
+        if entry is not None:
+            state["entry"] = entry
+        write_checkpoint(checkpoint, state, model, venv)
+        return time.perf_counter() - t
 
     class Evaluate(BaseCallback):
         """Count finished episodes; evaluate every ``eval_every``; stop at the
-        first all-condition success."""
+        first all-condition success; checkpoint after each evaluation."""
 
         def __init__(self):
             super().__init__()
-            self.episodes = 0
-            self.next_eval = case.eval_every
+            self.episodes = episodes
+            self.next_eval = next_eval
+            self.unsaved = False  # an evaluation since the last checkpoint
+
+        def _on_rollout_start(self) -> None:
+            # Here PPO has trained on every step collected so far: the model,
+            # the statistics and the episode count agree.
+            if checkpoint is None or not self.unsaved:
+                return
+            self.unsaved = False
+            took = save_checkpoint(complete=False)
+            print(f"  {env_name} {setting} seed {seed}: checkpoint at {self.episodes} episodes "
+                  f"({self.model.num_timesteps} timesteps, {took:.2f} s)", flush=True)
+            if on_checkpoint is not None:
+                on_checkpoint(ppo_entry(identity, self.episodes, log, wall_before + time.perf_counter() - t0,
+                                        False, resumes))
 
         def _on_step(self) -> bool:
             self.episodes += int(np.sum(self.locals["dones"]))
@@ -177,29 +376,20 @@ def run_ppo(env_name: str, setting: str, seed: int) -> dict:
             self.next_eval += case.eval_every
             ok, dist = evaluate_ppo(self.model, case.env_id, case.kwargs, venv)
             log.append({"episodes": self.episodes, "success": ok, "distance": dist})
+            self.unsaved = True
             print(f"  {env_name} {setting} seed {seed}: {self.episodes} episodes, {sum(ok)}/{len(ok)}, "
                   f"distances {dist}", flush=True)
             return not all(ok)
 
-    t0 = time.perf_counter()
     callback = Evaluate()
-    model.learn(total_timesteps=case.budget * T, callback=callback)
-    solved = next((e["episodes"] for e in log if all(e["success"])), None)
-    return {
-        "method": "recurrent_ppo",
-        "env": env_name,
-        "setting": setting,
-        "seed": seed,
-        "params": {**s, "n_envs": N_ENVS, "batch_size": s["n_steps"] * N_ENVS // 4, "vecnormalize": True},
-        "budget": case.budget,
-        "eval_every": case.eval_every,
-        "episodes_trained": callback.episodes,
-        "solved_at": solved,
-        "best_conditions": max((sum(e["success"]) for e in log), default=0),
-        "conditions": len(log[0]["success"]) if log else None,
-        "log": log,
-        "wall_s": round(time.perf_counter() - t0, 1),
-    }
+    # The budget is budget * T timesteps in all; a resumed model counts those done.
+    left = case.budget * T - model.num_timesteps
+    if left > 0 and not any(all(e["success"]) for e in log):
+        model.learn(total_timesteps=left, callback=callback, reset_num_timesteps=meta is None)
+    entry = ppo_entry(identity, callback.episodes, log, wall_before + time.perf_counter() - t0, True, resumes)
+    if checkpoint is not None:
+        save_checkpoint(complete=True, entry=entry)
+    return entry
 
 
 # --------------------------------------------------------------------------- #
@@ -256,6 +446,8 @@ def table(data: dict) -> str:
             e = by_seed.get(seed)
             if e is None:
                 cells.append("-")
+            elif not e.get("complete", True):
+                cells.append(f"not finished ({e['episodes_trained']} episodes so far)")
             elif e["solved_at"] is None:
                 M = e.get("conditions") or (len(e["log"][0]["success"]) if e.get("log") else "?")
                 cells.append(f"not within budget (best {e.get('best_conditions', e.get('final_success'))}/{M})")
@@ -263,7 +455,7 @@ def table(data: dict) -> str:
                 cells.append(f"{e['solved_at']} (all later: {e['stable_from']})")
             else:
                 cells.append(str(e["solved_at"]))
-        walls = [e["wall_s"] for e in entries if e.get("wall_s") is not None]
+        walls = [e["wall_s"] for e in entries if e.get("wall_s") is not None and e.get("complete", True)]
         wall = f"{np.mean(walls):.0f}" if walls else "-"
         lines.append(f"| {env} | {method} | {setting} | {entries[0]['budget']} | " + " | ".join(cells) + f" | {wall} |")
     return "\n".join(lines)
@@ -276,6 +468,18 @@ def parse_seeds(text: str) -> list[int]:
     return [int(s) for s in text.split(",")]
 
 
+def put(path: Path, entry: dict) -> None:
+    """Write ``entry`` into the results file, in place of the entry of the same run."""
+    data = load(path)
+    key = {k: entry[k] for k in ("method", "env", "setting", "seed")}
+    old = find(data, **key)
+    if old is None:
+        data["entries"].append(entry)
+    else:
+        data["entries"][data["entries"].index(old)] = entry
+    save(path, data)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=["ppo", "memgps", "table"])
@@ -285,6 +489,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", type=int, default=None, help="override the env's episode budget")
     parser.add_argument("--runs", default="runs/peer", help="memgps run folders")
     parser.add_argument("--json", default="peer_rl.json")
+    parser.add_argument("--checkpoint", metavar="DIR", default=None,
+                        help="ppo: checkpoint folder of the run (one env, setting and seed); resumes from it")
     args = parser.parse_args(argv)
     path = Path(args.json)
     data = load(path)
@@ -293,6 +499,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     envs = args.env or sorted(ENVS)
     seeds = parse_seeds(args.seeds)
+    checkpoint = Path(args.checkpoint) if args.checkpoint else None
+    if checkpoint is not None:
+        if args.what != "ppo":
+            parser.error("--checkpoint is for ppo")
+        if len(envs) * len(args.settings) * len(seeds) != 1:
+            parser.error("--checkpoint DIR holds one run: give one --env, one --settings and one --seeds")
     for env_name in envs:
         if args.budget is not None:
             ENVS[env_name] = EnvCase(**{**ENVS[env_name].__dict__, "budget": args.budget})
@@ -306,13 +518,26 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for setting in args.settings:
             for seed in seeds:
-                if find(data, method="recurrent_ppo", env=env_name, setting=setting, seed=seed) is not None:
+                old = find(data, method="recurrent_ppo", env=env_name, setting=setting, seed=seed)
+                if old is not None and old.get("complete", True):
                     continue
-                entry = run_ppo(env_name, setting, seed)
+                if old is not None:
+                    how = f"--checkpoint {checkpoint}" if checkpoint is not None else "rerun from the start (no --checkpoint)"
+                    print(f"{env_name} {setting} seed {seed}: unfinished entry in {path} "
+                          f"({old.get('episodes_trained')} episodes), {how}", flush=True)
+
+                def partial(entry: dict) -> None:
+                    put(path, {**entry, "checkpoint": str(checkpoint)})
+
+                try:
+                    entry = run_ppo(env_name, setting, seed, checkpoint=checkpoint, on_checkpoint=partial)
+                except CheckpointError as exc:
+                    print(f"error: {exc}", file=sys.stderr)
+                    return 2
+                if checkpoint is not None:
+                    entry = {**entry, "checkpoint": str(checkpoint)}
                 print(f"{env_name} {setting} seed {seed}: solved at {entry['solved_at']} ({entry['wall_s']} s)", flush=True)
-                data = load(path)
-                data["entries"].append(entry)
-                save(path, data)
+                put(path, entry)
     return 0
 
 

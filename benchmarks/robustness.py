@@ -14,9 +14,11 @@ which is where settings may be tuned):
 | ``peg_memory`` | peg_sort memory, the default holes | seeds 100-109 | seeds 0-9 |
 | ``peg_memory_random`` | peg_sort memory, random hole sets | sets 100-104 | sets 0-4 |
 | ``peg_feedforward`` | peg_sort feedforward (the control) | seeds 100-109 | seeds 0-9 |
-| ``cubby_memory`` | cubby memory, the default 4 conditions (not run by default) | seeds 100-104 | seeds 0-4 |
+| ``cubby_memory`` | cubby memory, the cue design's 4 conditions (not run by default) | seeds 100-104 | seeds 0-4 |
 | ``cubby_memory_random`` | cubby memory, the cubby moved by up to 3 cm across the approach (not run by default) | sets 100-104 | sets 0-4 |
 | ``cubby_feedforward`` | cubby feedforward (the control; not run by default) | seeds 100-104 | seeds 0-4 |
+| ``cubby_touch_memory`` | cubby memory, the touch design (``cue = false``; not run by default) | seeds 100-109 | seeds 0-9 |
+| ``cubby_touch_feedforward`` | cubby feedforward, the touch design (the control; not run by default) | seeds 100-109 | seeds 0-9 |
 
 A random condition set ``k`` is drawn from seed ``k``
 (:func:`memgps.tasks.registry.random_task_options`) and trained with run seed

@@ -57,18 +57,22 @@ def min_jerk(s: np.ndarray) -> np.ndarray:
     return s**3 * (10 - 15 * s + 6 * s**2)
 
 
-def track_joints(task, qref: np.ndarray, conditions: np.ndarray, kp: float = 30.0, kd: float = 6.0) -> np.ndarray:
+def track_joints(task, qref: np.ndarray, conditions: np.ndarray, kp: float = 30.0, kd: float = 6.0,
+                 observations: bool = False):
     """Joint PD (gains scaled by PR2_GAINS) tracking ``qref`` (B, T, 7) on the
-    task's batched system, copy ``b`` on ``conditions[b]``; the states (B, T, 26)."""
+    task's batched system, copy ``b`` on ``conditions[b]``; the states (B, T, 26)
+    (and the observations (B, T, dO), with ``observations``)."""
     B, T = qref.shape[:2]
     system = task.make_system(B)
     system.reset(conditions)
     X = np.empty((B, T, task.state_dim))
+    O = np.empty((B, T, task.obs_dim))
     for t in range(T):
         X[:, t] = system.state()
+        O[:, t] = system.observation(t)
         nxt = min(t + 1, T - 1)
         qd_ref = (qref[:, nxt] - qref[:, t]) / task.dt
         u = arm.PR2_GAINS * (kp * (qref[:, nxt] - X[:, t, :7]) + kd * (qd_ref - X[:, t, 7:14]))
         if t + 1 < T:
             system.step(t, u)
-    return X
+    return (X, O) if observations else X

@@ -131,6 +131,89 @@ def one_torch_thread():
     torch.set_num_threads(1)
 
 
+@pytest.fixture(scope="session")
+def pointmass_sweep(tmp_path_factory):
+    """One ``run_jobs`` call (two worker processes) holding the jobs of several
+    sweep tests: each call starts its own workers, and a worker costs seconds
+    to start (the imports, Numba's cache, Matplotlib), most of a short sweep.
+    Point-mass trajectory optimization, 3 iterations unless said otherwise,
+    in this order:
+
+    * ``victim`` (60 iterations), killed with ``kill -9`` (its worker, by a
+      thread of this process) once it has a checkpoint and ``running`` (30
+      iterations) has finished an iteration; then ``waiting``, which no
+      worker has started yet (tests/test_sweep_reliability.py, a killed
+      worker): every job after it runs in the pool that lost a worker;
+    * ``good``; ``singular``, which fails in its first iteration (no prior,
+      no regularization); ``locked``, whose folder this process holds while
+      the sweep runs (tests/test_sweep.py, a failing run);
+    * ``reference``, complete before the sweep (reused); ``stopped``,
+      interrupted in its second iteration (resumed); ``changed``, run with 3
+      iterations, asked for 4 (replaced) (tests/test_sweep.py, a rerun sweep);
+    * ``twice``: one folder named by two jobs of one configuration, 1
+      iteration (tests/test_sweep_reliability.py).
+
+    Returns a namespace: ``dir``, ``configs`` (name -> RunConfig), ``rows``
+    (name -> its row; ``twice`` -> its two rows), ``killed`` (what the
+    killing thread saw: the victim's ``pid``, whether ``running`` was
+    running), ``expected`` (the reference's results) and
+    ``reference_before`` (the bytes of its ``results.json`` before the sweep).
+    """
+    import threading
+    from types import SimpleNamespace
+
+    from memgps.algorithms import local_models
+    from memgps.experiments import runner
+    from memgps.experiments.config import resolve
+    from memgps.experiments.run_folder import RunFolder
+    from memgps.experiments.sweep import run_jobs
+
+    def config(**kw):
+        return resolve({"task": "pointmass", "method": "trajopt", "iterations": 3, **kw})
+
+    root = tmp_path_factory.mktemp("pointmass-sweep")
+    expected = runner.train(config(), root / "reference", progress=False, plots=False)
+    with pytest.MonkeyPatch.context() as patch:
+        stop_on_call(patch, local_models, "sample_teachers", 2, KeyboardInterrupt)
+        with pytest.raises(KeyboardInterrupt):
+            runner.train(config(), root / "stopped", progress=False, plots=False)
+    runner.train(config(), root / "changed", progress=False, plots=False)
+    reference_before = (root / "reference" / "results.json").read_bytes()
+
+    jobs = [
+        ("victim", config(seed=2, iterations=60)), ("running", config(seed=0, iterations=30)),
+        ("waiting", config(seed=1, iterations=3)),
+        ("good", config()), ("singular", config(dynamics={"use_prior": False, "regularization": 0.0})),  # 5 samples, 6-dim [x; u]
+        ("locked", config(seed=1)),
+        ("reference", config()), ("stopped", config()), ("changed", config(iterations=4)),
+        ("twice", config(iterations=1)), ("twice", config(iterations=1)),
+    ]
+    victim, running = root / "victim", root / "running"
+    killed = {}
+
+    def kill_the_victim_mid_run():
+        deadline = time.monotonic() + 60
+        # An iteration is checkpointed last: with a checkpoint, the victim dies mid-run, with an iteration to resume from.
+        while not ((victim / "checkpoint.npz").is_file() and finished_iterations(running) >= 1):
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.01)
+        killed["pid"] = int((victim / ".lock").read_text())
+        killed["other run was running"] = read_results(running)["status"] == "running"
+        os.kill(killed["pid"], signal.SIGKILL)
+
+    killer = threading.Thread(target=kill_the_victim_mid_run, daemon=True)
+    killer.start()
+    with RunFolder(root / "locked"):  # another process is writing this one
+        rows = run_jobs([(root / name, cfg) for name, cfg in jobs], workers=2, progress=False)
+    killer.join(timeout=5)
+    named = [(name, row) for (name, _), row in zip(jobs, rows)]
+    by_name = {name: row for name, row in named if name != "twice"}
+    by_name["twice"] = [row for name, row in named if name == "twice"]
+    return SimpleNamespace(dir=root, configs=dict(jobs), rows=by_name, killed=killed, expected=expected,
+                           reference_before=reference_before)
+
+
 @pytest.fixture
 def toml_file(tmp_path):
     """``toml_file(text)`` writes a TOML file and returns its path."""

@@ -587,3 +587,126 @@ def test_cubby_memory_is_stable(cubby_bar_runs, split, rate):
 def test_cubby_feedforward_fails_a_condition_on_every_seed(cubby_bar_runs, split):
     runs = cubby_bar_runs[split]["cubby_feedforward"]["per_run"]
     assert not any(r["all_success"] for r in runs), [r["seed"] for r in runs if r["all_success"]]
+
+
+# --------------------------------------------------------------------------- #
+# The touch design (cue = false): the slot found by pushing into it
+# --------------------------------------------------------------------------- #
+@pytest.fixture(scope="module")
+def touch_task() -> MujocoTask:
+    return CubbyTask(cue=False)
+
+
+def test_touch_design_shows_no_cue_at_any_step(touch_task):
+    """The observation is the state and the touch reading, at every step: no
+    cue, and the four conditions' first observations are identical."""
+    task = touch_task
+    assert task.cue_dim == 0 and task.sensor_dim == 1 and task.obs_dim == 26 + 1
+    r = rollout(task, np.array([0, 1, 2, 3]), gaussian_torques(1, 4))
+    O = r.observations
+    np.testing.assert_array_equal(O[:, :, :26], r.states)
+    assert np.all((O[:, :, 26] >= 0.0) & (O[:, :, 26] < 1.0))
+    assert len({tuple(o) for o in O[:, 0]}) == 1 and len({tuple(o) for o in O[:, 1]}) == 1
+    env = CubbyEnv(cue=False)
+    obs, _ = env.reset(seed=0, options={"condition": 1})
+    assert obs.shape == (27,)
+    np.testing.assert_array_equal(obs[:26], task.initial_state(1))
+    assert obs[26] == 0.0
+    env.close()
+
+
+def test_touch_design_probe_waypoints(touch_task):
+    """Where the unrolled object fits, the cost's targets are the condition's
+    at every step; where it needs the roll, the object's unrolled pose pushed
+    to probe_x until probe_until, then its start until retreat_until, the
+    last hold_steps of them with the arm's joints and velocities pulled to
+    the start's too (a state cost that vanishes at x_0 and only there)."""
+    task, touch, g = touch_task, cb.CubbyTouch(), cb.GEOMETRY
+    assert task.horizon == touch.horizon
+    x0 = task.initial_state(0)
+    for m, (obj, slot) in enumerate(CONDITIONS):
+        path = task.target_paths[m]
+        np.testing.assert_allclose(path[touch.retreat_until:], np.broadcast_to(task.targets[m], path[touch.retreat_until:].shape))
+        kinds = [type(term).__name__ for term in task.cost(m).terms]
+        if not cb.needs_roll(obj, slot):
+            np.testing.assert_allclose(path, np.broadcast_to(task.targets[m], path.shape))
+            assert kinds == ["PointCost", "PointCost", "ActionCost"]
+            continue
+        probe = g.target_points(0.0, (touch.probe_x, *g.slot_center[1:]))
+        np.testing.assert_allclose(path[: touch.probe_until], np.broadcast_to(probe, (touch.probe_until, 6)))
+        np.testing.assert_allclose(path[touch.probe_until: touch.retreat_until],
+                                   np.broadcast_to(x0[cb.POINTS], (touch.retreat_until - touch.probe_until, 6)), atol=1e-12)
+        assert isinstance(task.cost(m).terms[0], PointCost) and np.shape(task.cost(m).terms[0].target) == (task.horizon, 6)
+        assert kinds == ["PointCost", "PointCost", "StateCost", "ActionCost"]
+        hold = task.cost(m).terms[2]
+        X = np.broadcast_to(x0, (1, task.horizon, 26)).copy()
+        U = np.zeros((1, task.horizon, 7))
+        assert np.all(hold.value(X, U) == 0.0)
+        X[0, :, arm.Q] += 0.01  # every joint 10 mrad off
+        v = hold.value(X, U)[0]
+        window = np.arange(task.horizon)
+        inside = (window >= touch.retreat_until - touch.hold_steps) & (window < touch.retreat_until)
+        np.testing.assert_allclose(v[inside], 0.5 * touch.hold_weight * 7 * 1e-4)
+        assert np.all(v[~inside] == 0.0)
+
+
+def test_touch_design_an_unrolled_push_is_felt_only_where_it_does_not_fit(touch_task):
+    """Push every condition unrolled toward the target: where the object fits
+    it goes through the slot and the sensor stays quiet but for grazes; where
+    it needs the roll, the slot stops it at the mouth's end, and the sensor
+    reads a sustained push, while the states up to the contact are the same
+    as those of the condition with the same object that fits."""
+    task = touch_task
+    T = 80
+    t = np.arange(T)
+    start, goal = start_centre(task), cb.GEOMETRY.target_center()
+    centres = start + min_jerk((t - 5) / 50.0)[:, None] * (goal - start)
+    qref = np.broadcast_to(ik_path(task, centres, np.zeros(T)), (M, T, 7))
+    X, O = track_joints(task, qref, np.arange(M), kp=TRACKING_KP, observations=True)
+    touch = O[:, :, 26]
+    g = cb.GEOMETRY
+    face = g.slot_center[0]
+    for m, (obj, slot) in enumerate(CONDITIONS):
+        centre = task.trace_points(X[m: m + 1])[0]
+        if cb.needs_roll(obj, slot):
+            assert centre[:, 0].max() < face - g.nose(obj) + 0.005, f"{obj}/{slot}: went through unrolled"
+            assert np.sum(touch[m] > np.tanh(1.0)) >= 10, f"{obj}/{slot}: the stop was not felt"
+        else:
+            assert centre[-1, 0] > face + 0.05, f"{obj}/{slot}: did not pass the slot"
+            assert np.sum(touch[m] > np.tanh(1.0)) <= 2, f"{obj}/{slot}: felt a sustained push"
+    # the plate in either slot moves alike until the vertical slot stops it
+    first = int(np.argmax(touch[1] > 0.0))
+    assert first > 10
+    np.testing.assert_allclose(X[0, :first - 1], X[1, :first - 1], atol=1e-9)
+
+
+# The touch design's bar (issue 26): seeds 100-109, memory stable on all 4
+# conditions on at least 8 of 10, feedforward short of all 4 on every seed.
+# About 25 minutes on a quiet 2-core machine; `pytest -m slow`. Not met on
+# 2026-12-24 (docs/tasks/cubby.md): both tests are expected to fail until it
+# is (strict: a pass fails them, to have the marks removed).
+TOUCH_BAR_NOT_MET = pytest.mark.xfail(
+    strict=True, reason="issue 26's touch bar is not met: measured 2026-12-24, see docs/tasks/cubby.md")
+@pytest.fixture(scope="module")
+def touch_bar_runs(tmp_path_factory):
+    from memgps.experiments.robustness import run_cases
+
+    runs = os.environ.get("MEMGPS_ROBUSTNESS_RUNS") or tmp_path_factory.mktemp("cubby_touch_bar")
+    return run_cases(["cubby_touch_memory", "cubby_touch_feedforward"], "eval", runs, progress=False)
+
+
+@pytest.mark.slow
+@TOUCH_BAR_NOT_MET
+def test_cubby_touch_memory_is_stable(touch_bar_runs):
+    summary = touch_bar_runs["cubby_touch_memory"]
+    assert summary["runs"] == 10
+    failing = [(r["seed"], r["success_per_iteration"][-3:]) for r in summary["per_run"] if not r["stable"]]
+    assert summary["stable_rate"] >= 0.8, failing
+
+
+@pytest.mark.slow
+@TOUCH_BAR_NOT_MET
+def test_cubby_touch_feedforward_misses_a_condition_on_every_seed(touch_bar_runs):
+    runs = touch_bar_runs["cubby_touch_feedforward"]["per_run"]
+    assert len(runs) == 10
+    assert not any(r["all_success"] for r in runs), [r["seed"] for r in runs if r["all_success"]]

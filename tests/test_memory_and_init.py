@@ -2,8 +2,10 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
+import pytest
 
 from memgps.core.costs import ActionCost, StateCost, quadratize
 from memgps.core.dynamics import LinearGaussianDynamics
@@ -13,26 +15,40 @@ from memgps.core.lqr import forward_pass
 from memgps.core.memory import MemoryLayout, augment_cost, augment_dynamics, memory_rollout, pad_controller
 
 
-def test_core_imports_neither_torch_nor_mujoco():
-    code = "import sys, memgps.core; bad = [m for m in ('torch', 'mujoco') if m in sys.modules]; print(bad); assert not bad"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert out.returncode == 0, out.stdout + out.stderr
-
-
 CORE_TESTS = ("test_lqr.py", "test_costs.py", "test_dynamics.py", "test_core_equivalence.py")
 """The tests of the numeric core alone."""
 
+# One fresh interpreter for the two tests below (each start costs about a second): it imports the
+# core and reports which of torch and mujoco came with it, then makes `import torch` fail and runs
+# the core's tests. The core is imported before torch is blocked: when the first test passes, no
+# torch came with it, so the second runs the core as an interpreter without torch would load it.
+FRESH_INTERPRETER = """\
+import sys
+import memgps.core
+print("imported with the core:", [m for m in ("torch", "mujoco") if m in sys.modules])
+sys.stdout.flush()
+sys.modules["torch"] = None
+import pytest
+sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", *sys.argv[1:]]))
+"""
 
-def test_the_core_tests_pass_without_torch():
+
+@pytest.fixture(scope="module")
+def fresh_interpreter():
+    here = Path(__file__).parent
+    return subprocess.run([sys.executable, "-c", FRESH_INTERPRETER, *[str(here / f) for f in CORE_TESTS]],
+                          cwd=here.parent, capture_output=True, text=True, timeout=600)
+
+
+def test_core_imports_neither_torch_nor_mujoco(fresh_interpreter):
+    out = fresh_interpreter
+    assert out.stdout.startswith("imported with the core: []\n"), out.stdout[:3000] + out.stderr[-2000:]
+
+
+def test_the_core_tests_pass_without_torch(fresh_interpreter):
     """In a fresh interpreter where ``import torch`` fails, the core's tests
     run and pass: the core needs NumPy and SciPy only."""
-    from pathlib import Path
-
-    here = Path(__file__).parent
-    code = ("import sys; sys.modules['torch'] = None; import pytest; "
-            "sys.exit(pytest.main(['-q', '-p', 'no:cacheprovider', *sys.argv[1:]]))")
-    out = subprocess.run([sys.executable, "-c", code, *[str(here / f) for f in CORE_TESTS]], cwd=here.parent,
-                         capture_output=True, text=True, timeout=600)
+    out = fresh_interpreter
     assert out.returncode == 0 and " passed" in out.stdout, out.stdout[-3000:] + out.stderr[-2000:]
 
 

@@ -69,6 +69,17 @@ def variant(tmp_path: Path, old: str, new: str, count: int = 1) -> Path:
         ('kind = "lqr"', 'kind = "ilqr"', r"teacher\.kind must be one of 'lqr', 'pd'"),
         ("weights = 0.05 ", "weights = [0.05] ", r"cost\.action\.weights must have 2 entries"),
         ("[render]", "[trainin]\niterations = 3\n[render]", r"trainin is not a known key; did you mean 'training'"),
+        ('cue = "first_step"', 'cue = "first_step"\nsensors = ["tuoch"]', r"observation\.sensors\[0\] names sensor 'tuoch'"),
+        ('cue = "first_step"', 'cue = "first_step"\nsensor_scale = 0.0', r"observation\.sensor_scale must be"),
+        ("targets = { tip = { body = \"target\" } }", "targets = { tip = { body = \"target\" } }\n"
+         "[[conditions.waypoints]]\nuntil = 40\ntargets = { tip = [0.0, 0.0, 0.0] }",
+         r"conditions\[0\]\.waypoints\[0\]\.until must be a step in \(0, 40\)"),
+        ("targets = { tip = { body = \"target\" } }", "targets = { tip = { body = \"target\" } }\n"
+         "[[conditions.waypoints]]\nuntil = 10\ntargets = { tpi = [0.0, 0.0, 0.0] }",
+         r"conditions\[0\]\.waypoints\[0\]\.targets\.tpi names no site"),
+        ("targets = { tip = { body = \"target\" } }", "targets = { tip = { body = \"target\" } }\n"
+         "[[conditions.waypoints]]\nuntil = 10\nhold_start = [\"qpso\"]",
+         r"conditions\[0\]\.waypoints\[0\]\.hold_start\[0\] names state entry 'qpso'.*did you mean 'qpos'"),
     ],
 )
 def test_errors_name_the_key(tmp_path, old, new, message):
@@ -166,6 +177,34 @@ def test_observation_selection_and_cue_always(tmp_path):
     np.testing.assert_allclose(r.observations[:, :, :3], r.states[:, :, 4:7])
     np.testing.assert_allclose(r.observations[:, :, 3], r.states[:, :, 3])
     np.testing.assert_allclose(r.observations[:, 5, 4:], task.cues)
+
+
+def test_waypoints_set_the_cost_targets_before_their_step(tmp_path):
+    """Condition 0's cost pulls the tip to a waypoint for t < 10, to where it
+    started for 10 <= t < 20, to its target afterwards; the other conditions
+    and the metric are unchanged."""
+    path = variant(tmp_path, "targets = { tip = { body = \"target\" } }",
+                   "targets = { tip = { body = \"target\" } }\n"
+                   "[[conditions.waypoints]]\nuntil = 10\ntargets = { tip = [0.05, -0.02, 0.01] }\n"
+                   "[[conditions.waypoints]]\nuntil = 20\ntargets = { tip = { site = \"tip\" } }")
+    task, plain = load(path), load(REACHER)
+    P = task.target_paths
+    assert P.shape == (4, 40, 3)
+    np.testing.assert_allclose(P[0, :10], np.broadcast_to([0.05, -0.02, 0.01], (10, 3)))
+    np.testing.assert_allclose(P[0, 10:20], np.broadcast_to(task.initial_state(0)[4:7], (10, 3)))
+    np.testing.assert_allclose(P[0, 20:], np.broadcast_to(task.targets[0], (20, 3)))
+    np.testing.assert_allclose(P[1:], np.broadcast_to(task.targets[1:, None], (3, 40, 3)))
+    np.testing.assert_allclose(task.targets, plain.targets)
+    r = rollout(task, np.arange(4), lambda t, x, o: np.full((4, 2), 0.1))
+    for m in range(4):
+        sl = {k: v[m: m + 1] for k, v in r.extras.items()}
+        with_waypoints = task.cost(m).value(r.states[m: m + 1], r.actions[m: m + 1], sl)[0]
+        without = plain.cost(m).value(r.states[m: m + 1], r.actions[m: m + 1], sl)[0]
+        if m == 0:  # the point terms differ where the waypoints hold, only there
+            assert np.all(with_waypoints[1:20] != without[1:20])
+            np.testing.assert_allclose(with_waypoints[20:], without[20:])
+        else:
+            np.testing.assert_allclose(with_waypoints, without)
 
 
 def test_model_edits_per_condition(tmp_path):

@@ -46,6 +46,10 @@ def test_a_second_writer_gets_a_one_line_error(tmp_path, capsys):
             runner.train(fast(), tmp_path / "run", progress=False)
 
 
+# A duplicate in the default suite: tests/test_state.py::test_kill_9_then_resume_gives_the_uninterrupted_numbers
+# kills a `memgps train` process with kill -9 after checking that its folder is in use, then opens the
+# folder and resumes it. Here with the slow suite (a process start less in the default one).
+@pytest.mark.slow
 def test_a_killed_writer_releases_the_lock(tmp_path):
     out = tmp_path / "run"
     proc = memgps_process("train", *TRAJOPT, "--iterations", "100000", "--out", str(out))

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import finish, finished_iterations, memgps_process, numbers, read_results, stop_on_call, wait_for
+from conftest import finished_iterations, memgps_process, numbers, read_results, stop_on_call, wait_for
 
 from memgps.algorithms import local_models
 from memgps.algorithms.registry import get_method
@@ -18,7 +18,9 @@ from memgps.core.dynamics import DynamicsPriorGMM, GMMPrior
 from memgps.core.state import flatten_tree, generator_state, load_tree, save_tree, set_generator_state
 from memgps.errors import RunFolderError
 from memgps.experiments import runner
+from memgps.experiments.cli import main as cli_main
 from memgps.experiments.config import resolve, save_config
+from memgps.experiments.run_folder import RunFolder
 from memgps.sampling import sample_teachers
 from memgps.tasks.registry import build_task
 
@@ -251,24 +253,41 @@ def test_resume_refuses_another_configuration_and_damaged_checkpoints(tmp_path, 
     assert read_results(tmp_path)["status"] == "interrupted"  # the folder is left as it was
 
 
+def folder_in_use(out, pid: int) -> bool:
+    """Opening the run folder ``out`` fails, naming the process ``pid`` that holds it."""
+    folder = RunFolder(out, "resume")
+    try:
+        folder.open()
+        return False
+    except RunFolderError as exc:
+        return f"in use by another memgps process (pid {pid})" in str(exc)
+    finally:
+        folder.close()
+
+
 def kill_and_resume(tmp_path, overrides: dict, min_iterations: int, seed: int) -> dict:
     """Start ``memgps train``, SIGKILL it at a random moment after it has
-    finished ``min_iterations``, then ``memgps train --resume``."""
+    finished ``min_iterations`` (checking on the way that its folder is
+    locked, ``"in_use"``), then ``memgps train --resume``, in this process
+    (the killed process is the one that must be real; another interpreter
+    would cost its start-up, seconds, again)."""
     config_path = tmp_path / "run.toml"
     save_config(resolve(overrides), config_path)
     out = tmp_path / "killed"
     proc = memgps_process("train", "--config", str(config_path), "--out", str(out), "--no-progress", "--no-plots")
     try:
         wait_for(lambda: finished_iterations(out) >= min_iterations or proc.poll() is not None, timeout=300)
+        in_use = folder_in_use(out, proc.pid)
         time.sleep(random.Random(seed).uniform(0.0, 0.3))  # anywhere in the next iteration
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.communicate()
     killed_at = finished_iterations(out)
-    resume = memgps_process("train", "--resume", str(out), "--no-progress", "--no-plots")
-    stdout, stderr = finish(resume, 600)
-    assert resume.returncode == 0, stderr
-    return {"results": read_results(out), "killed_at": killed_at, "was_running": proc.returncode == -signal.SIGKILL}
+    with RunFolder(out, "resume"):  # a killed writer releases the lock
+        pass
+    assert cli_main(["train", "--resume", str(out), "--no-progress", "--no-plots"]) == 0
+    return {"results": read_results(out), "killed_at": killed_at, "was_running": proc.returncode == -signal.SIGKILL,
+            "in_use": in_use}
 
 
 def test_kill_9_then_resume_gives_the_uninterrupted_numbers(tmp_path):
@@ -279,6 +298,9 @@ def test_kill_9_then_resume_gives_the_uninterrupted_numbers(tmp_path):
     expected = runner.train(resolve(overrides), tmp_path / "full", progress=False, plots=False)
     outcome = kill_and_resume(tmp_path, overrides, min_iterations=2, seed=0)
     assert outcome["was_running"], "the run finished before it could be killed"
+    # Also tests/test_run_folders.py's killed writer (slow suite): the folder was locked while the run
+    # ran, and kill -9 released it (kill_and_resume opened it before resuming).
+    assert outcome["in_use"]
     assert outcome["killed_at"] < iterations
     assert numbers(outcome["results"]) == numbers(expected)
 

@@ -14,7 +14,7 @@ from memgps.experiments import runner
 from memgps.experiments.cli import main as cli_main
 from memgps.experiments.config import resolve
 from memgps.experiments.run_folder import RunFolder
-from memgps.experiments.sweep import failed_row, format_summary, plan_job, run_jobs, run_sweep
+from memgps.experiments.sweep import failed_row, format_summary, plan_job, run_sweep
 
 POINTMASS = {"task": "pointmass", "method": "trajopt", "iterations": 3}
 
@@ -23,18 +23,17 @@ def pointmass(**kw):
     return resolve({**POINTMASS, **kw})
 
 
-def test_a_failing_run_is_recorded_and_the_others_go_on(tmp_path):
-    singular = pointmass(dynamics={"use_prior": False, "regularization": 0.0})  # 5 samples, 6-dim [x; u]
-    jobs = [(tmp_path / "good", pointmass()), (tmp_path / "singular", singular), (tmp_path / "locked", pointmass(seed=1))]
-    with RunFolder(tmp_path / "locked"):  # another process is writing this one
-        rows = run_jobs(jobs, workers=2, progress=False)
-    good, bad, locked = rows
+def test_a_failing_run_is_recorded_and_the_others_go_on(pointmass_sweep):
+    # The sweep: conftest.pointmass_sweep (one pool of workers for this test's runs and others').
+    good, bad, locked = (pointmass_sweep.rows[name] for name in ("good", "singular", "locked"))
     assert good["status"] == "complete" and good["iterations"] == 3
     assert bad["status"] == "failed" and "regularization > 0" in bad["error"]
     # It failed in its first iteration: it keeps nothing, so the next sweep starts it afresh.
-    assert not RunFolder(tmp_path / "singular").holds_run()
+    assert not RunFolder(pointmass_sweep.dir / "singular").holds_run()
     assert locked["status"] == "failed" and "in use by another memgps process" in locked["error"]
-    text = format_summary(rows)
+    others = [pointmass_sweep.rows[name] for name in ("good", "reference", "stopped", "changed")]
+    assert [r["status"] for r in others] == ["complete"] * 4  # the others went on
+    text = format_summary([good, bad, locked])
     assert "singular failed: ValueError" in text and "| failed |" in text and "| complete |" in text
 
 
@@ -62,32 +61,14 @@ def test_plan_job_reuses_resumes_or_replaces(tmp_path, monkeypatch):
     assert plan_job(tmp_path / "stopped", pointmass())[0] == "resume"
 
 
-def test_rerunning_a_sweep_resumes_stopped_runs_and_reruns_changed_ones(tmp_path, monkeypatch):
-    expected = runner.train(pointmass(), tmp_path / "reference", progress=False, plots=False)
-    real, calls = local_models.sample_teachers, {"n": 0}
-
-    def interrupt_second(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(local_models, "sample_teachers", interrupt_second)
-    with pytest.raises(KeyboardInterrupt):
-        runner.train(pointmass(), tmp_path / "stopped", progress=False, plots=False)
-    monkeypatch.undo()
-    runner.train(pointmass(), tmp_path / "changed", progress=False, plots=False)
-    reused_before = (tmp_path / "reference" / "results.json").read_bytes()
-
-    rows = run_jobs(
-        [(tmp_path / "reference", pointmass()), (tmp_path / "stopped", pointmass()),
-         (tmp_path / "changed", pointmass(iterations=4))],
-        workers=2, progress=False,
-    )
-    assert [r["status"] for r in rows] == ["complete"] * 3
-    assert (tmp_path / "reference" / "results.json").read_bytes() == reused_before  # not run again
-    assert numbers(read_results(tmp_path / "stopped")) == numbers(expected)  # resumed, same numbers
-    assert rows[2]["iterations"] == 4 and runner.load_run_config(tmp_path / "changed").iterations == 4
+def test_rerunning_a_sweep_resumes_stopped_runs_and_reruns_changed_ones(pointmass_sweep):
+    # The sweep: conftest.pointmass_sweep, which trained "reference" (complete), "stopped" (Ctrl-C in
+    # its second iteration) and "changed" (3 iterations) before it asked for 3, 3 and 4 iterations.
+    out, rows = pointmass_sweep.dir, pointmass_sweep.rows
+    assert [rows[name]["status"] for name in ("reference", "stopped", "changed")] == ["complete"] * 3
+    assert (out / "reference" / "results.json").read_bytes() == pointmass_sweep.reference_before  # not run again
+    assert numbers(read_results(out / "stopped")) == numbers(pointmass_sweep.expected)  # resumed, same numbers
+    assert rows["changed"]["iterations"] == 4 and runner.load_run_config(out / "changed").iterations == 4
 
 
 def _workers_of(pid: int) -> list[int]:
@@ -129,17 +110,6 @@ def test_stopping_the_sweep_process_stops_its_workers(tmp_path, sig):
         assert (run / "checkpoint.npz").is_file()
 
 
-def test_a_sweep_summary_records_failures(tmp_path):
-    with RunFolder(tmp_path / "trajopt-seed1"):
-        rows = run_sweep(task="pointmass", methods=["trajopt"], seeds=[0, 1], out_dir=tmp_path,
-                         overrides={"iterations": 2}, workers=1)
-    assert [r["status"] for r in rows] == ["complete", "failed"]
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary[1]["status"] == "failed" and "in use" in summary[1]["error"]
-    assert "trajopt-seed1 failed: RunFolderError" in (tmp_path / "summary.md").read_text()
-    assert (tmp_path / "comparison.png").is_file()
-
-
 def test_failed_row_without_results():
     row = failed_row({"method": "memory", "seed": 3, "task": "nav2d"}, "/nonexistent/run", ValueError("x"))
     assert row["status"] == "failed" and row["error"] == "ValueError: x" and row["distance"] == []
@@ -161,12 +131,22 @@ def test_ray_backend_runs_a_two_run_pointmass_sweep(tmp_path):
     assert numbers(read_results(tmp_path / "trajopt-seed0")) == numbers(local)
 
 
-def test_sweep_cli_takes_the_task_of_its_config_file(tmp_path, toml_file, capsys):
-    config = toml_file('task = "pointmass"\niterations = 1\n')
-    args = ["sweep", "--methods", "trajopt", "--seeds", "0", "--workers", "1", "--config", str(config)]
-    assert cli_main([*args, "--out", str(tmp_path / "s")]) == 0
-    assert read_results(tmp_path / "s" / "trajopt-seed0")["task"] == "pointmass"
-    assert "| complete |" in capsys.readouterr().out
+def test_sweep_cli_takes_the_task_of_its_config_file_and_its_summary_records_failures(tmp_path, toml_file, capsys):
+    # One sweep for two checks (its worker costs seconds to start): the task comes from the config
+    # file (no --task), and a run that fails is in summary.json and summary.md, next to the one that did not.
+    config = toml_file('task = "pointmass"\niterations = 2\n')
+    out = tmp_path / "s"
+    args = ["sweep", "--methods", "trajopt", "--seeds", "0,1", "--workers", "1", "--config", str(config)]
+    with RunFolder(out / "trajopt-seed1"):  # another process is writing this one
+        assert cli_main([*args, "--out", str(out)]) == 1  # not every run completed
+    assert read_results(out / "trajopt-seed0")["task"] == "pointmass"
+    printed = capsys.readouterr().out
+    assert "| complete |" in printed and "| failed |" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["status"] for r in summary] == ["complete", "failed"]
+    assert summary[1]["status"] == "failed" and "in use" in summary[1]["error"]
+    assert "trajopt-seed1 failed: RunFolderError" in (out / "summary.md").read_text()
+    assert (out / "comparison.png").is_file()
 
 
 @pytest.mark.parametrize("text, reason", [

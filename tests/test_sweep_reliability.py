@@ -6,8 +6,6 @@ interrupted reproduction names what it misses, a worker killed with
 import json
 import os
 import signal
-import threading
-import time
 
 import pytest
 from conftest import finish, finished_iterations, memgps_process, numbers, read_results, wait_for
@@ -58,7 +56,7 @@ def test_a_locked_sweep_or_reproduction_folder_is_refused_before_anything_runs(t
 # --------------------------------------------------------------------------- #
 # Item 5: repeats run once; the summary says what the run folders say
 # --------------------------------------------------------------------------- #
-def test_a_method_or_seed_named_twice_runs_once(tmp_path):
+def test_a_method_or_seed_named_twice_runs_once(tmp_path, pointmass_sweep):
     rows = run_sweep(task="pointmass", methods=["trajopt", "trajopt"], seeds=[1, 1], out_dir=tmp_path,
                      overrides={"iterations": 2}, workers=2)
     assert [(r["seed"], r["status"], r["iterations"], r["error"]) for r in rows] == [(1, "complete", 2, None)]
@@ -66,10 +64,13 @@ def test_a_method_or_seed_named_twice_runs_once(tmp_path):
     with lock_folder(tmp_path):  # released when the sweep ended
         pass
 
-    run_dir = tmp_path / "twice"
-    one = pointmass(iterations=1)
-    twice = run_jobs([(run_dir, one), (run_dir, one)], workers=2, progress=False)
+    # conftest.pointmass_sweep's run_jobs call (two workers) named the folder "twice" in two jobs of
+    # one configuration (1 iteration), among other jobs: one worker pool for several tests.
+    run_dir = pointmass_sweep.dir / "twice"
+    twice = pointmass_sweep.rows["twice"]
     assert [r["status"] for r in twice] == ["complete", "complete"]  # one run, not two fighting over a folder
+    assert [r["run_dir"] for r in twice] == [str(run_dir)] * 2 and read_results(run_dir)["status"] == "complete"
+    assert len(read_results(run_dir)["iterations"]) == 1
     with pytest.raises(ConfigError, match="is named twice, with different configurations"):
         run_jobs([(run_dir, pointmass(iterations=1)), (run_dir, pointmass(iterations=2))], progress=False)
     with pytest.raises(ConfigError, match="methods must be a list; got the string 'trajopt'"):
@@ -87,10 +88,12 @@ def test_a_method_or_seed_named_twice_runs_once(tmp_path):
 # --------------------------------------------------------------------------- #
 # Items 6 and 8: an interrupted reproduction, and its report
 # --------------------------------------------------------------------------- #
-def test_report_only_names_the_runs_an_interrupted_reproduction_misses(tmp_path, capsys):
+def test_report_only_names_the_runs_an_interrupted_reproduction_misses(tmp_path, toml_file, capsys):
     out = tmp_path / "rep"
+    tiny = toml_file("[policy]\ntrain_iterations = 5\n")  # a first iteration in a tenth of a second, not half a second
     proc = memgps_process("reproduce", "--tasks", "nav2d", "--methods", "memory", "feedforward", "rwr-5",
-                          "--seeds", "0", "--iterations", "100000", "--workers", "2", "--out", str(out))
+                          "--seeds", "0", "--iterations", "100000", "--workers", "2", "--config", str(tiny),
+                          "--out", str(out))
     started = [out / "nav2d" / "memory-seed0", out / "nav2d" / "feedforward-seed0"]
     try:
         wait_for(lambda: all(finished_iterations(r) >= 1 for r in started), timeout=90)
@@ -117,40 +120,25 @@ def test_report_only_names_the_runs_an_interrupted_reproduction_misses(tmp_path,
 # --------------------------------------------------------------------------- #
 # Item 7: a worker killed with kill -9
 # --------------------------------------------------------------------------- #
-def test_a_killed_worker_fails_its_own_run_only(tmp_path):
-    victim, running, waiting = tmp_path / "victim", tmp_path / "running", tmp_path / "waiting"
-    configs = {victim: pointmass(seed=2, iterations=60), running: pointmass(seed=0, iterations=30),
-               waiting: pointmass(seed=1, iterations=3)}
-    seen = {}
-
-    def kill_the_victim_mid_run():
-        deadline = time.monotonic() + 60
-        # An iteration is checkpointed last: with a checkpoint, the victim dies mid-run, with an iteration to resume from.
-        while not ((victim / "checkpoint.npz").is_file() and finished_iterations(running) >= 1):
-            if time.monotonic() > deadline:
-                return
-            time.sleep(0.01)
-        seen["pid"] = int((victim / ".lock").read_text())
-        seen["other run was running"] = read_results(running)["status"] == "running"
-        os.kill(seen["pid"], signal.SIGKILL)
-
-    killer = threading.Thread(target=kill_the_victim_mid_run, daemon=True)
-    killer.start()
-    rows = run_jobs(list(configs.items()), workers=2, progress=False)
-    killer.join(timeout=5)
-    lost, *others = rows
+def test_a_killed_worker_fails_its_own_run_only(tmp_path, pointmass_sweep):
+    # The sweep: conftest.pointmass_sweep, whose first jobs are "victim" (60 iterations, its worker
+    # killed with kill -9 mid-run), "running" (30 iterations, on the other worker) and "waiting"
+    # (3 iterations, not started when the victim dies); the jobs after these run in the same pool.
+    out, rows, configs, seen = pointmass_sweep.dir, pointmass_sweep.rows, pointmass_sweep.configs, pointmass_sweep.killed
+    victim, running, waiting = out / "victim", out / "running", out / "waiting"
+    lost, others = rows["victim"], [rows["running"], rows["waiting"]]
     assert seen["other run was running"]
     assert lost["status"] == "failed" and lost["iterations"] >= 1
     assert lost["error"].startswith(f"WorkerLost: the worker running it (pid {seen['pid']}) died: "
                                     "it was killed by signal 9 (SIGKILL")
     assert [r["status"] for r in others] == ["complete", "complete"]
     for run_dir in (running, waiting):  # the same numbers as runs nobody disturbed
-        clean = runner.train(configs[run_dir], tmp_path / f"clean-{run_dir.name}", progress=False, plots=False)
+        clean = runner.train(configs[run_dir.name], tmp_path / f"clean-{run_dir.name}", progress=False, plots=False)
         assert numbers(read_results(run_dir)) == numbers(clean)
-    assert plan_job(victim, configs[victim]) == ("resume", None)  # the next sweep continues it
+    assert plan_job(victim, configs["victim"]) == ("resume", None)  # the next sweep continues it
     assert (victim / "checkpoint.npz").is_file()
     # A worker that dies after its run completed loses nothing.
-    after = lost_worker_row(to_dict(configs[waiting]), str(waiting), 12345, -signal.SIGKILL)
+    after = lost_worker_row(to_dict(configs["waiting"]), str(waiting), 12345, -signal.SIGKILL)
     assert after["status"] == "complete" and after["error"] is None
 
 

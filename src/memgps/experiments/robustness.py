@@ -34,9 +34,12 @@ CASES = {
     "peg_memory": ("peg_sort", "memory", {}, False, range(100, 110), range(0, 10)),
     "peg_memory_random": ("peg_sort", "memory", {}, True, range(100, 105), range(0, 5)),
     "peg_feedforward": ("peg_sort", "feedforward", {}, False, range(100, 110), range(0, 10)),
-    "cubby_memory": ("cubby", "memory", {}, False, range(100, 105), range(0, 5)),
-    "cubby_memory_random": ("cubby", "memory", {}, True, range(100, 105), range(0, 5)),
-    "cubby_feedforward": ("cubby", "feedforward", {}, False, range(100, 105), range(0, 5)),
+    "cubby_memory": ("cubby", "memory", {"cue": True}, False, range(100, 105), range(0, 5)),
+    "cubby_memory_random": ("cubby", "memory", {"cue": True}, True, range(100, 105), range(0, 5)),
+    "cubby_feedforward": ("cubby", "feedforward", {"cue": True}, False, range(100, 105), range(0, 5)),
+    # the paper's cubby: the slot found by touch (issue 26)
+    "cubby_touch_memory": ("cubby", "memory", {"cue": False}, False, range(100, 110), range(0, 10)),
+    "cubby_touch_feedforward": ("cubby", "feedforward", {"cue": False}, False, range(100, 110), range(0, 10)),
 }
 ALGORITHMS = {
     "badmm": {"memory": "memory", "feedforward": "feedforward"},

@@ -43,6 +43,7 @@ from memgps.tasks.mujoco_task import (  # noqa: E402
     MetricSpec,
     ModelSpec,
     MujocoTaskSpec,
+    ObservationSpec,
     PointTerm,
     RenderSpec,
     StateSpec,
@@ -230,18 +231,22 @@ def arm_spec(
     initial_action_var: float,
     camera: str,
     landmarks: Mapping[str, tuple[tuple[float, ...], ...]] | None = None,
+    horizon: int = HORIZON,
+    observation: ObservationSpec | None = None,
 ) -> MujocoTaskSpec:
     """The spec of an arm task: its scene's model, its conditions and targets,
-    the two tracked ``sites``, the start, the cost weights and the metric; the
-    rest is what every arm task shares (see the module docstring)."""
+    the two tracked ``sites``, the start, the cost weights and the metric
+    (and, if not the shared ones, the horizon and what the policy observes);
+    the rest is what every arm task shares (see the module docstring)."""
     if len(initial_qpos) != NUM_JOINTS or not np.all(np.isfinite(initial_qpos)):
         raise ValueError(f"initial_qpos must be {NUM_JOINTS} finite joint angles; got {initial_qpos!r}")
     return MujocoTaskSpec(
         name=name,
         description=description,
         model=model,
-        time=TimeSpec(horizon=HORIZON, substeps=SUBSTEPS, first_action="zero"),
+        time=TimeSpec(horizon=horizon, substeps=SUBSTEPS, first_action="zero"),
         state=StateSpec(sites=sites),
+        observation=observation or ObservationSpec(),
         initial=InitialSpec(qpos=tuple(float(q) for q in initial_qpos)),
         conditions=conditions,
         cost=cost.cost(sites),

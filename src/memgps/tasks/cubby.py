@@ -3,15 +3,25 @@ r"""Bottle and plate cubby: push the held object through a slot (Zhang et al. 20
 The paper's second manipulation task, on memgps's arm (:mod:`memgps.tasks.arm`):
 it holds a flat plate or a tall bottle and must push it through the slot of a
 cubby -- horizontal or vertical -- to a target pose behind it. Four
-conditions, {plate, bottle} x {horizontal, vertical}; the policy is told the
-object and the slot, as ``(object, slot)`` in ``{-1, +1}^2``, at the first step
-only. The flat plate and the lying bottle fit only the horizontal slot, the
-plate on edge and the upright bottle only the vertical one, so the roll
-needed (90 degrees about the tool axis) is an XOR of the two
-(:func:`needs_roll`). In front of the slot, a *mouth* (a tunnel open in a
-cross, the same in every condition) admits the object aligned with either
-orientation and keeps it from turning inside: the object must be rolled
-before it, which needs the cue. Only the object collides with the cubby.
+conditions, {plate, bottle} x {horizontal, vertical}. The flat plate and the
+lying bottle fit only the horizontal slot, the plate on edge and the upright
+bottle only the vertical one, so the roll needed (90 degrees about the tool
+axis) is an XOR of the two (:func:`needs_roll`). In front of the slot, a
+*mouth* (a tunnel open in a cross, the same in every condition) admits the
+object aligned with either orientation and keeps it from turning inside.
+Only the object collides with the cubby.
+
+Two designs (``CubbyOptions.cue``):
+
+* **cue** (``cue = true``): the policy is told the object and the slot, as
+  ``(object, slot)`` in ``{-1, +1}^2``, at the first step only; the object
+  must be rolled before the mouth, which needs the cue.
+* **touch** (``cue = false``, :class:`CubbyTouch`): no cue. The policy sees
+  the state and a touch sensor on the object's front end. The cost walks
+  the teachers of the conditions that need the roll through a probe (push
+  in unrolled until the slot stops the object, back out, roll, push in
+  again); the policy must remember, from the touch at the mouth's end,
+  which way to go once nothing touches.
 
 State, start, cost and metric are the arm tasks' (:func:`memgps.tasks.arm.arm_spec`):
 the two points ``object_bottom`` / ``object_top`` on the object's axis, its
@@ -21,7 +31,8 @@ within 0.05 m of their targets. :func:`spec` builds the task from
 :class:`CubbyOptions` (``task_options``); every condition is its own
 compiled model of one layout (:func:`scene_mjcf`), so one batch steps any
 mix. Every dimension is a field of :class:`CubbyGeometry`;
-``docs/tasks/cubby.md`` has the design, its measurements and how it was chosen.
+``docs/tasks/cubby.md`` has both designs, their measurements and how they
+were chosen.
 """
 
 from __future__ import annotations
@@ -37,7 +48,15 @@ import numpy as np  # noqa: E402
 from memgps.settings import check_finite, check_non_negative, check_positive, require  # noqa: E402
 from memgps.tasks.arm import BOTTOM, JOINT_NAMES, POINTS, PR2_GAINS, STATE_DIM, TOP  # noqa: E402, F401
 from memgps.tasks.base import ConditionDistribution  # noqa: E402
-from memgps.tasks.mujoco_task import ConditionSpec, MetricSpec, ModelSpec, MujocoTaskSpec  # noqa: E402
+from memgps.tasks.mujoco_task import (  # noqa: E402
+    ConditionSpec,
+    MetricSpec,
+    ModelSpec,
+    MujocoTaskSpec,
+    ObservationSpec,
+    TargetSpec,
+    Waypoint,
+)
 
 OBJECTS = ("plate", "bottle")
 SLOTS = ("horizontal", "vertical")
@@ -46,6 +65,9 @@ CONDITIONS = tuple((obj, slot) for obj in OBJECTS for slot in SLOTS)
 
 POINT_SITES = ("object_bottom", "object_top")
 CAMERA = "overview"
+TOUCH_SITE = "object_nose"
+TOUCH_SENSOR = "object_touch"
+"""The touch sensor on the object's front end (the touch design's one sense of the slot)."""
 
 DEFAULT_INITIAL_QPOS = (0.0, 1.2563, 0.0, -2.3186, 0.0, 1.0623, 0.0)
 """Gripper level and unrolled, the object's centre at about (0.60, 0, -0.10),
@@ -145,13 +167,18 @@ class CubbyGeometry:
             return 0.0
         return self.plate_roll if obj == "plate" else self.bottle_roll
 
-    def target_points(self, roll: float) -> np.ndarray:
+    def target_points(self, roll: float, center=None) -> np.ndarray:
         """``(6,)``: the two points' targets, the object's axis rolled ``roll``
-        degrees about +x from vertical (+90: along -y)."""
+        degrees about +x from vertical (+90: along -y), its centre at
+        ``center`` (None: :meth:`target_center`)."""
         theta = np.radians(roll)
         axis = np.array([0.0, -np.sin(theta), np.cos(theta)])
-        c = self.target_center()
+        c = self.target_center() if center is None else np.asarray(center, dtype=float)
         return np.concatenate([c - self.point_offset * axis, c + self.point_offset * axis])
+
+    def nose(self, obj: str) -> float:
+        """The object's front end along the tool axis, from its centre ``O``."""
+        return 0.5 * self.plate_size[0] if obj == "plate" else self.bottle_radius
 
 
 GEOMETRY = CubbyGeometry()
@@ -199,6 +226,11 @@ def scene_mjcf(obj: str, slot: str, geometry: CubbyGeometry = GEOMETRY) -> ET.El
         ET.SubElement(body, "geom", type="capsule", size=_fmt(g.bottle_radius, half_cylinder), mass=_fmt(g.bottle_mass), **common)
     ET.SubElement(body, "site", name=POINT_SITES[0], pos=_fmt(0, 0, -g.point_offset))
     ET.SubElement(body, "site", name=POINT_SITES[1], pos=_fmt(0, 0, g.point_offset))
+    # The touch sensor's volume: the front 1.5 cm of the object and 5 mm
+    # around it (a touch sensor sums the normal forces of the contacts inside).
+    half = (0.5 * np.array(g.plate_size[1:])) if obj == "plate" else np.array([g.bottle_radius, 0.5 * g.bottle_length])
+    ET.SubElement(body, "site", name=TOUCH_SITE, type="box", pos=_fmt(g.nose(obj) - 0.0075, 0, 0),
+                  size=_fmt(0.0125, *(half + 0.005)), rgba="1 0 0 0")
 
     # The cubby, in the frame of the horizontal slot: origin at the slot's
     # centre on the front face, x into the cubby, the slot's long side along y.
@@ -245,6 +277,8 @@ def scene_mjcf(obj: str, slot: str, geometry: CubbyGeometry = GEOMETRY) -> ET.El
     target = g.target_points(g.target_roll(obj, slot))
     for k, name in enumerate(("target_bottom", "target_top")):
         ET.SubElement(world, "site", name=name, pos=_fmt(*target[3 * k : 3 * k + 3]), size="0.015", material="target")
+    sensor = ET.SubElement(root, "sensor")
+    ET.SubElement(sensor, "touch", name=TOUCH_SENSOR, site=TOUCH_SITE)
     return root
 
 
@@ -288,6 +322,68 @@ class CubbyCondition:
 
 
 @dataclass(frozen=True)
+class CubbyTouch:
+    """The touch design (``cue = false``): the slot found by pushing into it.
+
+    No cue: the policy sees the state and the touch sensor on the object's
+    front end (:data:`TOUCH_SENSOR`). The cost walks every condition's
+    teacher through the same probe: push the object in unrolled, as far as
+    the slot lets it (``probe_until``); where the unrolled object does not
+    fit (:func:`needs_roll`) the slot stops it at the mouth's end, the sensor
+    fires, and the teacher backs out to the start (``retreat_until``), rolls
+    and pushes in again. Where it fits, it goes on through. The policy sees
+    the same thing in every condition until the object does or does not
+    stop, and the slot is behind the mouth, so the contact must be kept
+    (memory) for the back-out, the roll and the second push, when nothing
+    touches.
+
+    Attributes:
+        horizon: control steps ``T`` (the cue design's 100 leave no time for
+            the back-out).
+        probe_until: the steps ``t <`` this at which the cost of a condition
+            that needs the roll pulls the object, unrolled, to ``probe_x``.
+        probe_x: where (the object centre's x) the probe pushes: past the
+            slot's front face, so that the slot stops it with a push the
+            sensor feels.
+        retreat_until: the steps ``probe_until <= t <`` this at which that
+            cost pulls the object back to its start, unrolled; after it, to
+            the target.
+        sensor_scale: the touch reading (N) observed as ``tanh(1)``.
+        hold_steps: the last steps of the retreat (before ``retreat_until``)
+            at which the cost also pulls the arm's joint angles and
+            velocities to the start's (``Waypoint.hold_start``), so that the
+            arm is back in the state it started from, at rest, and nothing
+            but memory carries what was felt: without it a feedforward
+            policy kept it in the arm's posture or motion and solved all four
+            conditions (docs/tasks/cubby.md). 0: no hold.
+        hold_weight: that pull's weight (per radian squared, and per
+            (rad/s) squared).
+        probe: False drops the waypoints: every condition's cost is its
+            target at every step, and nothing tells the teachers to probe
+            (docs/tasks/cubby.md measures what then happens).
+    """
+
+    horizon: int = 150
+    probe_until: int = 25
+    probe_x: float = 0.84
+    retreat_until: int = 55
+    sensor_scale: float = 5.0
+    hold_steps: int = 5
+    hold_weight: float = 10.0
+    probe: bool = True
+
+    def __post_init__(self) -> None:
+        check_finite(self)
+        require(self, "retreat_until", 0 < self.probe_until < self.retreat_until < self.horizon,
+                f"with 0 < probe_until < retreat_until < horizon; got {self.probe_until}, {self.retreat_until}, "
+                f"{self.horizon}")
+        check_positive(self, "sensor_scale")
+        check_non_negative(self, "hold_weight")
+        require(self, "hold_steps", 0 <= self.hold_steps < self.retreat_until - self.probe_until,
+                f"in [0, retreat_until - probe_until) = [0, {self.retreat_until - self.probe_until})")
+
+
+@dataclass(frozen=True)
 class CubbyOptions:
     """The options of ``cubby`` (``task_options``).
 
@@ -301,6 +397,10 @@ class CubbyOptions:
         conditions: ``[object, slot]`` pairs (a subset of the four, in the
             order wanted), or :class:`CubbyCondition` tables with a slot
             position of their own (None: all four, :data:`CONDITIONS`).
+        cue: True: the policy is told the object and the slot at ``t = 0``
+            (the cue design). False: no cue; the slot is felt by touch
+            (:class:`CubbyTouch`).
+        touch: the touch design's settings (read only with ``cue = false``).
     """
 
     initial_qpos: tuple[float, float, float, float, float, float, float] | None = None
@@ -308,6 +408,8 @@ class CubbyOptions:
     initial_action_var: float = 1.0
     geometry: CubbyGeometry = GEOMETRY
     conditions: tuple[tuple[str, str] | CubbyCondition, ...] | None = None
+    cue: bool = True
+    touch: CubbyTouch = field(default_factory=CubbyTouch)
 
     def __post_init__(self) -> None:
         check_positive(self, "initial_action_var")
@@ -329,24 +431,48 @@ class CubbyOptions:
         return out
 
 
+def _points(points: np.ndarray) -> dict[str, tuple[float, ...]]:
+    return {site: tuple(p) for site, p in zip(POINT_SITES, np.asarray(points).reshape(2, 3).tolist())}
+
+
+def _probe(obj: str, slot: str, geometry: CubbyGeometry, touch: CubbyTouch) -> tuple[Waypoint, ...]:
+    """The touch design's waypoints of one condition: where the unrolled
+    object does not fit, push it in unrolled, then back to the start."""
+    if not touch.probe or not needs_roll(obj, slot):
+        return ()
+    _, y, z = geometry.slot_center
+    start = {site: TargetSpec(site=site) for site in POINT_SITES}
+    hold_from = touch.retreat_until - touch.hold_steps
+    waypoints = [
+        Waypoint(until=touch.probe_until, targets=_points(geometry.target_points(0.0, (touch.probe_x, y, z)))),
+        Waypoint(until=hold_from, targets=start),
+    ]
+    if touch.hold_steps:
+        waypoints.append(Waypoint(until=touch.retreat_until, targets=start, hold_start=("qpos", "qvel"),
+                                  hold_weight=touch.hold_weight))
+    return tuple(waypoints)
+
+
 def spec(options: CubbyOptions = CubbyOptions()) -> MujocoTaskSpec:
     """The cubby task with these options."""
     g = options.geometry
     listed = options.condition_list()
+    touch = options.touch
     conditions = tuple(
         ConditionSpec(
             name=f"{obj}, {slot} slot",
-            cue=tuple(cue),
+            cue=tuple(cue) if options.cue else (),
             model=ModelSpec(xml=arm.build_mjcf(scene_mjcf(obj, slot, gc), mounts={"object": arm.GRIPPER_BODY})),
-            targets={site: tuple(target) for site, target in
-                     zip(POINT_SITES, gc.target_points(gc.target_roll(obj, slot)).reshape(2, 3).tolist())},
+            targets=_points(gc.target_points(gc.target_roll(obj, slot))),
+            waypoints=() if options.cue else _probe(obj, slot, gc, touch),
         )
         for (obj, slot, gc), cue in zip(listed, cues([(o, s) for o, s, _ in listed]).tolist())
     )
+    how = ("object and slot cued at the first step only" if options.cue
+           else "the slot found by touch, no cue")
     return arm.arm_spec(
         name="cubby",
-        description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
-        "object and slot cued at the first step only (MuJoCo)",
+        description=f"7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, {how} (MuJoCo)",
         model=conditions[0].model,
         conditions=conditions,
         sites=POINT_SITES,
@@ -356,7 +482,24 @@ def spec(options: CubbyOptions = CubbyOptions()) -> MujocoTaskSpec:
         initial_action_var=options.initial_action_var,
         camera=CAMERA,
         landmarks={"target": (tuple(g.target_center().tolist()),), "slot": (tuple(g.slot_center),)},
+        horizon=arm.HORIZON if options.cue else touch.horizon,
+        observation=None if options.cue else ObservationSpec(sensors=(TOUCH_SENSOR,), sensor_scale=touch.sensor_scale),
     )
+
+
+TOUCH_TRAINING_DEFAULTS = {"iterations": 40, "trajopt": {"min_step_mult": 0.5}, "memory": {"action_cost": 0.1}}
+"""The touch design's run settings above the cubby's (tuning seeds,
+docs/tasks/cubby.md): 40 iterations, since the teachers of the conditions
+that need the roll learn a longer path (in, out, roll, in) than the cue
+design's 20 allow, and a floor of 0.5 on the KL step multiplier (the
+library's 0.01: the step rule froze those teachers 0.1 m short while BADMM
+held them to a policy that could not yet follow, as on the task files)."""
+
+
+def training_defaults(task_options) -> dict:
+    """RunConfig defaults that depend on the cubby's ``task_options``: the
+    touch design (``cue = false``) gets :data:`TOUCH_TRAINING_DEFAULTS`."""
+    return {} if task_options.get("cue", CubbyOptions.cue) else dict(TOUCH_TRAINING_DEFAULTS)
 
 
 def _shifted_slot(rng: np.random.Generator, max_shift: float) -> list[float]:

@@ -18,8 +18,9 @@ Every MuJoCo task of memgps runs on this module (:mod:`memgps.tasks.mujoco_task`
     qdot (n), p (3 S), v (3 S)]`` for ``n`` joints and ``S`` sites, the site
     positions in world coordinates and their velocities as finite differences
     ``(p_{t+1} - p_t) / dt`` (zero at ``t = 0``), as in the reference. The
-    policy sees ``[x[observed], cue]``, the condition's cue at ``t = 0`` (or
-    at every step) and zeros afterwards. With ``first_action_zero`` the action
+    policy sees ``[x[observed], sensors, cue]``: named sensor readings
+    (e.g. touch), squashed, and the condition's cue at ``t = 0`` (or at every
+    step) and zeros afterwards. With ``first_action_zero`` the action
     chosen at ``t = 0`` has no physical effect (zero torque during step 0), so
     that a policy cannot keep the cue in the motion. Actions are clipped to
     the actuators' control range. :class:`StateLayout` names the entries of ``x``.
@@ -228,6 +229,7 @@ class BatchedMujoco:
         self.qvel = self._batch.bind("qvel")
         self.ctrl = self._batch.bind("ctrl")
         self._site_xpos = self._batch.bind("site_xpos")
+        self._sensordata = self._batch.bind("sensordata") if base.nsensordata else None
         self._xanchor = self._batch.bind("xanchor")
         self._xaxis = self._batch.bind("xaxis")
         self._sites = np.array(site_ids)
@@ -269,6 +271,14 @@ class BatchedMujoco:
     def site_positions(self) -> np.ndarray:
         """``(B, S, 3)`` world positions of the sites (a view; copy to keep)."""
         return self._site_xpos[:, self._sites]
+
+    def sensor_data(self) -> np.ndarray:
+        """``(B, nsensordata)``: every sensor's reading, as computed during the
+        last physics step (so a touch sensor reports the contacts of that
+        step); a view, copy to keep."""
+        if self._sensordata is None:
+            return np.zeros((self.batch_size, 0))
+        return self._sensordata
 
     def site_jacobians(self, points: np.ndarray | None = None) -> np.ndarray:
         """``(B, S, 3, njnt)``: ``d p_s / d q``, exact: column ``j`` is
@@ -346,8 +356,12 @@ class MujocoSystem(BatchedSystem):
     """``B`` copies of a task's MuJoCo system: joints, named points, a cue.
 
     State ``x`` (``dX = 2 n + 6 S``): see :class:`StateLayout`. Observation
-    ``[x[observed], cue]``: the copy's condition's cue at ``t == 0`` (always,
-    with ``cue_always``), zeros afterwards. Extras: ``{points_key}`` ``(B, 3 S)``
+    ``[x[observed], tanh(s / sensor_scale), cue]``: the readings ``s`` of the
+    observed sensors (none by default) during the last physics step, then the
+    copy's condition's cue at ``t == 0`` (always, with ``cue_always``), zeros
+    afterwards. Sensors are observed, not part of ``x``: what a contact does
+    shows in ``x`` a step later, and the teachers' dynamics are fitted on
+    ``x`` alone. Extras: ``{points_key}`` ``(B, 3 S)``
     (= ``p``) and ``{points_key}_jacobian`` ``(B, 3 S, dX)``, ``d p / d x``:
     the site Jacobians w.r.t. ``q`` in columns ``0..n-1``, zero elsewhere.
 
@@ -372,6 +386,10 @@ class MujocoSystem(BatchedSystem):
         render_size: ``(H, W)`` of rendered images.
         points_key: name of the points in the extras.
         nthread: batch threads (None: :func:`default_nthread`).
+        sensors: indices into the model's ``sensordata`` the policy sees, in
+            order (None: none).
+        sensor_scale: the readings are observed as ``tanh(s / sensor_scale)``,
+            so a touch and a hard push differ but neither swamps the rest.
     """
 
     def __init__(
@@ -391,6 +409,8 @@ class MujocoSystem(BatchedSystem):
         render_size: tuple[int, int] = (480, 640),
         points_key: str = "points",
         nthread: int | None = None,
+        sensors: np.ndarray | None = None,
+        sensor_scale: float = 1.0,
     ):
         super().__init__(batch_size)
         self.physics = BatchedMujoco(models, batch_size, layout.sites, nthread=nthread)
@@ -405,7 +425,15 @@ class MujocoSystem(BatchedSystem):
         self.cue_dim = self.cues.shape[1]
         self.cue_always = bool(cue_always)
         self._observed = observed
-        self.obs_dim = (self.state_dim if observed is None else len(observed)) + self.cue_dim
+        self._sensors = np.zeros(0, dtype=int) if sensors is None else np.asarray(sensors, dtype=int)
+        if self._sensors.size and (self._sensors.min() < 0 or self._sensors.max() >= model.nsensordata):
+            raise ValueError(f"sensors must index the model's {model.nsensordata} sensordata entries; "
+                             f"got {self._sensors.tolist()}")
+        if not sensor_scale > 0.0:
+            raise ValueError(f"sensor_scale must be > 0; got {sensor_scale!r}")
+        self.sensor_scale = float(sensor_scale)
+        self.sensor_dim = len(self._sensors)
+        self.obs_dim = (self.state_dim if observed is None else len(observed)) + self.sensor_dim + self.cue_dim
         self.initial_qpos = np.asarray(initial_qpos, dtype=float)
         self.initial_qvel = initial_qvel
         self.first_action_zero = bool(first_action_zero)
@@ -453,14 +481,17 @@ class MujocoSystem(BatchedSystem):
         return self._x.copy()
 
     def observation(self, t: int) -> np.ndarray:
-        """``(B, dO)``: the state (``x[observed]``) and, at ``t == 0`` only
-        (or always, ``cue_always``), the condition's cue."""
+        """``(B, dO)``: the state (``x[observed]``), the squashed sensor
+        readings (zero at ``t == 0``: nothing has moved) and, at ``t == 0``
+        only (or always, ``cue_always``), the condition's cue."""
         self._require_reset()
         o = np.zeros((self.batch_size, self.obs_dim))
-        seen = self.obs_dim - self.cue_dim
+        seen = self.obs_dim - self.cue_dim - self.sensor_dim
         o[:, :seen] = self._x if self._observed is None else self._x[:, self._observed]
+        if self.sensor_dim and t > 0:
+            o[:, seen:seen + self.sensor_dim] = np.tanh(self.physics.sensor_data()[:, self._sensors] / self.sensor_scale)
         if t == 0 or self.cue_always:
-            o[:, seen:] = self.cues[self._conditions]
+            o[:, seen + self.sensor_dim:] = self.cues[self._conditions]
         return o
 
     def step(self, t: int, actions: np.ndarray) -> None:

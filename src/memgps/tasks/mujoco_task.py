@@ -20,7 +20,7 @@ their derivatives, the teachers, the metric and, through
 
 State ``x = [q (n), qdot (n), p (3 S), v (3 S)]`` (named entries: ``qpos``,
 ``qvel``, ``qpos:J``, ``qvel:J``, ``pos:S``, ``vel:S``, ``sites``,
-``site_velocities``); observation ``[x[observation.state], cue]``; the
+``site_velocities``); observation ``[x[observation.state], sensors, cue]``; the
 metric is the largest distance of the metric sites to their targets at
 ``x_{T-1}``.
 """
@@ -155,10 +155,22 @@ class ObservationSpec:
     Attributes:
         state: the entries of ``x`` the policy sees, in order (None: all of it).
         cue: ``"first_step"`` (the cue at ``t = 0`` only) or ``"always"``.
+        sensors: names of the model's sensors (e.g. ``touch``) the policy also
+            sees, after the state and before the cue, each reading ``s`` as
+            ``tanh(s / sensor_scale)`` (zero at ``t = 0``). They are not part of
+            ``x``: the teachers and the dynamics fits see the motion a contact
+            causes, the policy sees the contact too.
+        sensor_scale: the reading (in the sensor's unit, N for touch) that
+            maps to ``tanh(1)``.
     """
 
     state: tuple[str, ...] | None = None
     cue: Literal["first_step", "always"] = "first_step"
+    sensors: tuple[str, ...] = ()
+    sensor_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_positive(self, "sensor_scale")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -194,6 +206,38 @@ class TargetSpec:
 
 
 @dataclass(frozen=True, kw_only=True)
+class Waypoint:
+    """``[[conditions.waypoints]]``: targets that hold before step ``until``.
+
+    The cost's point terms pull each named site to its waypoint target at
+    every step ``t < until`` (of this waypoint, and at or after the previous
+    waypoint's ``until``), and to its condition's target after the last
+    waypoint; sites not named keep their condition's target. The metric is
+    the condition's target only.
+
+    Attributes:
+        until: the first step the waypoint no longer holds, in ``(0, T)``.
+        targets: per state site its target: ``[x, y, z]`` or a
+            :class:`TargetSpec` (``{site = "tip"}``: where the site starts).
+        hold_start: entries of ``x`` (names as in ``[observation] state``,
+            e.g. ``["qpos", "qvel"]``) also pulled to their values at ``x_0``
+            during the waypoint, by ``0.5 * hold_weight * |x_t - x_0|^2`` on
+            those entries: the whole arm back where it started and at rest,
+            not only the sites (a redundant arm can otherwise keep a
+            different posture, and with it what happened before).
+        hold_weight: that penalty's weight.
+    """
+
+    until: int
+    targets: Mapping[str, Vector | TargetSpec] = field(default_factory=dict)
+    hold_start: tuple[str, ...] = ()
+    hold_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_non_negative(self, "hold_weight")
+
+
+@dataclass(frozen=True, kw_only=True)
 class ConditionSpec:
     """``[[conditions]]``: one training condition.
 
@@ -207,6 +251,8 @@ class ConditionSpec:
             :class:`TargetSpec`.
         model: this condition's own model (None: the task's), with the
             task's layout.
+        waypoints: targets of the cost before given steps, in increasing
+            ``until`` (:class:`Waypoint`; none: the targets at every step).
     """
 
     name: str | None = None
@@ -217,6 +263,7 @@ class ConditionSpec:
     site_pos: Mapping[str, Vector] = field(default_factory=dict)
     targets: Mapping[str, Vector | TargetSpec] = field(default_factory=dict)
     model: ModelSpec | None = None
+    waypoints: tuple[Waypoint, ...] = ()
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -664,6 +711,7 @@ class MujocoTask(Task):
         self._x0 = system.state()
         system.close()
         self.targets = np.array([self._targets(m) for m in range(self.num_conditions)])  # (M, 3 S)
+        self.target_paths = np.array([self._target_path(m) for m in range(self.num_conditions)])  # (M, T, 3 S)
         self._build_cost()
         self._build_metric()
         self.initial_action_var = spec.teacher.init_var
@@ -775,6 +823,16 @@ class MujocoTask(Task):
             self.observed = self._entries("observation.state", spec.observation.state)
             if len(set(self.observed.tolist())) != len(self.observed):
                 self.fail("observation.state", f"lists an entry twice: {list(spec.observation.state)}")
+        sensors = [self.model.sensor(i).name for i in range(self.model.nsensor)]
+        self.sensor_indices = np.zeros(0, dtype=int)
+        for i, name in enumerate(spec.observation.sensors):
+            self._check_name(f"observation.sensors[{i}]", name, sensors, "sensor")
+            sensor = self.model.sensor(name)
+            self.sensor_indices = np.concatenate(
+                [self.sensor_indices, int(sensor.adr[0]) + np.arange(int(sensor.dim[0]))])
+        if len(set(spec.observation.sensors)) != len(spec.observation.sensors):
+            self.fail("observation.sensors", f"lists a sensor twice: {list(spec.observation.sensors)}")
+        self.sensor_dim = len(self.sensor_indices)
 
     def _entries(self, path: str, names) -> np.ndarray:
         for g, name in enumerate(names):
@@ -808,7 +866,7 @@ class MujocoTask(Task):
         self._condition_names = names
         self.cues = np.array(cues).reshape(self.num_conditions, lengths[0])
         self.cue_dim = lengths[0]
-        self.obs_dim = (self.state_dim if self.observed is None else len(self.observed)) + self.cue_dim
+        self.obs_dim = (self.state_dim if self.observed is None else len(self.observed)) + self.sensor_dim + self.cue_dim
         self.initial_qpos = np.array(qpos)
         self.initial_qvel = np.array(qvel)
 
@@ -823,26 +881,48 @@ class MujocoTask(Task):
     def _targets(self, m: int) -> np.ndarray:
         """``(3 S,)``: condition ``m``'s target of every state site (zeros where none)."""
         out = np.zeros(3 * len(self.sites))
-        model = self.condition_model(m)
-        data = None
         for site, target in self.spec.conditions[m].targets.items():
-            path = f"conditions[{m}].targets.{site}"
             s = self.sites.index(site)
-            if isinstance(target, TargetSpec):
-                if data is None:
-                    data = mujoco.MjData(model)
-                    data.qpos[:] = self.initial_qpos[m]
-                    mujoco.mj_kinematics(model, data)
-                if target.body is not None:
-                    self._check_name(f"{path}.body", target.body, model_names(model, "body"), "body")
-                    point = data.body(target.body).xpos
-                else:
-                    self._check_name(f"{path}.site", target.site, model_names(model, "site"), "site")
-                    point = data.site(target.site).xpos
-                out[3 * s: 3 * s + 3] = point + self._check_length(f"{path}.offset", target.offset, 3)
-            else:
-                out[3 * s: 3 * s + 3] = self._check_length(path, target, 3)
+            out[3 * s: 3 * s + 3] = self._target_point(m, f"conditions[{m}].targets.{site}", target)
         return out
+
+    def _target_point(self, m: int, path: str, target) -> np.ndarray:
+        """``(3,)``: a target of condition ``m``, ``[x, y, z]`` or a
+        :class:`TargetSpec` (a body's or a site's position at ``x_0``)."""
+        if not isinstance(target, TargetSpec):
+            return self._check_length(path, target, 3)
+        model = self.condition_model(m)
+        data = mujoco.MjData(model)
+        data.qpos[:] = self.initial_qpos[m]
+        mujoco.mj_kinematics(model, data)
+        if target.body is not None:
+            self._check_name(f"{path}.body", target.body, model_names(model, "body"), "body")
+            point = data.body(target.body).xpos
+        else:
+            self._check_name(f"{path}.site", target.site, model_names(model, "site"), "site")
+            point = data.site(target.site).xpos
+        return point + self._check_length(f"{path}.offset", target.offset, 3)
+
+    def _target_path(self, m: int) -> np.ndarray:
+        """``(T, 3 S)``: condition ``m``'s target of every state site at every
+        step (its waypoints' before their ``until``, its targets after)."""
+        T = self.horizon
+        path = np.broadcast_to(self.targets[m], (T, 3 * len(self.sites))).copy()
+        start = 0
+        for k, waypoint in enumerate(self.spec.conditions[m].waypoints):
+            where = f"conditions[{m}].waypoints[{k}]"
+            if not isinstance(waypoint.until, int) or not start < waypoint.until < T:
+                self.fail(f"{where}.until", f"must be a step in ({start}, {T}) (after the previous waypoint's); "
+                          f"got {waypoint.until!r}")
+            if not waypoint.targets and not waypoint.hold_start:
+                self.fail(f"{where}.targets", "must name at least one site (or the waypoint hold_start entries)")
+            for site, target in waypoint.targets.items():
+                if site not in self.sites:
+                    self.fail(f"{where}.targets.{site}", f"names no site of state.sites {list(self.sites)}")
+                s = self.sites.index(site)
+                path[start:waypoint.until, 3 * s: 3 * s + 3] = self._target_point(m, f"{where}.targets.{site}", target)
+            start = waypoint.until
+        return path
 
     def _build_render(self) -> None:
         r = self.spec.render
@@ -907,12 +987,21 @@ class MujocoTask(Task):
         terms: list[Cost] = []
         weights: list[float] = []
         for w, term in self._point_terms:
-            terms.append(PointCost(target=self.targets[m], weights=w, penalty=term.core_penalty(),
+            target = self.target_paths[m] if self.spec.conditions[m].waypoints else self.targets[m]
+            terms.append(PointCost(target=target, weights=w, penalty=term.core_penalty(),
                                    ramp=term.core_ramp(), points_key=POINTS_KEY, jacobian_key=f"{POINTS_KEY}_jacobian"))
             weights.append(term.weight)
         for cost, weight in self._state_terms:
             terms.append(cost)
             weights.append(weight)
+        start = 0
+        for k, waypoint in enumerate(self.spec.conditions[m].waypoints):
+            if waypoint.hold_start:
+                idx = self._entries(f"conditions[{m}].waypoints[{k}].hold_start", waypoint.hold_start)
+                terms.append(StateCost(indices=idx.tolist(), target=self._x0[m, idx], weights=waypoint.hold_weight,
+                                       penalty=Penalty(kind="l2"), ramp=Ramp(start=start, stop=waypoint.until)))
+                weights.append(1.0)
+            start = waypoint.until
         if self._action_cost is not None:
             terms.append(self._action_cost)
             weights.append(1.0)
@@ -946,6 +1035,8 @@ class MujocoTask(Task):
             render_size=self.render_size,
             points_key=POINTS_KEY,
             nthread=self.nthread,
+            sensors=self.sensor_indices,
+            sensor_scale=self.spec.observation.sensor_scale,
         )
 
     def initial_state(self, condition: int) -> np.ndarray:

@@ -320,9 +320,11 @@ for _entry in (
         build="memgps.tasks.cubby:spec",
         env_id="memgps/Cubby-v0",
         description="7-DOF arm pushing a plate or a bottle through a horizontal or vertical slot, "
-        "object and slot cued at the first step only (MuJoCo)",
+        "object and slot cued at the first step only, or found by touch with task_options.cue = false (MuJoCo)",
         random_conditions="memgps.tasks.cubby:random_conditions",
         distribution="memgps.tasks.cubby:DISTRIBUTION",
+        # The touch design (cue = false) trains longer (cubby.TOUCH_TRAINING_DEFAULTS).
+        options_defaults="memgps.tasks.cubby:training_defaults",
         # 20 iterations: issue 10's sample budget.
         defaults={**ARM_DEFAULTS, "iterations": 20},
     ),
