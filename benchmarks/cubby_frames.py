@@ -59,7 +59,7 @@ def render_episode(env, policy, condition: int, steps=()) -> tuple[dict[int, np.
         t += 1
         if t in steps:
             frames[t] = env.render()
-    frames[-1] = env.render()
+    frames[-1] = frames[t] if t in frames else env.render()
     return frames, touch, info
 
 
@@ -92,7 +92,7 @@ def main() -> None:
     if args.probe:
         condition, steps = args.probe[0], args.probe[1:]
         frames, touch, _ = render_episode(env, policy, condition, steps=set(steps))
-        row = [frames[0] if s == 0 else frames[s] for s in steps]
+        row = [frames[s] for s in steps]
         save_png(np.concatenate(row, axis=1), out / f"{args.prefix}_probe.png")
         obj, slot = CONDITIONS[condition]
         print(f"probe, {obj}/{slot}: steps {steps}; observed touch tanh(s/scale) at them: "

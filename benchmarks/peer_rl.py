@@ -304,7 +304,7 @@ def run_ppo(env_name: str, setting: str, seed: int, checkpoint: Path | None = No
             venv,
             learning_rate=s["learning_rate"],
             n_steps=s["n_steps"],
-            batch_size=s["n_steps"] * N_ENVS // 4,
+            batch_size=identity["params"]["batch_size"],
             policy_kwargs={"lstm_hidden_size": s["lstm"]},
             seed=seed,
             device="cpu",

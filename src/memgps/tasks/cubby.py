@@ -491,9 +491,12 @@ TOUCH_TRAINING_DEFAULTS = {"iterations": 40, "trajopt": {"min_step_mult": 0.5}, 
 """The touch design's run settings above the cubby's (tuning seeds,
 docs/tasks/cubby.md): 40 iterations, since the teachers of the conditions
 that need the roll learn a longer path (in, out, roll, in) than the cue
-design's 20 allow, and a floor of 0.5 on the KL step multiplier (the
+design's 20 allow; a floor of 0.5 on the KL step multiplier (the
 library's 0.01: the step rule froze those teachers 0.1 m short while BADMM
-held them to a policy that could not yet follow, as on the task files)."""
+held them to a policy that could not yet follow, as on the task files); and
+memory writes costing 0.1 (the library's 1e-3: two runs of the first touch
+design had the policy's memory drift 35-225 off the teachers' on its own
+rollout)."""
 
 
 def training_defaults(task_options) -> dict:

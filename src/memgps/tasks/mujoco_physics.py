@@ -275,7 +275,8 @@ class BatchedMujoco:
     def sensor_data(self) -> np.ndarray:
         """``(B, nsensordata)``: every sensor's reading, as computed during the
         last physics step (so a touch sensor reports the contacts of that
-        step); a view, copy to keep."""
+        step; after :meth:`reset`, position sensors read the start and the
+        others zero); a view, copy to keep."""
         if self._sensordata is None:
             return np.zeros((self.batch_size, 0))
         return self._sensordata
@@ -482,13 +483,14 @@ class MujocoSystem(BatchedSystem):
 
     def observation(self, t: int) -> np.ndarray:
         """``(B, dO)``: the state (``x[observed]``), the squashed sensor
-        readings (zero at ``t == 0``: nothing has moved) and, at ``t == 0``
-        only (or always, ``cue_always``), the condition's cue."""
+        readings (as MuJoCo last computed them: at ``t == 0`` a position
+        sensor reads the start, a touch or velocity sensor zero) and, at
+        ``t == 0`` only (or always, ``cue_always``), the condition's cue."""
         self._require_reset()
         o = np.zeros((self.batch_size, self.obs_dim))
         seen = self.obs_dim - self.cue_dim - self.sensor_dim
         o[:, :seen] = self._x if self._observed is None else self._x[:, self._observed]
-        if self.sensor_dim and t > 0:
+        if self.sensor_dim:
             o[:, seen:seen + self.sensor_dim] = np.tanh(self.physics.sensor_data()[:, self._sensors] / self.sensor_scale)
         if t == 0 or self.cue_always:
             o[:, seen + self.sensor_dim:] = self.cues[self._conditions]

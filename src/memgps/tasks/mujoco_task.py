@@ -157,7 +157,8 @@ class ObservationSpec:
         cue: ``"first_step"`` (the cue at ``t = 0`` only) or ``"always"``.
         sensors: names of the model's sensors (e.g. ``touch``) the policy also
             sees, after the state and before the cue, each reading ``s`` as
-            ``tanh(s / sensor_scale)`` (zero at ``t = 0``). They are not part of
+            ``tanh(s / sensor_scale)`` (at ``t = 0``: a position sensor's
+            reading at the start, a touch sensor's zero). They are not part of
             ``x``: the teachers and the dynamics fits see the motion a contact
             causes, the policy sees the contact too.
         sensor_scale: the reading (in the sensor's unit, N for touch) that
@@ -710,8 +711,10 @@ class MujocoTask(Task):
         system.reset(np.arange(self.num_conditions))
         self._x0 = system.state()
         system.close()
+        self._start_data: dict[int, mujoco.MjData] = {}  # the targets' kinematics at x_0 (_start_kinematics)
         self.targets = np.array([self._targets(m) for m in range(self.num_conditions)])  # (M, 3 S)
         self.target_paths = np.array([self._target_path(m) for m in range(self.num_conditions)])  # (M, T, 3 S)
+        del self._start_data
         self._build_cost()
         self._build_metric()
         self.initial_action_var = spec.teacher.init_var
@@ -891,10 +894,7 @@ class MujocoTask(Task):
         :class:`TargetSpec` (a body's or a site's position at ``x_0``)."""
         if not isinstance(target, TargetSpec):
             return self._check_length(path, target, 3)
-        model = self.condition_model(m)
-        data = mujoco.MjData(model)
-        data.qpos[:] = self.initial_qpos[m]
-        mujoco.mj_kinematics(model, data)
+        model, data = self.condition_model(m), self._start_kinematics(m)
         if target.body is not None:
             self._check_name(f"{path}.body", target.body, model_names(model, "body"), "body")
             point = data.body(target.body).xpos
@@ -903,12 +903,22 @@ class MujocoTask(Task):
             point = data.site(target.site).xpos
         return point + self._check_length(f"{path}.offset", target.offset, 3)
 
-    def _target_path(self, m: int) -> np.ndarray:
-        """``(T, 3 S)``: condition ``m``'s target of every state site at every
-        step (its waypoints' before their ``until``, its targets after)."""
-        T = self.horizon
-        path = np.broadcast_to(self.targets[m], (T, 3 * len(self.sites))).copy()
-        start = 0
+    def _start_kinematics(self, m: int) -> mujoco.MjData:
+        """Condition ``m``'s model at its initial joint angles (kinematics
+        only), computed once per condition."""
+        cache = self._start_data
+        if m not in cache:
+            model = self.condition_model(m)
+            data = mujoco.MjData(model)
+            data.qpos[:] = self.initial_qpos[m]
+            mujoco.mj_kinematics(model, data)
+            cache[m] = data
+        return cache[m]
+
+    def _waypoint_windows(self, m: int) -> list[tuple[str, int, Waypoint]]:
+        """Condition ``m``'s waypoints, checked, each with its key path and
+        the first step it holds (it holds until its ``until``)."""
+        T, start, out = self.horizon, 0, []
         for k, waypoint in enumerate(self.spec.conditions[m].waypoints):
             where = f"conditions[{m}].waypoints[{k}]"
             if not isinstance(waypoint.until, int) or not start < waypoint.until < T:
@@ -916,12 +926,21 @@ class MujocoTask(Task):
                           f"got {waypoint.until!r}")
             if not waypoint.targets and not waypoint.hold_start:
                 self.fail(f"{where}.targets", "must name at least one site (or the waypoint hold_start entries)")
-            for site, target in waypoint.targets.items():
+            for site in waypoint.targets:
                 if site not in self.sites:
                     self.fail(f"{where}.targets.{site}", f"names no site of state.sites {list(self.sites)}")
+            out.append((where, start, waypoint))
+            start = waypoint.until
+        return out
+
+    def _target_path(self, m: int) -> np.ndarray:
+        """``(T, 3 S)``: condition ``m``'s target of every state site at every
+        step (its waypoints' before their ``until``, its targets after)."""
+        path = np.broadcast_to(self.targets[m], (self.horizon, 3 * len(self.sites))).copy()
+        for where, start, waypoint in self._waypoint_windows(m):
+            for site, target in waypoint.targets.items():
                 s = self.sites.index(site)
                 path[start:waypoint.until, 3 * s: 3 * s + 3] = self._target_point(m, f"{where}.targets.{site}", target)
-            start = waypoint.until
         return path
 
     def _build_render(self) -> None:
@@ -994,14 +1013,12 @@ class MujocoTask(Task):
         for cost, weight in self._state_terms:
             terms.append(cost)
             weights.append(weight)
-        start = 0
-        for k, waypoint in enumerate(self.spec.conditions[m].waypoints):
+        for where, start, waypoint in self._waypoint_windows(m):
             if waypoint.hold_start:
-                idx = self._entries(f"conditions[{m}].waypoints[{k}].hold_start", waypoint.hold_start)
+                idx = self._entries(f"{where}.hold_start", waypoint.hold_start)
                 terms.append(StateCost(indices=idx.tolist(), target=self._x0[m, idx], weights=waypoint.hold_weight,
                                        penalty=Penalty(kind="l2"), ramp=Ramp(start=start, stop=waypoint.until)))
                 weights.append(1.0)
-            start = waypoint.until
         if self._action_cost is not None:
             terms.append(self._action_cost)
             weights.append(1.0)
