@@ -353,6 +353,11 @@ def joint_id(model: mujoco.MjModel, name: str) -> int:
 # --------------------------------------------------------------------------- #
 # The tasks' system
 # --------------------------------------------------------------------------- #
+def observation_dim(state_dim: int, observed, sensor_dim: int, cue_dim: int) -> int:
+    """``dO`` of ``[x[observed], sensors, cue]`` (``observed`` None: all of ``x``)."""
+    return (state_dim if observed is None else len(observed)) + sensor_dim + cue_dim
+
+
 class MujocoSystem(BatchedSystem):
     """``B`` copies of a task's MuJoCo system: joints, named points, a cue.
 
@@ -434,7 +439,7 @@ class MujocoSystem(BatchedSystem):
             raise ValueError(f"sensor_scale must be > 0; got {sensor_scale!r}")
         self.sensor_scale = float(sensor_scale)
         self.sensor_dim = len(self._sensors)
-        self.obs_dim = (self.state_dim if observed is None else len(observed)) + self.sensor_dim + self.cue_dim
+        self.obs_dim = observation_dim(self.state_dim, observed, self.sensor_dim, self.cue_dim)
         self.initial_qpos = np.asarray(initial_qpos, dtype=float)
         self.initial_qvel = initial_qvel
         self.first_action_zero = bool(first_action_zero)

@@ -44,7 +44,7 @@ from memgps.core.lingauss import LinearGaussianController  # noqa: E402
 from memgps.errors import ConfigError  # noqa: E402
 from memgps.settings import Table, check_integer, check_non_negative, check_positive, close_match_hint, require  # noqa: E402
 from memgps.tasks.base import Task  # noqa: E402
-from memgps.tasks.mujoco_physics import MujocoSystem, StateLayout, model_names  # noqa: E402
+from memgps.tasks.mujoco_physics import MujocoSystem, StateLayout, model_names, observation_dim  # noqa: E402
 
 POINTS_KEY = "points"
 ASSET_PREFIX = "memgps:"
@@ -713,6 +713,7 @@ class MujocoTask(Task):
         system.close()
         self._start_data: dict[int, mujoco.MjData] = {}  # the targets' kinematics at x_0 (_start_kinematics)
         self.targets = np.array([self._targets(m) for m in range(self.num_conditions)])  # (M, 3 S)
+        self._waypoints = [self._waypoint_windows(m) for m in range(self.num_conditions)]  # checked once
         self.target_paths = np.array([self._target_path(m) for m in range(self.num_conditions)])  # (M, T, 3 S)
         del self._start_data
         self._build_cost()
@@ -869,7 +870,7 @@ class MujocoTask(Task):
         self._condition_names = names
         self.cues = np.array(cues).reshape(self.num_conditions, lengths[0])
         self.cue_dim = lengths[0]
-        self.obs_dim = (self.state_dim if self.observed is None else len(self.observed)) + self.sensor_dim + self.cue_dim
+        self.obs_dim = observation_dim(self.state_dim, self.observed, self.sensor_dim, self.cue_dim)
         self.initial_qpos = np.array(qpos)
         self.initial_qvel = np.array(qvel)
 
@@ -937,7 +938,7 @@ class MujocoTask(Task):
         """``(T, 3 S)``: condition ``m``'s target of every state site at every
         step (its waypoints' before their ``until``, its targets after)."""
         path = np.broadcast_to(self.targets[m], (self.horizon, 3 * len(self.sites))).copy()
-        for where, start, waypoint in self._waypoint_windows(m):
+        for where, start, waypoint in self._waypoints[m]:
             for site, target in waypoint.targets.items():
                 s = self.sites.index(site)
                 path[start:waypoint.until, 3 * s: 3 * s + 3] = self._target_point(m, f"{where}.targets.{site}", target)
@@ -1013,7 +1014,7 @@ class MujocoTask(Task):
         for cost, weight in self._state_terms:
             terms.append(cost)
             weights.append(weight)
-        for where, start, waypoint in self._waypoint_windows(m):
+        for where, start, waypoint in self._waypoints[m]:
             if waypoint.hold_start:
                 idx = self._entries(f"{where}.hold_start", waypoint.hold_start)
                 terms.append(StateCost(indices=idx.tolist(), target=self._x0[m, idx], weights=waypoint.hold_weight,
