@@ -172,7 +172,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--backend", choices=["local", "ray"], default="local")
     parser.add_argument("--runs", default="runs/generalization")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                        help="a setting for every run, as in benchmarks/robustness.py (repeatable)")
     args = parser.parse_args(argv)
     if args.timing:
         report = {"timing": timing(), "environment": environment()}

@@ -229,3 +229,23 @@ def test_memory_generalizes_on_the_evaluation_seeds(generalization, case):
 def test_feedforward_stays_below_half_on_unseen_conditions(generalization, case):
     bench, report = generalization
     assert bench.verdict(case, report[case]) == "met", [r.get("unseen_success") for r in report[case]["per_run"]]
+
+
+def test_the_benchmark_keeps_every_repeated_set(tmp_path, monkeypatch):
+    """``--set a=1 --set b=2`` reaches the runs as both settings (a repeated
+    ``--set`` once replaced the earlier ones, silently)."""
+    bench = _benchmark()
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_run_cases(cases, split, runs, overrides, *rest):
+        seen.update(overrides)
+        raise Stop
+
+    monkeypatch.setattr(bench, "run_cases", fake_run_cases)
+    with pytest.raises(Stop):
+        bench.main(["--json", str(tmp_path / "g.json"), "--cases", "nav2d_memory", "--set", "policy.weight_decay=0.1",
+                    "--set", "iterations=3", "fresh_until=0.5"])
+    assert seen == {"policy": {"weight_decay": 0.1}, "iterations": 3, "fresh_until": 0.5}
