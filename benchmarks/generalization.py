@@ -49,7 +49,7 @@ from memgps.experiments.sweep import parse_seeds, run_jobs
 from memgps.settings import merge
 
 sys.path.insert(0, str(Path(__file__).parent))
-from robustness import parse_set  # noqa: E402  (the --set syntax of the robustness benchmark)
+from robustness import add_set_argument, parse_set  # noqa: E402  (the robustness benchmark's --set)
 
 ROOT = Path(__file__).resolve().parents[1]
 ANNULUS = str(ROOT / "examples" / "reacher_annulus.toml")
@@ -172,8 +172,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--backend", choices=["local", "ray"], default="local")
     parser.add_argument("--runs", default="runs/generalization")
-    parser.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                        help="a setting for every run, as in benchmarks/robustness.py (repeatable)")
+    add_set_argument(parser)
     args = parser.parse_args(argv)
     if args.timing:
         report = {"timing": timing(), "environment": environment()}

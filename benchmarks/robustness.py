@@ -82,6 +82,15 @@ def parse_set(items: list[str]) -> dict:
     return out
 
 
+def add_set_argument(parser: argparse.ArgumentParser) -> None:
+    """The ``--set KEY=VALUE ...`` option of the benchmarks (read with
+    :func:`parse_set`): repeatable, every occurrence kept."""
+    parser.add_argument(
+        "--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+        help="extra settings for every run (TOML values); repeat --set or give several after one",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", help="output file (input with --from-json)")
@@ -98,10 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--backend", choices=["local", "ray"], default="local")
     parser.add_argument("--runs", default="runs/robustness", help="folder of the run folders")
-    parser.add_argument(
-        "--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-        help="extra settings (TOML values); repeat --set or give several after one",
-    )
+    add_set_argument(parser)
     return parser
 
 
