@@ -280,3 +280,24 @@ def test_suggested_commands_name_the_task_file_as_typed_here(tmp_path, monkeypat
     monkeypatch.chdir(tmp_path)
     assert shown_path(str(tmp_path / "tasks" / "my_task.toml")) == "tasks/my_task.toml"
     assert shown_path("/elsewhere/my_task.toml") == "/elsewhere/my_task.toml"  # outside the working folder
+
+
+def test_a_condition_held_for_most_of_the_last_third_and_lost_at_the_end_was_lost_late():
+    # The Reacher's seed 117 of round 4 (docs/results.md): solved from
+    # iteration 10 to 43, lost at 44. Its distance is flat at the end only
+    # because it was below the threshold; "stopped improving" was wrong.
+    from memgps.experiments.diagnose import _progress
+
+    n, names = 45, ["east", "west"]
+    solved_west = [10 <= i < n - 1 for i in range(n)]
+    iterations = [{"distance": [0.001, 0.001 if ok else 0.3], "success": [True, ok]} for ok in solved_west]
+    stalled, text = _progress(iterations, np.array([True, False]), names)
+    assert stalled is True
+    assert "lost west late" in text and "at 14 of 15" in text
+    assert "stayed flat" not in text
+
+    # A condition solved at only a few late iterations is not "lost late".
+    flicker = [i in (40, 42) for i in range(n)]
+    iterations = [{"distance": [0.001, 0.001 if ok else 0.3], "success": [True, ok]} for ok in flicker]
+    stalled, text = _progress(iterations, np.array([True, False]), names)
+    assert "lost" not in text

@@ -29,7 +29,8 @@ solved by any policy (the cue never reaches it); one whose conditions look
 the same after step 0, or whose teachers meet one observation with
 different actions, needs memory; any other can be solved without it
 (``--method feedforward``). And it says whether the run stopped improving
-(success and distances flat over the last third of the iterations).
+(success and distances flat over the last third of the iterations), or
+lost late a condition it had held for most of that third.
 
 From all of that it picks the one or two settings most likely to help, with
 the values to try, as the lines to add to a task file's ``[training]`` table
@@ -136,6 +137,13 @@ iterations is at least 20% below its median over the third before."""
 
 STALL_MIN_ITERATIONS = 6
 """Fewer iterations than this are too few to call a run flat."""
+
+LOST_LATE_FRACTION = 0.5
+"""A condition that fails at the last iteration but was solved at this
+fraction of the last third of the iterations or more was *lost late*: the
+run is unsteady, not flat (on the task-file suite, seeds that held a
+condition for 10-30 iterations and lost it in the last 1-3,
+docs/results.md), and more iterations would not fix it."""
 
 DRIFT_ERROR = 10.0
 """The policy drifts on its own rollout when its imitation error there is
@@ -307,8 +315,9 @@ class Diagnosis:
         task_findings: what the rollouts say about the task, in plain words.
         memory: whether the conditions' memories separate after step 0 in
             the policy's own rollout, in words (None: no memory states).
-        stalled: the run stopped improving while a condition fails (None:
-            too few iterations, or nothing fails).
+        stalled: the run stopped improving, or lost late a condition it had
+            held, while a condition fails (None: too few iterations, or
+            nothing fails).
         progress: the progress over the run, in plain words.
         suggestions: the one or two settings most likely to help.
         checks: commands that tell causes apart (e.g. ``--method trajopt``).
@@ -1134,6 +1143,13 @@ def _progress(iterations: list[dict], success: np.ndarray, names: list[str]) -> 
     if n < STALL_MIN_ITERATIONS:
         return None, f"too few iterations to tell ({n}; {history})"
     late, _ = _thirds(n)
+    solved = np.asarray([[bool(s) for s in it["success"]] for it in iterations])
+    lost = [m for m in np.flatnonzero(~success) if solved[late, m].mean() >= LOST_LATE_FRACTION]
+    if lost:
+        held = ", ".join(f"{names[m]} at {int(solved[late, m].sum())}" for m in lost)
+        return True, (f"the run lost {_names_of(lost, names)} late: solved at most of the last third of its "
+                      f"iterations ({held} of {late.stop - late.start}) and failing at the last: the policy is "
+                      f"unsteady, not stuck ({history}); more iterations alone will not help")
     more_successes = counts[late].max() > counts[: late.start].max()
     falling = [m for m in np.flatnonzero(~success) if _still_improving(D[:, m])]
     if not more_successes and not falling:
