@@ -255,3 +255,18 @@ def test_nu_is_capped_by_default_on_every_task():
 
     for task in ("nav2d", "peg_sort", "cubby"):
         assert resolve({"task": task}).badmm.max_policy_weight == 0.3
+
+
+def test_the_policy_learning_rate_falls_over_the_run_and_reaches_the_network():
+    algorithm, task, layout = make_algorithm(iterations=5, policy={"learning_rate": 1e-3, "learning_rate_decay": 0.1})
+    rates = []
+    for i in range(5):
+        algorithm.iteration_count = i
+        rates.append(algorithm.policy_learning_rate())
+    np.testing.assert_allclose(rates, 1e-3 * 0.1 ** (np.arange(5) / 4), rtol=1e-12)
+    algorithm.iteration_count = 4  # the last iteration trains the network at a tenth of the step size
+    algorithm.iteration(samples_of(algorithm, task, layout))
+    assert algorithm.policy.optimizer.lr == pytest.approx(1e-4, rel=1e-12)
+    constant, _, _ = make_algorithm(iterations=5)
+    constant.iteration_count = 4
+    assert constant.policy_learning_rate() == constant.policy.config.learning_rate

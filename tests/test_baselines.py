@@ -298,3 +298,19 @@ def test_run_folders_from_before_the_new_settings_still_load_and_resume(tmp_path
     memgps.load_policy(old)
     resumed = runner.resume(old, progress=False, plots=False)
     assert numbers(resumed) == numbers(uninterrupted)
+
+
+def test_a_recurrent_fit_takes_adams_step_size_for_the_call():
+    # One Adam step: the update is proportional to the step size (as for the MLP).
+    obs, target, precision, weights = sequence_problem(np.random.default_rng(2))
+    config = PolicyConfig(hidden_sizes=(3,), lstm_size=3, train_iterations=1, learning_rate=1e-3)
+
+    def update(**kwargs):
+        policy = GaussianRecurrentPolicy(2, 2, config, seed=3, architecture="lstm", dtype="float64")
+        before = [p.copy() for p in policy.get_parameters()]
+        policy.fit(obs, target, precision, weights, **kwargs)
+        return np.concatenate([(p - q).ravel() for p, q in zip(policy.get_parameters(), before)])
+
+    full, tenth = update(), update(learning_rate=1e-4)
+    assert np.abs(full).max() > 0
+    np.testing.assert_allclose(tenth, 0.1 * full, rtol=1e-5, atol=1e-12)

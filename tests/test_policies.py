@@ -132,3 +132,31 @@ def test_linearization_add_mode_keeps_a_buffer():
     assert lin._states.shape[0] == 7 and np.array_equal(lin._states[-4:], X)
     fitted = lin.fit(X, lambda o: 2.0 * o[..., :2], np.array([0.1, 0.1]), 2.0 * X[..., :2])
     np.testing.assert_allclose(fitted.K[:, :, :2], np.broadcast_to(2.0 * np.eye(2), (5, 2, 2)), atol=1e-4)
+
+
+def test_fit_takes_adams_step_size_for_the_call():
+    # One Adam step moves every weight by lr * g / (|g| + eps): proportional
+    # to the step size, so the update at 1e-4 is a tenth of that at 1e-3.
+    obs, target, precision, weights = regression_problem(4)
+    config = PolicyConfig(hidden_sizes=(8,), train_iterations=1, batch_size=0, learning_rate=1e-3)
+
+    def update(**kwargs):
+        policy = GaussianMLPPolicy(5, 3, 0, config, seed=7)
+        before = [p.copy() for p in policy.get_parameters()]
+        policy.fit(obs, target, precision, weights, **kwargs)
+        return np.concatenate([(p - q).ravel() for p, q in zip(policy.get_parameters(), before)])
+
+    full, tenth = update(), update(learning_rate=1e-4)
+    assert np.abs(full).max() > 0
+    np.testing.assert_allclose(tenth, 0.1 * full, rtol=1e-5, atol=1e-12)
+    np.testing.assert_array_equal(update(learning_rate=1e-3), full)  # None is the config's step size
+
+
+def test_learning_rate_decay_is_log_linear_and_checked():
+    config = PolicyConfig(learning_rate=1e-3, learning_rate_decay=0.1)
+    progress = np.linspace(0.0, 1.0, 7)
+    np.testing.assert_allclose([config.learning_rate_at(p) for p in progress], 1e-3 * 0.1**progress, rtol=1e-12)
+    assert PolicyConfig().learning_rate_at(1.0) == PolicyConfig().learning_rate  # the library default: constant
+    for bad in (0.0, 1.5, -0.1):
+        with pytest.raises(ValueError, match=r"learning_rate_decay must be in \(0, 1\]"):
+            PolicyConfig(learning_rate_decay=bad)

@@ -351,7 +351,12 @@ class BADMMAlgorithm:
         return samples.observations, target, precision, weight
 
     def train_policy(self, samples: SampleBatch, teachers: LinearGaussianController, ent_reg: float):
-        return self.policy.fit(*trajectories(self.policy_targets(samples, teachers)), ent_reg=ent_reg)
+        return self.policy.fit(*trajectories(self.policy_targets(samples, teachers)), ent_reg=ent_reg,
+                               learning_rate=self.policy_learning_rate())
+
+    def policy_learning_rate(self) -> float:
+        """The policy's Adam step size in this iteration (``policy.learning_rate_decay``)."""
+        return self.policy.config.learning_rate_at(self.iteration_count / max(self.iterations - 1, 1))
 
     def dual_step(self, samples: SampleBatch, teachers: LinearGaussianController, update_nu: bool) -> np.ndarray:
         """Update ``lambda`` (and ``nu`` if asked); returns the policy KL ``(M, T)``."""

@@ -15,9 +15,10 @@ ask which kind they have:
 * ``initial_state(B)`` and ``step(obs (B, dO), state) -> (mean (B, dU), state)``
   run a policy one step at a time, carrying its state (``None`` for
   feedforward policies);
-* ``fit(obs, target_mean, target_precision, weights, ent_reg)`` on
-  per-trajectory arrays ``(S, T, ...)``: the weighted Gaussian likelihood of
-  the targets, summed over every step of each trajectory;
+* ``fit(obs, target_mean, target_precision, weights, ent_reg, learning_rate)``
+  on per-trajectory arrays ``(S, T, ...)``: the weighted Gaussian likelihood
+  of the targets, summed over every step of each trajectory, with Adam's
+  step size for the call (``config.learning_rate`` if None);
 * ``state_dict()`` / ``load_state_dict()`` for checkpoints, and
   ``file_state()`` / ``from_file_state(tree)`` for policy files (written and
   read by :mod:`memgps.policies.files` only);

@@ -39,6 +39,16 @@ class PolicyConfig:
         batch_size: rows per Adam step (0: all rows).
         learning_rate: Adam step size; at most 1 (Adam moves every weight by
             about this much per step; :data:`MAX_LEARNING_RATE`).
+        learning_rate_decay: the GPS algorithms (BADMM, MDGPS) lower the step
+            size log-linearly over a run, from ``learning_rate`` at the first
+            iteration to ``learning_rate * learning_rate_decay`` at the last
+            (:meth:`learning_rate_at`); in (0, 1], 1 keeps it constant (the
+            library's default, the reference's behaviour). Every iteration
+            refits the warm-started network to 5 new samples per condition;
+            once the teachers have settled, full steps mostly fit those
+            samples' noise, and a policy can lose, in one iteration, a
+            condition it held for many (task files use 0.1,
+            :data:`memgps.tasks.registry.FILE_TASK_DEFAULTS`).
         weight_decay: ``0.5 * weight_decay * |theta|^2`` added to the loss.
         obs_std_floor: physical observation dimensions are standardized with
             statistics frozen at the first training call; their standard
@@ -71,6 +81,7 @@ class PolicyConfig:
     train_iterations: int = 500
     batch_size: int = 128
     learning_rate: float = 1e-3
+    learning_rate_decay: float = 1.0
     weight_decay: float = 5e-3
     obs_std_floor: float = 1e-3
     memory_input_scale: float = 1.0
@@ -85,6 +96,8 @@ class PolicyConfig:
         require(self, "hidden_sizes", all(int(h) >= 1 for h in self.hidden_sizes), "a list of positive widths")
         check_positive(self, "init_var", "learning_rate", "obs_std_floor", "memory_input_scale", "init_weight_std")
         check_at_most(self, "learning_rate", MAX_LEARNING_RATE, "Adam moves every weight by about this much per step")
+        require(self, "learning_rate_decay", 0.0 < self.learning_rate_decay <= 1.0,
+                "in (0, 1]: the factor the step size falls by over a run (1: constant)")
         check_at_most(self, "init_weight_std", MAX_INIT_WEIGHT_STD, "larger initial weights blow the outputs up layer by layer")
         check_at_most(self, "memory_input_scale", MAX_MEMORY_INPUT_SCALE, "memory inputs would dwarf every observation")
         check_integer(self, "train_iterations", minimum=1)
@@ -93,6 +106,11 @@ class PolicyConfig:
         require(self, "weight_clip", self.weight_clip == 0 or self.weight_clip >= 1, "0 (no clipping) or >= 1")
         check_integer(self, "lstm_size", minimum=0)
         check_integer(self, "sequence_batch_size", minimum=0)
+
+    def learning_rate_at(self, progress: float) -> float:
+        """The Adam step size at ``progress`` in [0, 1] through a run:
+        ``learning_rate * learning_rate_decay ** progress``."""
+        return self.learning_rate * self.learning_rate_decay ** min(max(progress, 0.0), 1.0)
 
     @property
     def lstm_width(self) -> int:

@@ -305,6 +305,7 @@ class GaussianMLPPolicy:
         target_precision: np.ndarray,
         weights: np.ndarray,
         ent_reg: float = 0.0,
+        learning_rate: float | None = None,
     ) -> TrainReport:
         """Train the mean on teachers' action distributions and reset the variance.
 
@@ -317,6 +318,9 @@ class GaussianMLPPolicy:
             target_precision: ``(K, dU+dH, dU+dH)``, symmetric positive definite.
             weights: ``(K,)`` non-negative row weights (BADMM's ``nu_t``).
             ent_reg: variance penalty (see the module docstring).
+            learning_rate: Adam's step size for this call (None:
+                ``config.learning_rate``; the algorithms pass
+                :meth:`~memgps.policies.config.PolicyConfig.learning_rate_at`).
         """
         obs = np.asarray(obs, dtype=np.float64)
         lead = obs.shape[:-1]
@@ -347,6 +351,7 @@ class GaussianMLPPolicy:
         W = np.asarray(target_precision, dtype=np.float64) * w[:, None, None]
         loss_start = weighted_loss(self.net(x), target, W)
         B = K if self.config.batch_size in (0, None) or self.config.batch_size >= K else self.config.batch_size
+        self.optimizer.lr = self.config.learning_rate if learning_rate is None else float(learning_rate)
         adam_steps(self.net, self.optimizer, x, target, W, B, self.config.train_iterations, self._rng)
         loss_end = weighted_loss(self.net(x), target, W)
 

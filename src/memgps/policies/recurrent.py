@@ -255,6 +255,7 @@ class GaussianRecurrentPolicy:
         target_precision: np.ndarray,
         weights: np.ndarray,
         ent_reg: float = 0.0,
+        learning_rate: float | None = None,
     ) -> TrainReport:
         """Train on whole trajectories by BPTT and reset the variance.
 
@@ -264,6 +265,7 @@ class GaussianRecurrentPolicy:
             target_precision: ``(S, T, dU, dU)``, symmetric positive definite.
             weights: ``(S, T)`` non-negative (BADMM's ``nu_t``).
             ent_reg: variance penalty (as for the MLP).
+            learning_rate: Adam's step size for this call (as for the MLP).
         """
         obs, target, precision, w = self._checked_rows(obs, target_mean, target_precision, weights)
         S, T = w.shape
@@ -274,6 +276,8 @@ class GaussianRecurrentPolicy:
         W = self._tensor(precision * w[..., None, None])
         loss_start = self._loss(x, tgt, W).item()
         B = S if self.config.sequence_batch_size in (0, None) else min(self.config.sequence_batch_size, S)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.learning_rate if learning_rate is None else float(learning_rate)
         order, pos = self._rng.permutation(S), 0
         for _ in range(self.config.train_iterations):
             if B == S:

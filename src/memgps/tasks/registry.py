@@ -218,7 +218,7 @@ FILE_TASK_DEFAULTS = {
     "trajopt": {"kl_step": 1.0, "min_step_mult": 0.5},
     "memory": {"dim": 4, "action_cost": 0.1, "initial_action_var": 0.01},
     "badmm": {"max_policy_weight": 0.1},
-    "policy": {"hidden_sizes": [40, 40]},
+    "policy": {"hidden_sizes": [40, 40], "learning_rate_decay": 0.1},
 }
 """The settings of every task file without a ``[training]`` table: one set,
 chosen on the tuning seeds 0-4 of five task files on five models (a 7-joint
@@ -243,6 +243,12 @@ that transfer"), none tuned for one file. Against the library defaults:
   runs on the other three files: 19 of 30 against 25 at 0.1).
 * 45 iterations (15): the teachers of the 7-joint arm need 10-15 iterations
   to reach its easy points and were still closing in on the hardest at 30.
+* ``policy.learning_rate_decay`` 0.1 (1: constant): the policy's Adam step
+  size falls tenfold over the run. Half the runs that missed were policies
+  losing, in the last iterations, a condition they had held for 10-30
+  (round 4 of the evaluation, docs/results.md); with the decay the slot arm
+  was stable on 19 of tuning seeds 0-19 (15 without), the other four files
+  on 37 of 40 of seeds 0-9 (34).
 
 Measured on the tuning seeds: 2 of 15 runs stable with the library's values
 on the three hardest files, 10 of 15 with these but ``max_policy_weight``
