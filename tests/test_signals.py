@@ -8,7 +8,7 @@ import signal
 
 import pytest
 
-from memgps.experiments.signals import Terminated, deferred_stop, signals_interrupt
+from memgps.experiments.signals import Terminated, deferred_stop, raise_held_stop, signals_interrupt
 
 
 def test_sigterm_raises_terminated_inside_signals_interrupt():
@@ -41,3 +41,56 @@ def test_deferred_stop_without_a_signal_changes_nothing():
     with deferred_stop():
         pass
     assert {s: signal.getsignal(s) for s in before} == before
+
+
+@pytest.mark.parametrize("sig, error", [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminated)])
+def test_a_stop_inside_llvmlite_is_held_for_the_next_iteration(sig, error):
+    # numba compiles through ctypes callbacks of llvmlite, which print an
+    # exception raised in them and go on: a Ctrl-C there was lost and the
+    # run went on (seen once in CI, test_run_folders' early Ctrl-C). Code
+    # whose file is llvmlite's stands in for the callback.
+    inside = compile("import os\nos.kill(os.getpid(), SIG)\nfor _ in range(100000):\n    pass\n",
+                     "/site-packages/llvmlite/binding/executionengine.py", "exec")
+    with signals_interrupt():
+        exec(inside, {"SIG": sig})  # no exception here: held
+        with pytest.raises(error):
+            raise_held_stop()
+        raise_held_stop()  # raised once only
+
+
+def test_an_import_failing_from_a_ctrl_c_ends_the_command_as_interrupted(monkeypatch, capsys):
+    # A Ctrl-C while mujoco's extension initializes surfaces as
+    # "ImportError: initialization failed" raised from the KeyboardInterrupt
+    # (reproduced by sending SIGINT 0.95 s into `memgps train`).
+    from memgps.experiments import cli
+
+    def interrupted_import(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as stop:
+            raise ImportError("initialization failed") from stop
+
+    monkeypatch.setattr(cli, "cmd_tasks", interrupted_import)
+    assert cli.main(["tasks"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+
+    def broken(args):
+        raise ImportError("a real one")
+
+    monkeypatch.setattr(cli, "cmd_tasks", broken)
+    with pytest.raises(ImportError, match="a real one"):  # other errors still surface
+        cli.main(["tasks"])
+
+
+def test_stops_held_delivers_a_ctrl_c_after_the_block():
+    from memgps.experiments.signals import stops_held
+
+    steps = []
+    with pytest.raises(KeyboardInterrupt), signals_interrupt():
+        with stops_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(100000):
+                pass
+            steps.append("block finished")
+        steps.append("after the block")  # not reached: the Ctrl-C lands as the block ends
+    assert steps == ["block finished"]

@@ -26,7 +26,7 @@ from memgps.errors import RunFolderError
 from memgps.algorithms.registry import METHODS
 from memgps.experiments.config import ConfigError, resolve
 from memgps.experiments.run_folder import RESULTS_FILE
-from memgps.experiments.signals import exit_code, signals_interrupt
+from memgps.experiments.signals import exit_code, interrupt_behind, signals_interrupt, stops_held
 from memgps.tasks.registry import FILE_TASK
 
 
@@ -108,7 +108,8 @@ def _resume_conflicts(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from memgps.experiments import runner
+    with stops_held():  # a Ctrl-C during the imports of mujoco and torch lands after them
+        from memgps.experiments import runner
 
     if args.resume is not None:
         conflicts = _resume_conflicts(args)
@@ -478,6 +479,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as exc:  # before or after a run (a run's own interrupt is handled in cmd_train)
         print("\ninterrupted", file=sys.stderr)
         return exit_code(exc)
+    except Exception as exc:  # e.g. an ImportError raised from a Ctrl-C during an import
+        stop = interrupt_behind(exc)
+        if stop is None:
+            raise
+        print("\ninterrupted", file=sys.stderr)
+        return exit_code(stop)
 
 
 if __name__ == "__main__":  # pragma: no cover

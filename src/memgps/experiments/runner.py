@@ -72,7 +72,7 @@ from memgps.experiments.run_folder import (  # noqa: F401  (file names and loade
     load_run_config,
     strict_json as results_json,
 )
-from memgps.experiments.signals import deferred_stop, signals_interrupt
+from memgps.experiments.signals import deferred_stop, raise_held_stop, signals_interrupt
 from memgps.experiments.task_copy import copy_task_files, folder_config, is_task_file_run, source_changes
 from memgps.policies.files import load_policy_file, save_policy_file
 from memgps.sampling import run_augmented, run_policy
@@ -258,6 +258,7 @@ class Run:
         return len(self.results["iterations"])
 
     def _iteration(self, iteration: int) -> None:
+        raise_held_stop()  # a stop that landed where it could not raise (numba compiling)
         if refreshes_before(self.config, iteration):
             self._refresh_conditions(iteration)
         config, task, algorithm, M = self.config, self.task, self.algorithm, self.task.num_conditions

@@ -6,6 +6,12 @@ end the process at once, leaving ``results.json`` saying ``"running"``.
 Inside :func:`signals_interrupt` they raise :class:`Terminated`, a
 ``KeyboardInterrupt``, so every ``except KeyboardInterrupt`` that saves an
 interrupted run handles them too.
+
+A stop that lands inside a ctypes callback of llvmlite (numba compiling
+the core's kernels, in a run's first iterations) would be printed and
+dropped there ("Exception ignored on calling ctypes callback function"),
+and the run would go on; such a stop is held instead and raised by
+:func:`raise_held_stop`, which the runner calls before every iteration.
 """
 
 from __future__ import annotations
@@ -29,6 +35,20 @@ class Terminated(KeyboardInterrupt):
         return f"stopped by {signal.Signals(self.signum).name}"
 
 
+def interrupt_behind(exc: BaseException) -> KeyboardInterrupt | None:
+    """The stop behind ``exc``: ``exc`` itself or the exception it was raised
+    from or during. A Ctrl-C while an extension module initializes (``import
+    mujoco``) surfaces as ``ImportError: initialization failed`` raised from
+    the ``KeyboardInterrupt``."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def exit_code(exc: KeyboardInterrupt) -> int:
     """The shell's convention, ``128 + signal``: 130 for Ctrl-C, 143 for SIGTERM."""
     return 128 + (exc.signum if isinstance(exc, Terminated) else signal.SIGINT)
@@ -50,21 +70,71 @@ def _handling(signals, handler) -> Iterator[dict | None]:
             signal.signal(sig, old)
 
 
+_HELD: list[int] = []
+"""The stop signal held back from a callback that would drop its exception."""
+
+
+def _drops_exceptions(frame) -> bool:
+    """Whether ``frame`` runs inside llvmlite (numba's compiler), whose ctypes
+    callbacks print an exception raised in them and go on."""
+    while frame is not None:
+        if "llvmlite" in frame.f_code.co_filename:
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _stop(signum: int) -> KeyboardInterrupt:
+    return KeyboardInterrupt() if signum == signal.SIGINT else Terminated(signum)
+
+
+def raise_held_stop() -> None:
+    """Raise the stop held back by :func:`signals_interrupt`, if any."""
+    if _HELD:
+        raise _stop(_HELD.pop())
+
+
 @contextmanager
 def signals_interrupt() -> Iterator[None]:
-    """Within the block, SIGTERM and SIGHUP raise :class:`Terminated` in the
-    main thread. Only the first one raises: repeats are ignored, so that the
-    cleanup the first one starts (saving results, drawing plots) can finish.
-    Outside the main thread (where Python cannot install handlers) this does
-    nothing."""
+    """Within the block, Ctrl-C raises ``KeyboardInterrupt`` and SIGTERM and
+    SIGHUP raise :class:`Terminated` in the main thread; one that arrives
+    inside llvmlite is held for :func:`raise_held_stop`. Only the first
+    SIGTERM or SIGHUP raises: repeats are ignored, so that the cleanup the
+    first one starts (saving results, drawing plots) can finish. Outside the
+    main thread (where Python cannot install handlers) this does nothing."""
 
     def handler(signum, frame):
-        for sig in STOP_SIGNALS:
-            signal.signal(sig, signal.SIG_IGN)
-        raise Terminated(signum)
+        if signum != signal.SIGINT:
+            for sig in STOP_SIGNALS:
+                signal.signal(sig, signal.SIG_IGN)
+        if _drops_exceptions(frame):
+            if not _HELD:
+                _HELD.append(signum)
+            return
+        raise _stop(signum)
 
-    with _handling(STOP_SIGNALS, handler):
+    _HELD.clear()
+    with _handling((signal.SIGINT, *STOP_SIGNALS), handler):
         yield
+
+
+@contextmanager
+def stops_held() -> Iterator[None]:
+    """Within the block, Ctrl-C, SIGTERM and SIGHUP are blocked by the
+    thread's signal mask and delivered when it ends. For imports of
+    extension modules (mujoco, torch): an exception raised inside their
+    initialization comes out as ``ImportError: initialization failed`` or
+    ``ctypes.ArgumentError`` (both seen on a Ctrl-C 0.9 s into ``memgps
+    train``), not as the ``KeyboardInterrupt`` that ends a command cleanly.
+    Outside the main thread, or without ``pthread_sigmask``, nothing changes."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, *STOP_SIGNALS})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 @contextmanager
