@@ -61,6 +61,31 @@ def stop_on_call(monkeypatch, target, name, n, exc):
     monkeypatch.setattr(target, name, wrapper)
 
 
+def one_fit_update(make_policy, rows, **fit_kwargs):
+    """The change of a new policy's parameters (flattened) over one ``fit``
+    call on ``rows`` = ``(obs, target_mean, target_precision, weights)``."""
+    import numpy as np
+
+    policy = make_policy()
+    before = [p.copy() for p in policy.get_parameters()]
+    policy.fit(*rows, **fit_kwargs)
+    return np.concatenate([(p - q).ravel() for p, q in zip(policy.get_parameters(), before)])
+
+
+def assert_one_adam_step_scales_with_the_step_size(make_policy, rows):
+    """One Adam step moves every weight by ``lr * g / (|g| + eps)``: a tenth
+    of the policy's configured step size, passed to ``fit``, gives a tenth of
+    the update. ``make_policy`` builds a policy trained one step per call.
+    Returns the update at the configured step size."""
+    import numpy as np
+
+    full = one_fit_update(make_policy, rows)
+    tenth = one_fit_update(make_policy, rows, learning_rate=0.1 * make_policy().config.learning_rate)
+    assert np.abs(full).max() > 0
+    np.testing.assert_allclose(tenth, 0.1 * full, rtol=1e-5, atol=1e-12)
+    return full
+
+
 def read_results(run_dir: Path) -> dict:
     return json.loads((Path(run_dir) / "results.json").read_text())
 

@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import interrupted_then_resumed, numbers
+from conftest import assert_one_adam_step_scales_with_the_step_size, interrupted_then_resumed, numbers
 
 import memgps
 from memgps.algorithms import local_models
@@ -301,16 +301,7 @@ def test_run_folders_from_before_the_new_settings_still_load_and_resume(tmp_path
 
 
 def test_a_recurrent_fit_takes_adams_step_size_for_the_call():
-    # One Adam step: the update is proportional to the step size (as for the MLP).
-    obs, target, precision, weights = sequence_problem(np.random.default_rng(2))
+    rows = sequence_problem(np.random.default_rng(2))
     config = PolicyConfig(hidden_sizes=(3,), lstm_size=3, train_iterations=1, learning_rate=1e-3)
-
-    def update(**kwargs):
-        policy = GaussianRecurrentPolicy(2, 2, config, seed=3, architecture="lstm", dtype="float64")
-        before = [p.copy() for p in policy.get_parameters()]
-        policy.fit(obs, target, precision, weights, **kwargs)
-        return np.concatenate([(p - q).ravel() for p, q in zip(policy.get_parameters(), before)])
-
-    full, tenth = update(), update(learning_rate=1e-4)
-    assert np.abs(full).max() > 0
-    np.testing.assert_allclose(tenth, 0.1 * full, rtol=1e-5, atol=1e-12)
+    assert_one_adam_step_scales_with_the_step_size(
+        lambda: GaussianRecurrentPolicy(2, 2, config, seed=3, architecture="lstm", dtype="float64"), rows)

@@ -4,6 +4,7 @@ linearization (memgps.algorithms.policy_linearization), against oracles."""
 import numpy as np
 import pytest
 from scipy.optimize import minimize
+from conftest import assert_one_adam_step_scales_with_the_step_size, one_fit_update
 
 from memgps.algorithms.config import PolicyPriorConfig
 from memgps.algorithms.policy_linearization import PolicyLinearization
@@ -135,21 +136,14 @@ def test_linearization_add_mode_keeps_a_buffer():
 
 
 def test_fit_takes_adams_step_size_for_the_call():
-    # One Adam step moves every weight by lr * g / (|g| + eps): proportional
-    # to the step size, so the update at 1e-4 is a tenth of that at 1e-3.
-    obs, target, precision, weights = regression_problem(4)
+    rows = regression_problem(4)
     config = PolicyConfig(hidden_sizes=(8,), train_iterations=1, batch_size=0, learning_rate=1e-3)
 
-    def update(**kwargs):
-        policy = GaussianMLPPolicy(5, 3, 0, config, seed=7)
-        before = [p.copy() for p in policy.get_parameters()]
-        policy.fit(obs, target, precision, weights, **kwargs)
-        return np.concatenate([(p - q).ravel() for p, q in zip(policy.get_parameters(), before)])
+    def make():
+        return GaussianMLPPolicy(5, 3, 0, config, seed=7)
 
-    full, tenth = update(), update(learning_rate=1e-4)
-    assert np.abs(full).max() > 0
-    np.testing.assert_allclose(tenth, 0.1 * full, rtol=1e-5, atol=1e-12)
-    np.testing.assert_array_equal(update(learning_rate=1e-3), full)  # None is the config's step size
+    full = assert_one_adam_step_scales_with_the_step_size(make, rows)
+    np.testing.assert_array_equal(one_fit_update(make, rows, learning_rate=1e-3), full)  # None is the config's step size
 
 
 def test_learning_rate_decay_is_log_linear_and_checked():

@@ -476,10 +476,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, RunFolderError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as exc:  # before or after a run (a run's own interrupt is handled in cmd_train)
-        print("\ninterrupted", file=sys.stderr)
-        return exit_code(exc)
-    except Exception as exc:  # e.g. an ImportError raised from a Ctrl-C during an import
+    except (KeyboardInterrupt, Exception) as exc:
+        # A stop before or after a run (a run's own is handled in cmd_train),
+        # or an error raised from one (an ImportError from a Ctrl-C during an import).
         stop = interrupt_behind(exc)
         if stop is None:
             raise

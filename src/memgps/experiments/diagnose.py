@@ -1136,14 +1136,14 @@ def _progress(iterations: list[dict], success: np.ndarray, names: list[str]) -> 
     few iterations to tell, or none fails), and its progress in words."""
     n = len(iterations)
     D = np.asarray([[np.nan if v is None else v for v in it["distance"]] for it in iterations], dtype=float)
-    counts = np.asarray([sum(bool(s) for s in it["success"]) for it in iterations])
+    solved = np.array([[bool(s) for s in it["success"]] for it in iterations], dtype=bool).reshape(n, success.size)
+    counts = solved.sum(axis=1)
     history = f"success per iteration {_counts(counts)}"
     if success.all():
         return None, f"every condition succeeds ({n} iterations; {history})"
     if n < STALL_MIN_ITERATIONS:
         return None, f"too few iterations to tell ({n}; {history})"
     late, _ = _thirds(n)
-    solved = np.asarray([[bool(s) for s in it["success"]] for it in iterations])
     lost = [m for m in np.flatnonzero(~success) if solved[late, m].mean() >= LOST_LATE_FRACTION]
     if lost:
         held = ", ".join(f"{names[m]} at {int(solved[late, m].sum())}" for m in lost)
