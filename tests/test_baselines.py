@@ -305,3 +305,16 @@ def test_a_recurrent_fit_takes_adams_step_size_for_the_call():
     config = PolicyConfig(hidden_sizes=(3,), lstm_size=3, train_iterations=1, learning_rate=1e-3)
     assert_one_adam_step_scales_with_the_step_size(
         lambda: GaussianRecurrentPolicy(2, 2, config, seed=3, architecture="lstm", dtype="float64"), rows)
+
+
+def test_a_run_config_written_before_the_newest_settings_still_loads():
+    """tests/data holds the config.toml of a run made on 2026-12-24, before
+    ``policy.learning_rate_decay``: every setting added since must have its old behaviour in ADDED_SETTINGS,
+    else run folders of earlier versions no longer plot, evaluate or resume."""
+    from pathlib import Path
+
+    from memgps.experiments.config import load_config
+
+    old = load_config(Path(__file__).parent / "data" / "run_config_before_learning_rate_decay.toml")
+    assert old.method == "lstm" and old.seed == 100
+    assert old.policy.learning_rate_decay == 1.0  # the constant step size of that version

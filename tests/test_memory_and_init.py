@@ -17,6 +17,10 @@ from memgps.core.memory import MemoryLayout, augment_cost, augment_dynamics, mem
 
 CORE_TESTS = ("test_lqr.py", "test_costs.py", "test_dynamics.py", "test_core_equivalence.py")
 """The tests of the numeric core alone."""
+NOT_AGAIN = "not test_fuzz_the_kl_constrained_solver and not test_the_compiled_recursions_are_bit_for_bit"
+"""The two slowest core tests (2.5 s of the 6), left out of the run without
+torch: they call the same core functions as the others, so they add no
+import and no code path that the rest of the core's tests do not run."""
 
 # One fresh interpreter for the two tests below (each start costs about a second): it imports the
 # core and reports which of torch and mujoco came with it, then makes `import torch` fail and runs
@@ -36,7 +40,7 @@ sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", *sys.argv[1:]]))
 @pytest.fixture(scope="module")
 def fresh_interpreter():
     here = Path(__file__).parent
-    return subprocess.run([sys.executable, "-c", FRESH_INTERPRETER, *[str(here / f) for f in CORE_TESTS]],
+    return subprocess.run([sys.executable, "-c", FRESH_INTERPRETER, "-k", NOT_AGAIN, *[str(here / f) for f in CORE_TESTS]],
                           cwd=here.parent, capture_output=True, text=True, timeout=600)
 
 

@@ -300,6 +300,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "badmm.policy_averaging": 0.0,
     "badmm.policy_row_weights": "nu",
     "mdgps": to_dict(MDGPSConfig()),
+    "policy.learning_rate_decay": 1.0,
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only
