@@ -301,3 +301,28 @@ def test_a_condition_held_for_most_of_the_last_third_and_lost_at_the_end_was_los
     iterations = [{"distance": [0.001, 0.001 if ok else 0.3], "success": [True, ok]} for ok in flicker]
     stalled, text = _progress(iterations, np.array([True, False]), names)
     assert "lost" not in text
+
+
+@pytest.mark.parametrize("method, proposed", [("memory", "mdgps"), ("feedforward", "mdgps_feedforward"),
+                                              ("hybrid", None)])
+def test_a_badmm_teacher_stuck_at_the_step_floor_gets_mirror_descent_proposed(method, proposed):
+    # The Pusher's "low" in BADMM runs: its step multiplier at the floor, its
+    # distance flat; MDGPS (no policy weight on its teachers) freed it.
+    from memgps.experiments.config import resolve
+    from memgps.experiments.diagnose import _Condition, _teacher_causes
+
+    config = resolve({"task": "nav2d", "method": method})
+    floor = config.trajopt.min_step_mult
+    iterations = [{"step_mult": [floor, 1.0]} for _ in range(30)]
+    series = np.full((30, 2), 0.2)
+    g, checks = _Condition(), []
+    _teacher_causes(g, 0, None, config, None, 0.2, 0.05, series, iterations, True, checks, None)
+    assert "steps_stopped" in g.causes
+    methods = [s.value for _, s in g.suggestions if s.setting == "method"]
+    assert methods == ([proposed] if proposed else [])
+    assert any("--method trajopt" in c for c in checks)  # the check stays
+    # With a set-up cause found first (the initial teachers' gains off), the set-up is the fix.
+    g, checks = _Condition(), []
+    g.add("gains", "the initial teachers were built on the wrong gains")
+    _teacher_causes(g, 0, None, config, None, 0.2, 0.05, series, iterations, True, checks, None)
+    assert "steps_stopped" in g.causes and not [s for _, s in g.suggestions if s.setting == "method"]

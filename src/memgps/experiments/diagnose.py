@@ -122,9 +122,21 @@ optimization alone (``--method trajopt``, seeds 0 and 1) took it to the
 goal in 11-12 iterations, its multiplier at the ceiling. No single setting
 freed it (``trajopt.min_step_mult`` 0.1 and 1, ``trajopt.kl_step`` 1,
 ``badmm.init_policy_weight`` 0.001, ``badmm.max_policy_weight`` 0.03,
-seeds 0-1), so the diagnosis proposes the check, not a setting. (Teachers
-that reach their goals sit at the floor too, once converged: the sign counts
-only for a teacher that fails.)"""
+seeds 0-1). Mirror-descent GPS did (``--method mdgps``: its teachers are
+held by no policy weight, only by a KL step around the policy): the
+Pusher's memory runs were stable on 10 of tuning seeds 0-9, against 8 with
+BADMM, whose two failures were this teacher (2026-12-24,
+docs/tasks/mujoco_task.md). So the diagnosis proposes that method (at
+twice the samples per iteration) and the check. (Teachers that reach their
+goals sit at the floor too, once converged: the sign counts only for a
+teacher that fails.)"""
+
+MIRROR_DESCENT_METHOD = {"memory": "mdgps", "feedforward": "mdgps_feedforward", "lstm": "mdgps_lstm"}
+"""The mirror-descent GPS method with the policy of each BADMM method."""
+
+SET_UP_CAUSES = ("gains", "joint_limits", "torque_limits", "cost_scale")
+"""Causes in the task's set-up that also leave a teacher's steps at the floor:
+with one of them found, the fix is the set-up, not another algorithm."""
 
 STEP_CEILING_SHARE = 0.5
 """A teacher is held back by the size of its KL steps when its multiplier
@@ -755,6 +767,12 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
             g.add("steps_stopped", f"their KL steps stopped paying off (step multiplier at its floor "
                   f"{config.trajopt.min_step_mult:g} for {100 * floor:.0f}% of the last third of the run): BADMM is "
                   "likely holding them toward the policy")
+            set_up = [c for c in g.causes if c in SET_UP_CAUSES]
+            if config.method in MIRROR_DESCENT_METHOD and not set_up:
+                g.suggest(2, Suggestion("method", MIRROR_DESCENT_METHOD[config.method], config.method,
+                                        "mirror-descent GPS holds its teachers by a KL step around the policy, "
+                                        "not a policy weight (it freed the Pusher's stuck teacher; twice the "
+                                        "samples per iteration)"))
             checks.append(f"do the teachers alone reach it? {_command(config, source, 'trajopt')}")
         else:
             g.add("steps_stopped", f"their KL steps stopped paying off (step multiplier at its floor "
