@@ -122,12 +122,12 @@ optimization alone (``--method trajopt``, seeds 0 and 1) took it to the
 goal in 11-12 iterations, its multiplier at the ceiling. No single setting
 freed it (``trajopt.min_step_mult`` 0.1 and 1, ``trajopt.kl_step`` 1,
 ``badmm.init_policy_weight`` 0.001, ``badmm.max_policy_weight`` 0.03,
-seeds 0-1). Mirror-descent GPS did (``--method mdgps``: its teachers are
-held by no policy weight, only by a KL step around the policy): the
-Pusher's memory runs were stable on 10 of tuning seeds 0-9, against 8 with
-BADMM, whose two failures were this teacher (2026-12-24,
-docs/tasks/mujoco_task.md). So the diagnosis proposes that method (at
-twice the samples per iteration) and the check. (Teachers that reach their
+seeds 0-1). Mirror-descent GPS, whose teachers no policy weight holds
+(only a KL step around the policy), was stable on all 11 Pusher seeds it
+ran (tuning seeds 0-9 and 17; BADMM: 26 of seeds 0-29, this teacher in
+most failures; 2026-12-24, docs/tasks/mujoco_task.md): a difference the
+seeds alone could give, but the one algorithm without that pull. So the
+diagnosis proposes it (at twice the samples per iteration) and the check. (Teachers that reach their
 goals sit at the floor too, once converged: the sign counts only for a
 teacher that fails.)"""
 
