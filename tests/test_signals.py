@@ -5,6 +5,7 @@ iteration files are written inside one)."""
 import os
 import time
 import signal
+import threading
 
 import pytest
 
@@ -80,6 +81,31 @@ def test_an_import_failing_from_a_ctrl_c_ends_the_command_as_interrupted(monkeyp
     monkeypatch.setattr(cli, "cmd_tasks", broken)
     with pytest.raises(ImportError, match="a real one"):  # other errors still surface
         cli.main(["tasks"])
+
+
+def test_stops_held_holds_a_ctrl_c_that_another_thread_receives():
+    # The flake of CI (2026-12-24, seventh session): the signal mask is the
+    # main thread's only, so the kernel hands a process-wide SIGINT to any
+    # other thread (here one that exists before the block, as torch's or a
+    # test's threads do), and Python runs its handler in the main thread,
+    # inside the block.
+    from memgps.experiments.signals import stops_held
+
+    release = threading.Event()
+    other = threading.Thread(target=release.wait, daemon=True)
+    other.start()
+    steps = []
+    try:
+        with pytest.raises(KeyboardInterrupt), signals_interrupt():
+            with stops_held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.3)  # time for the other thread to take it (Python runs the handler here)
+                steps.append("block finished")
+            steps.append("after the block")
+    finally:
+        release.set()
+        other.join()
+    assert steps == ["block finished"]
 
 
 def test_stops_held_delivers_a_ctrl_c_after_the_block():

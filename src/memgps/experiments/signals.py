@@ -120,21 +120,32 @@ def signals_interrupt() -> Iterator[None]:
 
 @contextmanager
 def stops_held() -> Iterator[None]:
-    """Within the block, Ctrl-C, SIGTERM and SIGHUP are blocked by the
-    thread's signal mask and delivered when it ends. For imports of
-    extension modules (mujoco, torch): an exception raised inside their
-    initialization comes out as ``ImportError: initialization failed`` or
-    ``ctypes.ArgumentError`` (both seen on a Ctrl-C 0.9 s into ``memgps
-    train``), not as the ``KeyboardInterrupt`` that ends a command cleanly.
-    Outside the main thread, or without ``pthread_sigmask``, nothing changes."""
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    """Within the block, Ctrl-C, SIGTERM and SIGHUP are held and delivered
+    when it ends. For imports of extension modules (mujoco, torch): an
+    exception raised inside their initialization comes out as
+    ``ImportError: initialization failed`` or ``ctypes.ArgumentError`` (both
+    seen on a Ctrl-C 0.9 s into ``memgps train``), not as the
+    ``KeyboardInterrupt`` that ends a command cleanly.
+
+    Two holds: the main thread's signal mask blocks the signals (so none
+    interrupts C code there), and :func:`deferred_stop` holds one that
+    another thread received, which the kernel hands a process-wide signal to
+    when the main thread blocks it, and which Python would otherwise turn
+    into an exception in the main thread, inside the block. Outside the main
+    thread nothing changes; without ``pthread_sigmask`` only the second hold
+    applies."""
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, *STOP_SIGNALS})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+    with deferred_stop():
+        if not hasattr(signal, "pthread_sigmask"):
+            yield
+            return
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, *STOP_SIGNALS})
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 @contextmanager
