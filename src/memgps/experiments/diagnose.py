@@ -127,9 +127,9 @@ seeds 0-1). Mirror-descent GPS, whose teachers no policy weight holds
 ran (tuning seeds 0-9 and 17; BADMM: 26 of seeds 0-29, this teacher in
 most failures; 2026-12-24, docs/tasks/mujoco_task.md): a difference the
 seeds alone could give, but the one algorithm without that pull. So the
-diagnosis proposes it (at twice the samples per iteration) and the check. (Teachers that reach their
-goals sit at the floor too, once converged: the sign counts only for a
-teacher that fails.)"""
+diagnosis proposes it (at twice the samples per iteration) and the check.
+(Teachers that reach their goals sit at the floor too, once converged: the
+sign counts only for a teacher that fails.)"""
 
 MIRROR_DESCENT_METHOD = {"memory": "mdgps", "feedforward": "mdgps_feedforward", "lstm": "mdgps_lstm"}
 """The mirror-descent GPS method with the policy of each BADMM method."""
