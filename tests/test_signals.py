@@ -83,17 +83,19 @@ def test_an_import_failing_from_a_ctrl_c_ends_the_command_as_interrupted(monkeyp
         cli.main(["tasks"])
 
 
-def test_stops_held_holds_a_ctrl_c_that_another_thread_receives():
-    # The flake of CI (2026-12-24, seventh session): the signal mask is the
-    # main thread's only, so the kernel hands a process-wide SIGINT to any
-    # other thread (here one that exists before the block, as torch's or a
-    # test's threads do), and Python runs its handler in the main thread,
-    # inside the block.
+@pytest.mark.parametrize("another_thread", [False, True])
+def test_stops_held_delivers_a_ctrl_c_after_the_block(another_thread):
+    # With another thread started here (the process may hold others already,
+    # torch's or numba's): the CI flake of 2026-12-24, seventh session. The
+    # signal mask is the main thread's only, so the kernel hands a
+    # process-wide SIGINT to the other thread, and Python runs its handler
+    # in the main thread, inside the block, unless stops_held holds it there too.
     from memgps.experiments.signals import stops_held
 
     release = threading.Event()
     other = threading.Thread(target=release.wait, daemon=True)
-    other.start()
+    if another_thread:
+        other.start()
     steps = []
     try:
         with pytest.raises(KeyboardInterrupt), signals_interrupt():
@@ -101,22 +103,9 @@ def test_stops_held_holds_a_ctrl_c_that_another_thread_receives():
                 os.kill(os.getpid(), signal.SIGINT)
                 time.sleep(0.3)  # time for the other thread to take it (Python runs the handler here)
                 steps.append("block finished")
-            steps.append("after the block")
+            steps.append("after the block")  # not reached: the Ctrl-C lands as the block ends
     finally:
         release.set()
-        other.join()
-    assert steps == ["block finished"]
-
-
-def test_stops_held_delivers_a_ctrl_c_after_the_block():
-    from memgps.experiments.signals import stops_held
-
-    steps = []
-    with pytest.raises(KeyboardInterrupt), signals_interrupt():
-        with stops_held():
-            os.kill(os.getpid(), signal.SIGINT)
-            for _ in range(100000):
-                pass
-            steps.append("block finished")
-        steps.append("after the block")  # not reached: the Ctrl-C lands as the block ends
+        if another_thread:
+            other.join()
     assert steps == ["block finished"]

@@ -131,9 +131,6 @@ diagnosis proposes it (at twice the samples per iteration) and the check.
 (Teachers that reach their goals sit at the floor too, once converged: the
 sign counts only for a teacher that fails.)"""
 
-MIRROR_DESCENT_METHOD = {"memory": "mdgps", "feedforward": "mdgps_feedforward", "lstm": "mdgps_lstm"}
-"""The mirror-descent GPS method with the policy of each BADMM method."""
-
 SET_UP_CAUSES = ("gains", "joint_limits", "torque_limits", "cost_scale")
 """Causes in the task's set-up that also leave a teacher's steps at the floor:
 with one of them found, the fix is the set-up, not another algorithm."""
@@ -767,9 +764,9 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
             g.add("steps_stopped", f"their KL steps stopped paying off (step multiplier at its floor "
                   f"{config.trajopt.min_step_mult:g} for {100 * floor:.0f}% of the last third of the run): BADMM is "
                   "likely holding them toward the policy")
-            set_up = [c for c in g.causes if c in SET_UP_CAUSES]
-            if config.method in MIRROR_DESCENT_METHOD and not set_up:
-                g.suggest(2, Suggestion("method", MIRROR_DESCENT_METHOD[config.method], config.method,
+            mirror_descent = _mirror_descent_method(config.method)
+            if mirror_descent is not None and not any(c in SET_UP_CAUSES for c in g.causes):
+                g.suggest(2, Suggestion("method", mirror_descent, config.method,
                                         "mirror-descent GPS holds its teachers by a KL step around the policy, "
                                         "not a policy weight (it freed the Pusher's stuck teacher; twice the "
                                         "samples per iteration)"))
@@ -795,6 +792,18 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
         g.suggest(2, _raise_to("trajopt.kl_step", config.trajopt.kl_step, KL_STEP_TRY, "larger teacher steps"))
         if badmm_like:
             checks.append(f"do the teachers alone reach it? {_command(config, source, 'trajopt')}")
+
+
+def _mirror_descent_method(name: str) -> str | None:
+    """The registered MDGPS method training the same policy as BADMM method
+    ``name`` (``memory`` -> ``mdgps``), or None (none, or not a BADMM method)."""
+    from memgps.algorithms.registry import BADMM, MDGPS, METHODS
+
+    method = METHODS[name]
+    if method.algorithm != BADMM:
+        return None
+    return next((m.name for m in METHODS.values()
+                 if m.algorithm == MDGPS and m.policy == method.policy and m.memory == method.memory), None)
 
 
 def _saturation(task, U: np.ndarray) -> float | None:

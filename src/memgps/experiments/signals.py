@@ -19,7 +19,7 @@ from __future__ import annotations
 import signal
 import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 
@@ -137,15 +137,19 @@ def stops_held() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    with deferred_stop():
-        if not hasattr(signal, "pthread_sigmask"):
-            yield
-            return
-        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, *STOP_SIGNALS})
-        try:
-            yield
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+    masked = _blocked((signal.SIGINT, *STOP_SIGNALS)) if hasattr(signal, "pthread_sigmask") else nullcontext()
+    with deferred_stop(), masked:
+        yield
+
+
+@contextmanager
+def _blocked(signals) -> Iterator[None]:
+    """``signals`` blocked by this thread's signal mask within the block."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, set(signals))
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 @contextmanager
