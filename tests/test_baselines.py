@@ -225,16 +225,19 @@ def test_reproduce_on_a_tiny_setting(tmp_path, toml_file, capsys):
     assert summary["failed_runs"] == []
     assert (out / "nav2d" / "memory-seed0" / "policy.npz").is_file()
     capsys.readouterr()
-    assert cli_main(args) == 0  # every run is complete: reused, nothing trains
-    assert cli_main(["reproduce", "--out", str(out), "--report-only"]) == 0
-    assert "| rwr-25 |" in capsys.readouterr().out
+    figure = (out / "results_figure.png").stat().st_mtime_ns
+    assert cli_main([*args, "--no-plots"]) == 0  # every run is complete: reused, nothing trains
+    assert cli_main(["reproduce", "--out", str(out), "--report-only", "--no-plots"]) == 0
+    printed = capsys.readouterr().out
+    assert "| rwr-25 |" in printed and "results_figure.png" not in printed
+    assert (out / "results_figure.png").stat().st_mtime_ns == figure  # --no-plots: the figure is not redrawn
     # another invocation's request (another method) joins the folder's: the report covers both
     from memgps.experiments.reproduce import add_request
 
     manifest = json.loads((out / "reproduction.json").read_text())
     rwr5 = {"label": "rwr-5", "method": "rwr", "overrides": {"sampling": {"samples_per_condition": 5}}}
     (out / "reproduction.json").write_text(json.dumps(add_request(manifest, {**manifest["requests"][0], "methods": [rwr5]})))
-    assert cli_main(["reproduce", "--out", str(out), "--report-only"]) == 1  # rwr-5 not trained
+    assert cli_main(["reproduce", "--out", str(out), "--report-only", "--no-plots"]) == 1  # rwr-5 not trained
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["tasks"]["nav2d"]) == ["memory", "rwr-25"] and summary["expected_runs"] == 3
     assert [(r["method"], r["status"]) for r in summary["missing_runs"]] == [("rwr-5", "not started")]

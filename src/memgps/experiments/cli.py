@@ -319,7 +319,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     out = Path(args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce"))
     if args.report_only:
-        summary = report(out)
+        summary = report(out, plots=not args.no_plots)
     else:
         try:
             seeds = parse_seeds(args.seeds) if args.seeds else list(QUICK_SEEDS if args.quick else range(5))
@@ -338,9 +338,11 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             config_file=args.config,
             workers=args.workers,
             backend=args.backend,
+            plots=not args.no_plots,
         )
     print(format_summary(summary))
-    print(f"results: {out / 'results_figure.png'}, {out / 'traces.png'}, {out / 'summary.md'}, {out / 'summary.json'}")
+    figures = [] if args.no_plots else [out / "results_figure.png", out / "traces.png"]
+    print("results: " + ", ".join(str(p) for p in [*figures, out / "summary.md", out / "summary.json"]))
     return 0 if not (summary.get("failed_runs") or summary.get("missing_runs")) else 1
 
 
@@ -428,6 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", help="folder (default runs/reproduce, --quick: runs/reproduce-quick)")
     rep.add_argument("--report-only", action="store_true",
                      help="train nothing: redraw the figures and summaries from the run folders in --out")
+    rep.add_argument("--no-plots", action="store_true",
+                     help="write the summaries only, not results_figure.png and traces.png (a figure drawn before stays)")
     rep.set_defaults(func=cmd_reproduce)
 
     ev = sub.add_parser("evaluate", help="a run's policy on conditions drawn from its task's distribution, never trained on")

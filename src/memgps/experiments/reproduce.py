@@ -120,10 +120,11 @@ def run_reproduction(
     workers: int = 2,
     backend: str = "local",
     progress: bool = True,
+    plots: bool = True,
 ) -> dict[str, Any]:
-    """Train every run (resumably) and write the figures and summaries.
-    A task, variant or seed named twice runs once. Returns the summary (the
-    content of ``summary.json``).
+    """Train every run (resumably) and write the figures (unless ``plots``
+    is false) and summaries. A task, variant or seed named twice runs once.
+    Returns the summary (the content of ``summary.json``).
 
     Raises:
         RunFolderError: another process is using ``out_dir``.
@@ -149,7 +150,7 @@ def run_reproduction(
         rows = run_jobs(jobs, workers=workers, backend=backend, progress=progress)
         failed = [{"run_dir": r["run_dir"], "status": r["status"], "error": r.get("error")}
                   for r in rows if r["status"] != "complete"]
-        return _write_report(out, failed)
+        return _write_report(out, failed, plots=plots)
 
 
 def _unique_variants(variants: Sequence[Variant]) -> list[Variant]:
@@ -425,10 +426,11 @@ def format_missing(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def report(out_dir: str | Path, failed: list[dict] | None = None, *, notify: bool = True) -> dict[str, Any]:
-    """Read the folder's runs; write ``summary.json``, ``summary.md``,
-    ``results_figure.png`` and ``traces.png``, with the folder locked.
-    Returns the summary.
+def report(out_dir: str | Path, failed: list[dict] | None = None, *, notify: bool = True,
+           plots: bool = True) -> dict[str, Any]:
+    """Read the folder's runs; write ``summary.json``, ``summary.md`` and,
+    if ``plots``, ``results_figure.png`` and ``traces.png``, with the folder
+    locked. Returns the summary.
 
     Args:
         out_dir: a reproduction folder (with its ``reproduction.json``).
@@ -447,10 +449,10 @@ def report(out_dir: str | Path, failed: list[dict] | None = None, *, notify: boo
     out = Path(out_dir)
     _manifest_path(out)
     with lock_folder(out, "reproduction folder"):
-        return _write_report(out, failed, notify=notify)
+        return _write_report(out, failed, notify=notify, plots=plots)
 
 
-def _write_report(out: Path, failed: list[dict] | None, *, notify: bool = True) -> dict[str, Any]:
+def _write_report(out: Path, failed: list[dict] | None, *, notify: bool = True, plots: bool = True) -> dict[str, Any]:
     """:func:`report` in a folder this process has locked."""
     from memgps.experiments.plots import plot_reproduction_results, plot_reproduction_traces
 
@@ -465,7 +467,7 @@ def _write_report(out: Path, failed: list[dict] | None, *, notify: bool = True) 
 
     (out / "summary.json").write_text(strict_json(summary))
     (out / "summary.md").write_text(format_summary(summary) + "\n")
-    if any(by_task.values()):
+    if plots and any(by_task.values()):
         plot_reproduction_results(by_task, out / "results_figure.png")
         plot_reproduction_traces(by_task, out / "traces.png")
     if notify and missing:
