@@ -249,6 +249,25 @@ def test_badmm_step_rule_reacts_to_the_new_local_model():
     np.testing.assert_allclose(algorithm.step_mult, np.maximum(0.1 * start, algorithm.trajopt.min_step_mult))
 
 
+@pytest.mark.parametrize("measure", ["cost_and_policy_kl", "cost"])
+def test_the_step_rule_judges_a_step_by_the_cost_alone_when_asked(measure):
+    """A policy that moved far from the teachers makes the cost-plus-KL sum
+    worse than predicted (the step shrinks tenfold), but not the cost: the
+    ``"cost"`` measure sees a gain as predicted and grows the step fivefold."""
+    algorithm, task, layout = make_algorithm(badmm={"step_measure": measure})
+    algorithm.iteration(samples_of(algorithm, task, layout))
+    prev = algorithm.previous
+    predicted_gain = (laplace_cost(prev.cost, prev.dynamics, prev.controllers)
+                      - laplace_cost(prev.cost, prev.dynamics, algorithm.controllers))
+    assert np.all(predicted_gain > 0)
+    moved = LinearGaussianController.from_covariance(prev.policy.K, prev.policy.k + 50.0, prev.policy.covar)
+    start = algorithm.step_mult.copy()
+    algorithm.adapt_step_size(prev.cost, prev.dynamics, moved)
+    factor = 5.0 if measure == "cost" else 0.1
+    np.testing.assert_allclose(algorithm.step_mult, np.clip(start * factor, algorithm.trajopt.min_step_mult,
+                                                            algorithm.trajopt.max_step_mult))
+
+
 def test_nu_is_capped_by_default_on_every_task():
     """The cap of docs/robustness.md (0.3) is the default of every task."""
     from memgps.experiments.config import resolve

@@ -321,8 +321,15 @@ def test_a_badmm_teacher_stuck_at_the_step_floor_gets_mirror_descent_proposed(me
     methods = [s.value for _, s in g.suggestions if s.setting == "method"]
     assert methods == ([proposed] if proposed else [])
     assert any("--method trajopt" in c for c in checks)  # the check stays
+    # First proposed: the steps judged on the cost alone (the reference's rule, not the task files', ran here).
+    assert [(p, s.value) for p, s in g.suggestions if s.setting == "badmm.step_measure"] == [(1, "cost")]
+    judged_on_cost = resolve({"task": "nav2d", "method": method, "badmm": {"step_measure": "cost"}})
+    g, checks = _Condition(), []
+    _teacher_causes(g, 0, None, judged_on_cost, None, 0.2, 0.05, series, iterations, True, checks, None)
+    assert "steps_stopped" in g.causes and not [s for _, s in g.suggestions if s.setting == "badmm.step_measure"]
     # With a set-up cause found first (the initial teachers' gains off), the set-up is the fix.
     g, checks = _Condition(), []
     g.add("gains", "the initial teachers were built on the wrong gains")
     _teacher_causes(g, 0, None, config, None, 0.2, 0.05, series, iterations, True, checks, None)
-    assert "steps_stopped" in g.causes and not [s for _, s in g.suggestions if s.setting == "method"]
+    proposed_settings = [s.setting for _, s in g.suggestions]
+    assert "steps_stopped" in g.causes and not {"method", "badmm.step_measure"} & set(proposed_settings)

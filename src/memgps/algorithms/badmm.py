@@ -322,11 +322,14 @@ class BADMMAlgorithm:
     def adapt_step_size(
         self, cost: QuadraticTerm, dynamics: LinearGaussianDynamics, policy_lin: LinearGaussianController
     ) -> None:
-        """Step rule on the Laplace estimates of cost plus ``sum_t nu_t KL(p || pi)``."""
+        """Step rule on the Laplace estimates of the cost, plus ``sum_t nu_t
+        KL(p || pi)`` unless ``badmm.step_measure`` is ``"cost"``."""
         prev = self.previous
-        previous = laplace_cost(prev.cost, prev.dynamics, prev.controllers, prev.policy, self.nu)
-        predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers, prev.policy, self.nu)
-        actual = laplace_cost(cost, dynamics, self.controllers, policy_lin, self.nu)
+        with_kl = self.config.step_measure == "cost_and_policy_kl"
+        nu = self.nu if with_kl else None
+        previous = laplace_cost(prev.cost, prev.dynamics, prev.controllers, prev.policy if with_kl else None, nu)
+        predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers, prev.policy if with_kl else None, nu)
+        actual = laplace_cost(cost, dynamics, self.controllers, policy_lin if with_kl else None, nu)
         c = self.trajopt
         self.step_mult = adapt_step_multiplier(
             previous, predicted, actual, self.step_mult, min_multiplier=c.min_step_mult, max_multiplier=c.max_step_mult

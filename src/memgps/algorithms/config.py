@@ -258,6 +258,17 @@ class BADMMConfig:
         policy_row_weights: the policy's per-step training weights: ``"nu"``
             (BADMM's ``nu_t``, normalized and clipped by the policy) or
             ``"uniform"``.
+        step_measure: what the KL step rule (``trajopt.min_step_mult`` to
+            ``max_step_mult``) judges a teacher's step by, comparing the gain
+            the last step predicted with the one that followed:
+            ``"cost_and_policy_kl"``, the expected cost plus
+            ``sum_t nu_t KL(p || pi)`` (the reference's rule), or ``"cost"``,
+            the expected cost alone, as trajectory optimization judges it. The
+            KL term compares the teacher with a policy that changes in every
+            iteration, so its actual gain rarely matches the predicted one and
+            the rule can shrink the steps of a teacher that needs large ones
+            until it stops short (the task files' default is ``"cost"``:
+            docs/tasks/mujoco_task.md).
         policy_prior: the linearization's GMM prior.
     """
 
@@ -275,6 +286,7 @@ class BADMMConfig:
     target_mean_correction: Literal["exact", "reference"] = "exact"
     policy_averaging: float = 0.7
     policy_row_weights: Literal["nu", "uniform"] = "nu"
+    step_measure: Literal["cost_and_policy_kl", "cost"] = "cost_and_policy_kl"
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
     def __post_init__(self) -> None:
@@ -287,6 +299,7 @@ class BADMMConfig:
         check_choice(self, "policy_row_weights", ("nu", "uniform"))
         check_choice(self, "policy_weight_update", ("exp_step", "dual_gradient"))
         check_choice(self, "target_mean_correction", ("exact", "reference"))
+        check_choice(self, "step_measure", ("cost_and_policy_kl", "cost"))
         require(self, "ent_reg_schedule", len(self.ent_reg_schedule) > 0 and all(v >= 0 for v in self.ent_reg_schedule),
                 "a non-empty list of numbers >= 0")
 

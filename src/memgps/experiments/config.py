@@ -301,6 +301,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "badmm.policy_row_weights": "nu",
     "mdgps": to_dict(MDGPSConfig()),
     "policy.learning_rate_decay": 1.0,
+    "badmm.step_measure": "cost_and_policy_kl",
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only

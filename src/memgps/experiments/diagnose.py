@@ -765,7 +765,12 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
                   f"{config.trajopt.min_step_mult:g} for {100 * floor:.0f}% of the last third of the run): BADMM is "
                   "likely holding them toward the policy")
             mirror_descent = _mirror_descent_method(config.method)
-            if mirror_descent is not None and not any(c in SET_UP_CAUSES for c in g.causes):
+            set_up_cause = any(c in SET_UP_CAUSES for c in g.causes)
+            if config.badmm.step_measure != "cost" and not set_up_cause:
+                g.suggest(1, Suggestion("badmm.step_measure", "cost", config.badmm.step_measure,
+                                        "judge the teachers' steps on their cost alone, not on their KL to a "
+                                        "policy that moves (it freed the Pusher's stuck teacher)"))
+            if mirror_descent is not None and not set_up_cause:
                 g.suggest(2, Suggestion("method", mirror_descent, config.method,
                                         "mirror-descent GPS holds its teachers by a KL step around the policy, "
                                         "not a policy weight (it freed the Pusher's stuck teacher; twice the "

@@ -215,9 +215,9 @@ teachers' write noise stays near its initial level for the whole run, and at
 
 FILE_TASK_DEFAULTS = {
     "iterations": 45,
-    "trajopt": {"kl_step": 1.0, "min_step_mult": 0.5},
+    "trajopt": {"kl_step": 1.0, "min_step_mult": 0.1},
     "memory": {"dim": 4, "action_cost": 0.1, "initial_action_var": 0.01},
-    "badmm": {"max_policy_weight": 0.1},
+    "badmm": {"max_policy_weight": 0.1, "step_measure": "cost"},
     "policy": {"hidden_sizes": [40, 40], "learning_rate_decay": 0.1},
 }
 """The settings of every task file without a ``[training]`` table: one set,
@@ -226,12 +226,18 @@ Pusher arm, a puck on two slides, a 3-link arm through slots in a wall, a
 2-link arm under gravity, the Reacher; docs/tasks/mujoco_task.md, "Settings
 that transfer"), none tuned for one file. Against the library defaults:
 
-* ``trajopt.min_step_mult`` 0.5 (0.01): BADMM's step rule judges a teacher's
-  step on its cost *plus* its KL to the policy, and while the policy still
-  changes a lot that sum rarely improves as predicted, so the step
-  multiplier fell to its floor and froze teachers short of the goal (the
-  Pusher's lowest point: 0.18 m away for 20 iterations). A floor of 0.5 keeps
-  them moving; ``kl_step`` 1.0 (0.2) lets them reach in 30 iterations.
+* ``badmm.step_measure`` ``"cost"`` (``"cost_and_policy_kl"``) and
+  ``trajopt.min_step_mult`` 0.1 (0.01): the reference's step rule judges a
+  teacher's step on its cost *plus* its KL to a policy that changes in every
+  iteration; that sum rarely improved as predicted, the step multiplier fell
+  to its floor within 3 iterations, and the Pusher's teacher of its lowest
+  point, which needs 150-300 nats per iteration to leave the start (as
+  trajectory optimization alone takes it there), stayed at the start, 0.21 m
+  away, for the whole run. Judged on the cost alone its steps grow while it
+  improves; the floor of 0.1 lets converged teachers settle (with a floor
+  of 0.5 they kept stepping 15-75 nats and the policies flipped between
+  solving and losing conditions: 30 of 40 tuning runs stable, against 38 of
+  40 at 0.1). ``kl_step`` 1.0 (0.2): larger teacher steps.
 * ``memory.initial_action_var`` 0.01 (0.1) and ``memory.action_cost`` 0.1
   (1e-3): small, cheap-to-hold memory writes; with the library's values the
   policy's memory drifted away from the teachers' on its own rollout (memory
