@@ -26,13 +26,16 @@ def test_suite_files_are_memory_tasks_with_the_file_defaults(name):
     assert config.trajopt.min_step_mult == FILE_TASK_DEFAULTS["trajopt"]["min_step_mult"]
     assert config.memory.initial_action_var == FILE_TASK_DEFAULTS["memory"]["initial_action_var"]
     assert config.policy.learning_rate_decay == FILE_TASK_DEFAULTS["policy"]["learning_rate_decay"] < 1.0
+    assert config.badmm.step_measure == FILE_TASK_DEFAULTS["badmm"]["step_measure"] == "cost"
 
 
-@pytest.mark.parametrize("task", ["nav2d", "peg_sort", "cubby"])
-def test_the_paper_tasks_keep_a_constant_policy_step_size(task):
-    # The task files' step-size decay must not reach the registered tasks,
-    # whose robustness rates were measured with a constant one.
-    assert resolve({"task": task, "method": "memory"}).policy.learning_rate_decay == 1.0
+@pytest.mark.parametrize("task, options", [("nav2d", {}), ("peg_sort", {}), ("cubby", {}), ("cubby", {"cue": False})])
+def test_the_paper_tasks_keep_a_constant_policy_step_size_and_the_reference_step_rule(task, options):
+    # The task files' step-size decay and step rule must not reach the
+    # registered tasks, whose robustness rates were measured without them.
+    config = resolve({"task": task, "method": "memory", "task_options": options})
+    assert config.policy.learning_rate_decay == 1.0
+    assert config.badmm.step_measure == "cost_and_policy_kl"
 
 
 def test_model_gains_are_gear_over_inertia():

@@ -128,8 +128,13 @@ ran (tuning seeds 0-9 and 17; BADMM: 26 of seeds 0-29, this teacher in
 most failures; 2026-12-24, docs/tasks/mujoco_task.md): a difference the
 seeds alone could give, but the one algorithm without that pull. So the
 diagnosis proposes it (at twice the samples per iteration) and the check.
-(Teachers that reach their goals sit at the floor too, once converged: the
-sign counts only for a teacher that fails.)"""
+What froze that teacher was the step rule: BADMM's judges a step on the
+cost plus the KL to a policy that moves in between, and it had cut the
+multiplier to its floor within 3 iterations; judged on the cost alone
+(``badmm.step_measure = "cost"``, the task files' default since) the four
+failing seeds were stable. So the diagnosis proposes that first, to runs
+with the reference's rule. (Teachers that reach their goals sit at the
+floor too, once converged: the sign counts only for a teacher that fails.)"""
 
 SET_UP_CAUSES = ("gains", "joint_limits", "torque_limits", "cost_scale")
 """Causes in the task's set-up that also leave a teacher's steps at the floor:

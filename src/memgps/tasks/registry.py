@@ -235,9 +235,9 @@ that transfer"), none tuned for one file. Against the library defaults:
   trajectory optimization alone takes it there), stayed at the start, 0.21 m
   away, for the whole run. Judged on the cost alone its steps grow while it
   improves; the floor of 0.1 lets converged teachers settle (with a floor
-  of 0.5 they kept stepping 15-75 nats and the policies flipped between
-  solving and losing conditions: 30 of 40 tuning runs stable, against 38 of
-  40 at 0.1). ``kl_step`` 1.0 (0.2): larger teacher steps.
+  of 0.5 they kept stepping 15-110 nats and the policies flipped between
+  solving and losing conditions: 31 of 40 tuning runs stable, against 38 of
+  40 at 0.1 and 32 of 40 as it was). ``kl_step`` 1.0 (0.2): larger teacher steps.
 * ``memory.initial_action_var`` 0.01 (0.1) and ``memory.action_cost`` 0.1
   (1e-3): small, cheap-to-hold memory writes; with the library's values the
   policy's memory drifted away from the teachers' on its own rollout (memory
