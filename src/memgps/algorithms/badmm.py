@@ -324,12 +324,15 @@ class BADMMAlgorithm:
     ) -> None:
         """Step rule on the Laplace estimates of the cost, plus ``sum_t nu_t
         KL(p || pi)`` unless ``badmm.step_measure`` is ``"cost"``."""
+        def measure(cost, dynamics, controllers, policy):
+            if self.config.step_measure == "cost":
+                return laplace_cost(cost, dynamics, controllers)
+            return laplace_cost(cost, dynamics, controllers, policy, self.nu)
+
         prev = self.previous
-        with_kl = self.config.step_measure == "cost_and_policy_kl"
-        nu = self.nu if with_kl else None
-        previous = laplace_cost(prev.cost, prev.dynamics, prev.controllers, prev.policy if with_kl else None, nu)
-        predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers, prev.policy if with_kl else None, nu)
-        actual = laplace_cost(cost, dynamics, self.controllers, policy_lin if with_kl else None, nu)
+        previous = measure(prev.cost, prev.dynamics, prev.controllers, prev.policy)
+        predicted = measure(prev.cost, prev.dynamics, self.controllers, prev.policy)
+        actual = measure(cost, dynamics, self.controllers, policy_lin)
         c = self.trajopt
         self.step_mult = adapt_step_multiplier(
             previous, predicted, actual, self.step_mult, min_multiplier=c.min_step_mult, max_multiplier=c.max_step_mult
