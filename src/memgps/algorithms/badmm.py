@@ -37,14 +37,14 @@ from memgps.algorithms.local_models import (
     evaluate_costs,
     initial_teachers,
     kl_step,
-    laplace_cost,
+    laplace_step_multiplier,
     teacher_samples,
     trajopt_record,
 )
 from memgps.algorithms.policy_linearization import PolicyLinearization
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
-from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, adapt_step_multiplier, kl_penalty_term
+from memgps.core.lqr import PolicyTerm, QuadraticTerm, TrajOptReport, kl_penalty_term
 from memgps.core.memory import MemoryLayout
 from memgps.core.state import optional, record_from_state, record_state, value_from_state, value_state
 from memgps.policies import make_policy
@@ -322,21 +322,13 @@ class BADMMAlgorithm:
     def adapt_step_size(
         self, cost: QuadraticTerm, dynamics: LinearGaussianDynamics, policy_lin: LinearGaussianController
     ) -> None:
-        """Step rule on the Laplace estimates of the cost, plus ``sum_t nu_t
-        KL(p || pi)`` unless ``badmm.step_measure`` is ``"cost"``."""
-        def measure(cost, dynamics, controllers, policy):
-            if self.config.step_measure == "cost":
-                return laplace_cost(cost, dynamics, controllers)
-            return laplace_cost(cost, dynamics, controllers, policy, self.nu)
-
+        """The step rule (:func:`~memgps.algorithms.local_models.laplace_step_multiplier`)
+        on the cost plus ``sum_t nu_t KL(p || pi)``, or on the cost alone if
+        ``badmm.step_measure`` is ``"cost"`` (trajectory optimization's rule)."""
         prev = self.previous
-        previous = measure(prev.cost, prev.dynamics, prev.controllers, prev.policy)
-        predicted = measure(prev.cost, prev.dynamics, self.controllers, prev.policy)
-        actual = measure(cost, dynamics, self.controllers, policy_lin)
-        c = self.trajopt
-        self.step_mult = adapt_step_multiplier(
-            previous, predicted, actual, self.step_mult, min_multiplier=c.min_step_mult, max_multiplier=c.max_step_mult
-        )
+        with_kl = self.config.step_measure == "cost_and_policy_kl"
+        self.step_mult = laplace_step_multiplier(self.trajopt, self.step_mult, prev, cost, dynamics, self.controllers,
+                                                 policies=(prev.policy, policy_lin) if with_kl else None, nu=self.nu)
 
     def policy_targets(
         self, samples: SampleBatch, teachers: LinearGaussianController

@@ -16,6 +16,7 @@ from memgps.core.lingauss import LinearGaussianController
 from memgps.core.lqr import (
     QuadraticTerm,
     TrajOptReport,
+    adapt_step_multiplier,
     controller_kl,
     expected_cost,
     forward_pass,
@@ -122,6 +123,40 @@ def laplace_cost(
     if policy is not None:
         total = total + np.sum(nu * controller_kl(controllers, policy, marginals), axis=-1)
     return total
+
+
+def laplace_step_multiplier(
+    config: TrajOptConfig,
+    step_mult: np.ndarray,
+    last,
+    cost: QuadraticTerm,
+    dynamics: LinearGaussianDynamics,
+    controllers: LinearGaussianController,
+    policies: tuple[LinearGaussianController, LinearGaussianController] | None = None,
+    nu: np.ndarray | None = None,
+) -> np.ndarray:
+    """The step multipliers ``(M,)`` after one iteration, the rule of
+    trajectory optimization and of BADMM: the gain the last step predicted,
+    ``L_last(last.controllers) - L_last(controllers)``, against the gain that
+    followed, ``L_last(last.controllers) - L_now(controllers)``
+    (:func:`~memgps.core.lqr.adapt_step_multiplier`), on Laplace estimates.
+
+    Args:
+        last: the last iteration's model: its ``cost``, ``dynamics`` and the
+            ``controllers`` it sampled.
+        cost, dynamics: this iteration's model.
+        controllers: the controllers the last step produced (sampled now).
+        policies: ``(the last iteration's policy linearization, this
+            one's)``: each estimate then adds ``sum_t nu_t KL(p || pi)``
+            (BADMM's reference rule); None: the cost alone.
+        nu: ``(M, T)``, with ``policies``.
+    """
+    last_policy, policy = (None, None) if policies is None else policies
+    previous = laplace_cost(last.cost, last.dynamics, last.controllers, last_policy, nu)
+    predicted = laplace_cost(last.cost, last.dynamics, controllers, last_policy, nu)
+    actual = laplace_cost(cost, dynamics, controllers, policy, nu)
+    return adapt_step_multiplier(previous, predicted, actual, step_mult,
+                                 min_multiplier=config.min_step_mult, max_multiplier=config.max_step_mult)
 
 
 def kl_step(

@@ -23,13 +23,13 @@ from memgps.algorithms.local_models import (
     evaluate_costs,
     initial_teachers,
     kl_step,
-    laplace_cost,
+    laplace_step_multiplier,
     teacher_samples,
     trajopt_record,
 )
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.lingauss import LinearGaussianController
-from memgps.core.lqr import QuadraticTerm, adapt_step_multiplier
+from memgps.core.lqr import QuadraticTerm
 from memgps.core.memory import MemoryLayout
 from memgps.core.state import optional, record_from_state, record_state, value_from_state, value_state
 from memgps.sampling import SampleBatch
@@ -133,11 +133,5 @@ class TrajOptAlgorithm:
         return {"sample_cost": sample_costs.mean(axis=1), "trajopt": reports, "step_mult": self.step_mult.copy()}
 
     def _adapt_step_size(self, cost: QuadraticTerm, dynamics: LinearGaussianDynamics) -> None:
-        prev = self.previous
-        previous = laplace_cost(prev.cost, prev.dynamics, prev.controllers)
-        predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers)
-        actual = laplace_cost(cost, dynamics, self.controllers)
-        c = self.config
-        self.step_mult = adapt_step_multiplier(
-            previous, predicted, actual, self.step_mult, min_multiplier=c.min_step_mult, max_multiplier=c.max_step_mult
-        )
+        self.step_mult = laplace_step_multiplier(self.config, self.step_mult, self.previous, cost, dynamics,
+                                                 self.controllers)
