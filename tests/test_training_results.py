@@ -23,6 +23,11 @@ def test_trajectory_optimization_solves_the_point_mass_within_10_iterations(tmp_
     assert max(results["final"]["distance"]) < 0.05, results["final"]
     costs = [it["sample_cost"] for it in results["iterations"]]
     assert all(last < first for first, last in zip(costs[0], costs[-1]))
+    # What the numbers depend on beyond the config: the same seed on another CPU
+    # (other BLAS kernels) rounds differently, so the run records both.
+    recorded = json.loads((tmp_path / "results.json").read_text())["environment"]
+    assert recorded["cpu"] and recorded["cpu"] != "unknown"
+    assert recorded["blas_kernels"] != "unknown", recorded  # e.g. "openblas 0.3.31 Haswell"
 
 
 def test_short_peg_sort_memory_run_learns(tmp_path):

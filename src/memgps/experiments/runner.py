@@ -511,19 +511,50 @@ def _torch_rng_state() -> np.ndarray | None:
 
 
 def environment() -> dict[str, str]:
-    """The versions a run's numbers depend on: Python, the platform, and the
-    numeric packages (other versions round differently, and the chaotic
-    training loop turns round-off into other runs)."""
+    """What a run's numbers depend on beyond its config: Python, the platform,
+    the numeric packages, the CPU and the BLAS kernels chosen for it.
+
+    Other versions round differently, and so do other CPUs with the same
+    versions: OpenBLAS picks its kernels for the processor it finds
+    (``blas_kernels``), and the chaotic training loop turns the round-off into
+    other runs (the same seed gives the same numbers on one machine; a task
+    file with contacts ran differently on two machines, docs/results.md)."""
     import platform
     from importlib import metadata
 
-    out = {"python": platform.python_version(), "platform": platform.platform()}
+    out = {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu_model()}
     for package in ("memgps", "numpy", "scipy", "numba", "mujoco", "gymnasium", "torch"):
         try:
             out[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
             out[package] = "not installed"
+    out["blas_kernels"] = blas_kernels()
     return out
+
+
+def cpu_model() -> str:
+    """The processor's name (Linux: ``/proc/cpuinfo``), else what
+    :func:`platform.processor` says, else ``"unknown"``."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def blas_kernels() -> str:
+    """The BLAS libraries loaded, with the kernels each chose for this CPU
+    (e.g. ``"openblas 0.3.31 Haswell"``), as threadpoolctl reports them.
+    OpenBLAS honours ``OPENBLAS_CORETYPE`` to pin the kernels."""
+    from threadpoolctl import threadpool_info
+
+    found = sorted({" ".join(str(lib.get(key, "")) for key in ("internal_api", "version", "architecture")).strip()
+                    for lib in threadpool_info() if lib.get("user_api") == "blas"})
+    return "; ".join(found) or "unknown"
 
 
 def _new_results(config: RunConfig) -> dict[str, Any]:
