@@ -333,3 +333,37 @@ def test_a_badmm_teacher_stuck_at_the_step_floor_gets_mirror_descent_proposed(me
     _teacher_causes(g, 0, None, config, None, 0.2, 0.05, series, iterations, True, checks, None)
     proposed_settings = [s.setting for _, s in g.suggestions]
     assert "steps_stopped" in g.causes and not {"method", "badmm.step_measure"} & set(proposed_settings)
+
+
+def test_a_stuck_badmm_teacher_that_left_its_kl_allowance_unused_is_named_held_by_the_policy():
+    # The Pusher's "low" on the second machine's seed 101 (docs/tasks/mujoco_task.md):
+    # allowed 150-300 nats early on, its step took 20-113 (constraint inactive),
+    # then its multiplier sat at the floor. No step size would have moved it.
+    from memgps.experiments.config import resolve
+    from memgps.experiments.diagnose import _Condition, _teacher_causes
+
+    config = resolve({"task": "nav2d", "method": "memory", "badmm": {"step_measure": "cost"}})
+    floor = config.trajopt.min_step_mult
+
+    def report(status, kl, target):
+        return {"status": [status, "converged"], "kl": [kl, 3.0], "kl_target": [target, 3.0]}
+
+    early = [report("constraint_inactive", kl, target) for kl, target in ((113.0, 150.0), (63.0, 300.0), (47.0, 300.0),
+                                                                         (28.0, 168.0))]
+    late = [report("converged", 3.0, 3.0) for _ in range(26)]
+    iterations = [{"iteration": i, "step_mult": [floor if i >= 4 else 5.0, 1.0], "trajopt": r}
+                  for i, r in enumerate(early + late)]
+    series = np.full((30, 2), 0.2)
+    g, checks = _Condition(), []
+    _teacher_causes(g, 0, None, config, None, 0.2, 0.05, series, iterations, True, checks, None)
+    text = " ".join(g.findings)
+    assert "steps_stopped" in g.causes and g.measurements["unused_step_iterations"] == 4
+    assert "from iteration 0 on" in text and "up to 300 nats, they took at most 113" in text
+    assert "the pull toward the policy holds them" in text
+
+    # With the allowance used in every iteration, the old, hedged wording.
+    used = [{"iteration": i, "step_mult": [floor, 1.0], "trajopt": report("converged", 3.0, 3.0)} for i in range(30)]
+    g, checks = _Condition(), []
+    _teacher_causes(g, 0, None, config, None, 0.2, 0.05, series, used, True, checks, None)
+    assert g.measurements["unused_step_iterations"] == 0
+    assert "likely holding them toward the policy" in " ".join(g.findings)

@@ -136,6 +136,16 @@ failing seeds were stable. So the diagnosis proposes that first, to runs
 with the reference's rule. (Teachers that reach their goals sit at the
 floor too, once converged: the sign counts only for a teacher that fails.)"""
 
+UNUSED_ALLOWANCE_MIN = 3
+"""A failing BADMM teacher at its step floor is *held by the policy* when, in
+at least this many iterations, its step did not reach its KL allowance (the
+constraint inactive): the optimum of its cost plus ``nu_t KL(p || pi)`` lay
+inside the allowance, so no step size would have moved it further. The
+Pusher's "low" teacher on the second machine's seed 101 (2026-12-25,
+docs/tasks/mujoco_task.md): allowed 150-300 nats in iterations 1-7, it took
+20-113 and stayed at the start; with ``nu`` held at 1e-4 it reached the goal
+by iteration 6."""
+
 SET_UP_CAUSES = ("gains", "joint_limits", "torque_limits", "cost_scale")
 """Causes in the task's set-up that also leave a teacher's steps at the floor:
 with one of them found, the fix is the set-up, not another algorithm."""
@@ -766,9 +776,15 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
     g.measurements["step_floor_share"], g.measurements["step_ceiling_share"] = floor, ceiling
     if floor is not None and floor >= STEP_FLOOR_SHARE and not improving:
         if badmm_like:
+            unused = _unused_allowance(iterations, m)
+            g.measurements["unused_step_iterations"] = unused[0] if unused else 0
+            held = ("BADMM is likely holding them toward the policy" if unused is None else
+                    f"and in {unused[0]} iterations, from iteration {unused[1]} on, they did not take the KL step "
+                    f"they were allowed (up to {unused[2]:.0f} nats, they took at most {unused[3]:.0f}): the pull "
+                    "toward the policy holds them, not the size of their steps")
             g.add("steps_stopped", f"their KL steps stopped paying off (step multiplier at its floor "
-                  f"{config.trajopt.min_step_mult:g} for {100 * floor:.0f}% of the last third of the run): BADMM is "
-                  "likely holding them toward the policy")
+                  f"{config.trajopt.min_step_mult:g} for {100 * floor:.0f}% of the last third of the run)"
+                  + (": " if unused is None else " ") + held)
             mirror_descent = _mirror_descent_method(config.method)
             set_up_cause = any(c in SET_UP_CAUSES for c in g.causes)
             if config.badmm.step_measure != "cost" and not set_up_cause:
@@ -967,6 +983,23 @@ def _exploration(g: _Condition, task) -> None:
               f"of {std:.3g} against actuator limits of {half:.3g}")
         g.suggest(2, Suggestion("teacher.init_var", _round((0.2 * half) ** 2), var,
                                 "explore a fifth of the actuators' range", True))
+
+
+def _unused_allowance(iterations: list[dict], m: int) -> tuple[int, int, float, float] | None:
+    """The iterations in which condition ``m``'s teacher step left its KL
+    constraint inactive (``trajopt.status`` ``"constraint_inactive"``: the
+    optimum of its cost plus the policy term lay within the allowance):
+    ``(count, first iteration, largest allowance, largest step taken)``, or
+    ``None`` if there were fewer than :data:`UNUSED_ALLOWANCE_MIN`."""
+    rows = []
+    for it in iterations:
+        report = it.get("trajopt")
+        if isinstance(report, dict) and isinstance(report.get("status"), list) \
+                and report["status"][m] == "constraint_inactive":
+            rows.append((int(it.get("iteration", len(rows))), float(report["kl_target"][m]), float(report["kl"][m])))
+    if len(rows) < UNUSED_ALLOWANCE_MIN:
+        return None
+    return len(rows), rows[0][0], max(r[1] for r in rows), max(r[2] for r in rows)
 
 
 def _share_at(iterations: list[dict], m: int, key: str, bound: float, below: bool) -> float | None:
