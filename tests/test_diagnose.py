@@ -349,17 +349,23 @@ def test_a_stuck_badmm_teacher_that_left_its_kl_allowance_unused_is_named_held_b
         return {"status": [status, "converged"], "kl": [kl, 3.0], "kl_target": [target, 3.0]}
 
     early = [report("constraint_inactive", kl, target) for kl, target in ((113.0, 150.0), (63.0, 300.0), (47.0, 300.0),
-                                                                         (28.0, 168.0))]
-    late = [report("converged", 3.0, 3.0) for _ in range(26)]
-    iterations = [{"iteration": i, "step_mult": [floor if i >= 4 else 5.0, 1.0], "trajopt": r}
+                                                                         (28.0, 168.0), (22.0, 115.0))]
+    late = [report("converged", 3.0, 3.0) for _ in range(25)]
+    iterations = [{"iteration": i, "step_mult": [floor if i >= 5 else 5.0, 1.0], "trajopt": r}
                   for i, r in enumerate(early + late)]
     series = np.full((30, 2), 0.2)
     g, checks = _Condition(), []
     _teacher_causes(g, 0, None, config, None, 0.2, 0.05, series, iterations, True, checks, None)
     text = " ".join(g.findings)
-    assert "steps_stopped" in g.causes and g.measurements["unused_step_iterations"] == 4
+    assert "steps_stopped" in g.causes and g.measurements["unused_step_iterations"] == 5
     assert "from iteration 0 on" in text and "up to 300 nats, they took at most 113" in text
-    assert "the pull toward the policy holds them" in text
+    assert "the pull toward the policy held them" in text
+
+    # Four such iterations are what solved conditions have too (2-4 on average): the hedged wording.
+    g, checks = _Condition(), []
+    _teacher_causes(g, 0, None, config, None, 0.2, 0.05, series, iterations[1:], True, checks, None)
+    assert g.measurements["unused_step_iterations"] == 4
+    assert "likely holding them toward the policy" in " ".join(g.findings)
 
     # With the allowance used in every iteration, the old, hedged wording.
     used = [{"iteration": i, "step_mult": [floor, 1.0], "trajopt": report("converged", 3.0, 3.0)} for i in range(30)]

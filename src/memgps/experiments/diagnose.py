@@ -136,15 +136,17 @@ failing seeds were stable. So the diagnosis proposes that first, to runs
 with the reference's rule. (Teachers that reach their goals sit at the
 floor too, once converged: the sign counts only for a teacher that fails.)"""
 
-UNUSED_ALLOWANCE_MIN = 3
-"""A failing BADMM teacher at its step floor is *held by the policy* when, in
-at least this many iterations, its step did not reach its KL allowance (the
+UNUSED_ALLOWANCE_MIN = 5
+"""A failing BADMM teacher at its step floor was *held by the policy* when, in
+at least this many iterations, its step stayed inside its KL allowance (the
 constraint inactive): the optimum of its cost plus ``nu_t KL(p || pi)`` lay
-inside the allowance, so no step size would have moved it further. The
+inside the allowance, so no larger step would have moved it further. The
 Pusher's "low" teacher on the second machine's seed 101 (2026-12-25,
 docs/tasks/mujoco_task.md): allowed 150-300 nats in iterations 1-7, it took
-20-113 and stayed at the start; with ``nu`` held at 1e-4 it reached the goal
-by iteration 6."""
+20-113 and stayed at the start, 11 such iterations in all; with ``nu`` held
+at 1e-4 it reached the goal by iteration 6. Conditions that were solved had
+2-4 such iterations on average (398 of them, task-file runs of that
+machine), mostly early, while their allowance was largest: hence 5."""
 
 SET_UP_CAUSES = ("gains", "joint_limits", "torque_limits", "cost_scale")
 """Causes in the task's set-up that also leave a teacher's steps at the floor:
@@ -778,10 +780,12 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
         if badmm_like:
             unused = _unused_allowance(iterations, m)
             g.measurements["unused_step_iterations"] = unused[0] if unused else 0
+            if unused is not None and unused[0] < UNUSED_ALLOWANCE_MIN:
+                unused = None
             held = ("BADMM is likely holding them toward the policy" if unused is None else
-                    f"and in {unused[0]} iterations, from iteration {unused[1]} on, they did not take the KL step "
-                    f"they were allowed (up to {unused[2]:.0f} nats, they took at most {unused[3]:.0f}): the pull "
-                    "toward the policy holds them, not the size of their steps")
+                    f"and in {unused[0]} iterations, from iteration {unused[1]} on, their step stayed inside the KL "
+                    f"allowance (up to {unused[2]:.0f} nats, they took at most {unused[3]:.0f}): there the pull "
+                    "toward the policy held them, not the size of their steps")
             g.add("steps_stopped", f"their KL steps stopped paying off (step multiplier at its floor "
                   f"{config.trajopt.min_step_mult:g} for {100 * floor:.0f}% of the last third of the run)"
                   + (": " if unused is None else " ") + held)
@@ -990,14 +994,14 @@ def _unused_allowance(iterations: list[dict], m: int) -> tuple[int, int, float, 
     constraint inactive (``trajopt.status`` ``"constraint_inactive"``: the
     optimum of its cost plus the policy term lay within the allowance):
     ``(count, first iteration, largest allowance, largest step taken)``, or
-    ``None`` if there were fewer than :data:`UNUSED_ALLOWANCE_MIN`."""
+    ``None`` if there was none."""
     rows = []
     for it in iterations:
         report = it.get("trajopt")
         if isinstance(report, dict) and isinstance(report.get("status"), list) \
                 and report["status"][m] == "constraint_inactive":
             rows.append((int(it.get("iteration", len(rows))), float(report["kl_target"][m]), float(report["kl"][m])))
-    if len(rows) < UNUSED_ALLOWANCE_MIN:
+    if not rows:
         return None
     return len(rows), rows[0][0], max(r[1] for r in rows), max(r[2] for r in rows)
 
