@@ -778,17 +778,14 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
     g.measurements["step_floor_share"], g.measurements["step_ceiling_share"] = floor, ceiling
     if floor is not None and floor >= STEP_FLOOR_SHARE and not improving:
         if badmm_like:
-            unused = _unused_allowance(iterations, m)
-            g.measurements["unused_step_iterations"] = unused[0] if unused else 0
-            if unused is not None and unused[0] < UNUSED_ALLOWANCE_MIN:
-                unused = None
-            held = ("BADMM is likely holding them toward the policy" if unused is None else
-                    f"and in {unused[0]} iterations, from iteration {unused[1]} on, their step stayed inside the KL "
-                    f"allowance (up to {unused[2]:.0f} nats, they took at most {unused[3]:.0f}): there the pull "
-                    "toward the policy held them, not the size of their steps")
+            count, first, allowed, taken = _unused_allowance(iterations, m)
+            g.measurements["unused_step_iterations"] = count
+            held = (f" and in {count} iterations, from iteration {first} on, their step stayed inside the KL "
+                    f"allowance (up to {allowed:.0f} nats, they took at most {taken:.0f}): there the pull toward the "
+                    "policy held them, not the size of their steps" if count >= UNUSED_ALLOWANCE_MIN
+                    else ": BADMM is likely holding them toward the policy")
             g.add("steps_stopped", f"their KL steps stopped paying off (step multiplier at its floor "
-                  f"{config.trajopt.min_step_mult:g} for {100 * floor:.0f}% of the last third of the run)"
-                  + (": " if unused is None else " ") + held)
+                  f"{config.trajopt.min_step_mult:g} for {100 * floor:.0f}% of the last third of the run)" + held)
             mirror_descent = _mirror_descent_method(config.method)
             set_up_cause = any(c in SET_UP_CAUSES for c in g.causes)
             if config.badmm.step_measure != "cost" and not set_up_cause:
@@ -989,20 +986,17 @@ def _exploration(g: _Condition, task) -> None:
                                 "explore a fifth of the actuators' range", True))
 
 
-def _unused_allowance(iterations: list[dict], m: int) -> tuple[int, int, float, float] | None:
+def _unused_allowance(iterations: list[dict], m: int) -> tuple[int, int, float, float]:
     """The iterations in which condition ``m``'s teacher step left its KL
     constraint inactive (``trajopt.status`` ``"constraint_inactive"``: the
     optimum of its cost plus the policy term lay within the allowance):
-    ``(count, first iteration, largest allowance, largest step taken)``, or
-    ``None`` if there was none."""
-    rows = []
-    for it in iterations:
-        report = it.get("trajopt")
-        if isinstance(report, dict) and isinstance(report.get("status"), list) \
-                and report["status"][m] == "constraint_inactive":
-            rows.append((int(it.get("iteration", len(rows))), float(report["kl_target"][m]), float(report["kl"][m])))
+    ``(count, first iteration, largest allowance, largest step taken)``;
+    ``(0, -1, 0, 0)`` if there was none."""
+    rows = [(int(it.get("iteration", i)), float(report["kl_target"][m]), float(report["kl"][m]))
+            for i, it in enumerate(iterations)
+            if (report := it.get("trajopt") or {}).get("status") and report["status"][m] == "constraint_inactive"]
     if not rows:
-        return None
+        return 0, -1, 0.0, 0.0
     return len(rows), rows[0][0], max(r[1] for r in rows), max(r[2] for r in rows)
 
 
