@@ -8,26 +8,36 @@ Usage::
 
     python benchmarks/task_suite.py --json OUT.json [--tasks pusher_reach puck_goals ...]
         [--split eval|tune] [--seeds 105-109] [--methods memory feedforward] [--workers 2] [--backend local|ray]
-        [--runs DIR] [--markdown docs/results.md]
+        [--runs DIR] [--set KEY=VALUE ...] [--markdown docs/results.md]
     python benchmarks/task_suite.py --json OUT.json --from-json --markdown docs/results.md
 
 The JSON holds per case (``FILE/METHOD``) the all-success and stable rates
 and per run the conditions succeeding at every iteration; run folders go to
 ``--runs`` and are reused when complete, so an interrupted benchmark resumes.
-``--markdown`` rewrites the generated block of docs/results.md (between its
-``task-suite:begin`` and ``task-suite:end`` markers).
+``--set`` layers settings above the task-file defaults for every run (a
+setting to try, on tuning seeds: e.g. ``--split tune --seeds 50-69 --methods
+memory --set badmm.max_policy_weight=0.05``); the report records them under
+``settings``. ``--markdown`` rewrites the generated block of docs/results.md
+(between its ``task-suite:begin`` and ``task-suite:end`` markers).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
+from memgps.experiments.config import ConfigError
 from memgps.experiments.robustness import benchmark_report, write_results_section
 from memgps.experiments.task_suite import (
-    CHECKING, METHODS, SECTION_BEGIN, SECTION_END, SPLITS, SUITE, render_markdown, run_task_suite, verdict,
+    CHECKING, METHODS, SECTION_BEGIN, SECTION_END, SPLITS, SUITE, render_markdown, run_task_suite, suite_jobs,
+    verdict,
 )
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from robustness import add_set_argument, parse_set  # noqa: E402  (the robustness benchmark's --set)
 
 
 def main() -> None:
@@ -42,6 +52,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--backend", choices=["local", "ray"], default="local")
     parser.add_argument("--runs", default="runs/task_suite", help="folder of the run folders")
+    add_set_argument(parser)
     args = parser.parse_args()
     if args.from_json:
         with open(args.json) as f:
@@ -50,13 +61,18 @@ def main() -> None:
         from memgps.experiments.sweep import parse_seeds
 
         seeds = parse_seeds(args.seeds) if args.seeds else list(SPLITS[args.split])
+        overrides = parse_set(args.set)
+        try:  # bad settings stop here, with the setting named, before any run starts
+            suite_jobs(args.tasks, args.split, args.runs, args.methods, seeds, overrides)
+        except (ValueError, ConfigError) as exc:
+            raise SystemExit(f"--set: {exc}") from exc
         start = time.perf_counter()
         cases = run_task_suite(args.tasks, args.split, args.runs, args.methods, workers=args.workers,
-                               backend=args.backend, seeds=seeds)
+                               backend=args.backend, seeds=seeds, overrides=overrides)
         contiguous = seeds == list(range(min(seeds), max(seeds) + 1))
         report = benchmark_report(cases, time.perf_counter() - start, split=args.split,
                                   seeds=f"{min(seeds)}-{max(seeds)}" if contiguous else seeds,
-                                  workers=args.workers, backend=args.backend)
+                                  workers=args.workers, backend=args.backend, settings=overrides)
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)
     if args.markdown:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from memgps.experiments.config import resolve
-from memgps.experiments.task_suite import CHECKING, SUITE, run_task_suite, suite_files, verdict
+from memgps.experiments.task_suite import CHECKING, SUITE, run_task_suite, suite_files, suite_jobs, verdict
 from memgps.tasks.registry import FILE_TASK_DEFAULTS, build_task
 
 
@@ -87,3 +87,34 @@ def test_task_suite_meets_issue_25s_bar(seeds, tmp_path):
     cases = run_task_suite(list(SUITE), "eval", tmp_path, progress=False, seeds=seeds)
     failed = {case: summary["stable_rate"] for case, summary in cases.items() if not verdict(case, summary)}
     assert not failed, failed
+
+
+def test_suite_jobs_layer_overrides_above_the_file_defaults(tmp_path):
+    cases = suite_jobs(["puck_goals"], "tune", tmp_path, ("memory",), seeds=[3, 4],
+                       overrides={"iterations": 7, "memory": {"action_cost": 0.5}})
+    (case, jobs), = cases.items()
+    assert case == "puck_goals/memory"
+    assert [d for d, _ in jobs] == [tmp_path / "tune" / "puck_goals" / "memory" / f"seed{s}" for s in (3, 4)]
+    for (_, config), seed in zip(jobs, (3, 4)):
+        assert config.seed == seed and config.method == "memory" and config.iterations == 7
+        assert config.memory.action_cost == 0.5
+        # the rest stays the task-file defaults
+        assert config.memory.dim == FILE_TASK_DEFAULTS["memory"]["dim"]
+        assert config.badmm.max_policy_weight == FILE_TASK_DEFAULTS["badmm"]["max_policy_weight"]
+        assert config.task_options["file"] == str(SUITE["puck_goals"])
+    plain = suite_jobs(["puck_goals"], "tune", tmp_path, ("memory",), seeds=[3])["puck_goals/memory"][0][1]
+    assert plain.iterations == FILE_TASK_DEFAULTS["iterations"]
+
+
+@pytest.mark.parametrize("overrides, key", [({"seed": 1}, "seed"), ({"method": "trajopt"}, "method"),
+                                            ({"task_options": {"file": "x.toml"}}, "task_options.file")])
+def test_suite_jobs_refuse_overrides_of_what_the_suite_sets(overrides, key, tmp_path):
+    with pytest.raises(ValueError, match=f"must not set '{key}'"):
+        suite_jobs(["puck_goals"], "tune", tmp_path, ("memory",), overrides=overrides)
+
+
+def test_suite_jobs_name_an_unknown_setting(tmp_path):
+    from memgps.experiments.config import ConfigError
+
+    with pytest.raises(ConfigError, match="iteratons"):
+        suite_jobs(["puck_goals"], "tune", tmp_path, ("memory",), overrides={"iteratons": 3})

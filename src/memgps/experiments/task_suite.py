@@ -15,11 +15,14 @@ anything). ``benchmarks/task_suite.py`` is the command line.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from memgps.experiments.config import resolve
 from memgps.experiments.robustness import case_summary
 from memgps.experiments.sweep import run_jobs
+from memgps.settings import merge
 
 EXAMPLES = Path(__file__).resolve().parents[3] / "examples"
 SUITE = {
@@ -50,22 +53,43 @@ def suite_files(names=None) -> dict[str, Path]:
     return {n: files[n] for n in names}
 
 
-def run_task_suite(names=None, split: str = "eval", runs_dir: str | Path = "runs/task_suite", methods=METHODS,
-                   workers: int = 2, backend: str = "local", progress: bool = True, seeds=None) -> dict[str, dict]:
-    """Train every file x method x seed of ``split`` (``seeds`` overrides the
-    split's; resuming complete runs) and summarize each case ``"FILE/METHOD"``
-    (:func:`case_summary`)."""
+SUITE_KEYS = ("task", "method", "seed")
+"""Settings a suite run takes from the suite, never from ``overrides``."""
+
+
+def suite_jobs(names=None, split: str = "eval", runs_dir: str | Path = "runs/task_suite", methods=METHODS,
+               seeds=None, overrides: Mapping[str, Any] | None = None) -> dict[str, list]:
+    """``{"FILE/METHOD": [(run folder, resolved config), ...]}``, one job per
+    seed of ``split`` (``seeds`` overrides the split's). ``overrides`` are
+    settings for every run, layered above the task-file defaults (as
+    ``--set`` of ``memgps train``); their ``task_options`` merge with the
+    suite's ``file``, which they cannot replace."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {', '.join(SPLITS)}; got {split!r}")
+    overrides = dict(overrides or {})
+    taken = [key for key in SUITE_KEYS if key in overrides]
+    taken += ["task_options.file"] if "file" in overrides.get("task_options", {}) else []
+    if taken:
+        raise ValueError(f"overrides must not set {taken[0]!r}: the suite sets it for each run")
     seeds = list(SPLITS[split] if seeds is None else seeds)
     cases = {}
     for name, path in suite_files(names).items():
         for method in methods:
             cases[f"{name}/{method}"] = [
                 (Path(runs_dir) / split / name / method / f"seed{seed}",
-                 resolve({"task": "mujoco", "task_options": {"file": str(path)}, "method": method, "seed": seed}))
+                 resolve(merge(overrides, {"task": "mujoco", "method": method, "seed": seed,
+                                           "task_options": {**overrides.get("task_options", {}), "file": str(path)}})))
                 for seed in seeds
             ]
+    return cases
+
+
+def run_task_suite(names=None, split: str = "eval", runs_dir: str | Path = "runs/task_suite", methods=METHODS,
+                   workers: int = 2, backend: str = "local", progress: bool = True, seeds=None,
+                   overrides: Mapping[str, Any] | None = None) -> dict[str, dict]:
+    """Train every job of :func:`suite_jobs` (resuming complete runs) and
+    summarize each case ``"FILE/METHOD"`` (:func:`case_summary`)."""
+    cases = suite_jobs(names, split, runs_dir, methods, seeds, overrides)
     rows = run_jobs([job for jobs in cases.values() for job in jobs], workers=workers, backend=backend,
                     progress=progress)
     by_dir = {r["run_dir"]: r for r in rows}
@@ -85,9 +109,10 @@ SECTION_END = "<!-- task-suite:end -->"
 
 def render_markdown(report: dict) -> str:
     """The summary table and per-run success counts of a report."""
+    settings = f"settings beyond the defaults: `{report['settings']}`; " if report.get("settings") else ""
     lines = [
         f"Split `{report['split']}` (seeds {report['seeds']}); every file without a `[training]` table; "
-        f"{report.get('machine', '')}.",
+        f"{settings}{report.get('machine', '')}.",
         "",
         "| task file | method | runs | all conditions at the last iteration | stable (last 3) | bar | | wall s median |",
         "|---|---|---|---|---|---|---|---|",
