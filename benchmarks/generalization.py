@@ -43,7 +43,7 @@ from pathlib import Path
 
 from memgps.experiments.config import resolve
 from memgps.experiments.generalization import evaluate_run
-from memgps.experiments.robustness import ALGORITHMS, write_results_section
+from memgps.experiments.robustness import ALGORITHMS, run_layer, write_results_section
 from memgps.experiments.runner import environment
 from memgps.experiments.sweep import parse_seeds, run_jobs
 from memgps.settings import merge
@@ -76,9 +76,7 @@ def case_jobs(name: str, split: str, runs: Path, overrides: dict, seeds=None, al
     seeds = list(seeds if seeds is not None else (eval_seeds if split == "eval" else tune_seeds))
     jobs = []
     for seed in seeds:
-        layer = merge(merge({"train_conditions": K}, overrides), {"task": task, "method": method, "seed": seed})
-        if options:
-            layer["task_options"] = {**dict(overrides.get("task_options", {})), **options}
+        layer = run_layer(merge({"train_conditions": K}, overrides), task, method, seed, options)
         jobs.append((runs / split / name / f"seed{seed}", resolve(layer)))
     return jobs
 

@@ -29,11 +29,10 @@ import sys
 import time
 from pathlib import Path
 
-from memgps.experiments.config import ConfigError
+from memgps.errors import ConfigError
 from memgps.experiments.robustness import benchmark_report, write_results_section
 from memgps.experiments.task_suite import (
-    CHECKING, METHODS, SECTION_BEGIN, SECTION_END, SPLITS, SUITE, render_markdown, run_task_suite, suite_jobs,
-    verdict,
+    CHECKING, METHODS, SECTION_BEGIN, SECTION_END, SPLITS, SUITE, render_markdown, suite_jobs, train_suite, verdict,
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -63,12 +62,11 @@ def main() -> None:
         seeds = parse_seeds(args.seeds) if args.seeds else list(SPLITS[args.split])
         overrides = parse_set(args.set)
         try:  # bad settings stop here, with the setting named, before any run starts
-            suite_jobs(args.tasks, args.split, args.runs, args.methods, seeds, overrides)
-        except (ValueError, ConfigError) as exc:
+            jobs = suite_jobs(args.tasks, args.split, args.runs, args.methods, seeds, overrides)
+        except ConfigError as exc:
             raise SystemExit(f"--set: {exc}") from exc
         start = time.perf_counter()
-        cases = run_task_suite(args.tasks, args.split, args.runs, args.methods, workers=args.workers,
-                               backend=args.backend, seeds=seeds, overrides=overrides)
+        cases = train_suite(jobs, workers=args.workers, backend=args.backend)
         contiguous = seeds == list(range(min(seeds), max(seeds) + 1))
         report = benchmark_report(cases, time.perf_counter() - start, split=args.split,
                                   seeds=f"{min(seeds)}-{max(seeds)}" if contiguous else seeds,

@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from memgps.core.lqr import SolveStatus
 from memgps.errors import RunFolderError
 
 # --------------------------------------------------------------------------- #
@@ -992,9 +993,11 @@ def _unused_allowance(iterations: list[dict], m: int) -> tuple[int, int, float, 
     optimum of its cost plus the policy term lay within the allowance):
     ``(count, first iteration, largest allowance, largest step taken)``;
     ``(0, -1, 0, 0)`` if there was none."""
-    rows = [(int(it.get("iteration", i)), float(report["kl_target"][m]), float(report["kl"][m]))
-            for i, it in enumerate(iterations)
-            if (report := it.get("trajopt") or {}).get("status") and report["status"][m] == "constraint_inactive"]
+    rows = []
+    for i, it in enumerate(iterations):
+        report = it.get("trajopt") or {}
+        if report.get("status") and report["status"][m] == SolveStatus.CONSTRAINT_INACTIVE.value:
+            rows.append((int(it.get("iteration", i)), float(report["kl_target"][m]), float(report["kl"][m])))
     if not rows:
         return 0, -1, 0.0, 0.0
     return len(rows), rows[0][0], max(r[1] for r in rows), max(r[2] for r in rows)

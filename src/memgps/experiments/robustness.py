@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import json
 import statistics
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from memgps.experiments.config import resolve
 from memgps.experiments.sweep import run_jobs
@@ -54,6 +56,18 @@ DEFAULT_CASES = [
 ]
 
 
+def run_layer(overrides: Mapping[str, Any], task: str, method: str, seed: int,
+              task_options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """One benchmark run's settings: ``overrides`` (the benchmark's ``--set``)
+    under the case's ``task``, ``method`` and ``seed``, and the case's
+    ``task_options`` over the overrides' own (the case's win)."""
+    layer = merge(overrides, {"task": task, "method": method, "seed": seed})
+    options = {**dict(overrides.get("task_options", {})), **dict(task_options or {})}
+    if options:
+        layer["task_options"] = options
+    return layer
+
+
 def case_jobs(name: str, split: str, runs_dir: Path, overrides: dict, seeds=None, algorithm: str = "badmm") -> list:
     """``(run_dir, RunConfig)`` of every run of case ``name`` (``split``:
     ``"eval"`` or ``"tune"``; ``seeds`` overrides the case's; ``algorithm``:
@@ -69,13 +83,8 @@ def case_jobs(name: str, split: str, runs_dir: Path, overrides: dict, seeds=None
     seeds = list(seeds if seeds is not None else (eval_seeds if split == "eval" else tune_seeds))
     jobs = []
     for seed in seeds:
-        layer = merge(overrides, {"task": task, "method": method, "seed": seed})
-        task_options = {**dict(overrides.get("task_options", {})), **options}
-        if random_sets:
-            task_options.update(random_task_options(task, seed))
-        if task_options:
-            layer["task_options"] = task_options
-        jobs.append((runs_dir / name / f"seed{seed}", resolve(layer)))
+        case_options = {**options, **(random_task_options(task, seed) if random_sets else {})}
+        jobs.append((runs_dir / name / f"seed{seed}", resolve(run_layer(overrides, task, method, seed, case_options))))
     return jobs
 
 

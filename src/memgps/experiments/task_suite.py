@@ -19,10 +19,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from memgps.errors import ConfigError
 from memgps.experiments.config import resolve
-from memgps.experiments.robustness import case_summary
+from memgps.experiments.robustness import case_summary, run_layer
 from memgps.experiments.sweep import run_jobs
-from memgps.settings import merge
 
 EXAMPLES = Path(__file__).resolve().parents[3] / "examples"
 SUITE = {
@@ -61,39 +61,46 @@ def suite_jobs(names=None, split: str = "eval", runs_dir: str | Path = "runs/tas
                seeds=None, overrides: Mapping[str, Any] | None = None) -> dict[str, list]:
     """``{"FILE/METHOD": [(run folder, resolved config), ...]}``, one job per
     seed of ``split`` (``seeds`` overrides the split's). ``overrides`` are
-    settings for every run, layered above the task-file defaults (as
-    ``--set`` of ``memgps train``); their ``task_options`` merge with the
-    suite's ``file``, which they cannot replace."""
+    settings for every run, layered above the task-file defaults (the
+    benchmark's ``--set``; :func:`~memgps.experiments.robustness.run_layer`);
+    their ``task_options`` merge with the suite's ``file``. Raises
+    :class:`~memgps.errors.ConfigError` for an unknown split, for overrides of
+    what the suite sets (``task``, ``method``, ``seed``, the file) and, from
+    :func:`~memgps.experiments.config.resolve`, for an unknown setting."""
     if split not in SPLITS:
-        raise ValueError(f"split must be one of {', '.join(SPLITS)}; got {split!r}")
+        raise ConfigError(f"split must be one of {', '.join(SPLITS)}; got {split!r}")
     overrides = dict(overrides or {})
     taken = [key for key in SUITE_KEYS if key in overrides]
     taken += ["task_options.file"] if "file" in overrides.get("task_options", {}) else []
     if taken:
-        raise ValueError(f"overrides must not set {taken[0]!r}: the suite sets it for each run")
+        raise ConfigError(f"overrides must not set {taken[0]!r}: the suite sets it for each run")
     seeds = list(SPLITS[split] if seeds is None else seeds)
     cases = {}
     for name, path in suite_files(names).items():
         for method in methods:
             cases[f"{name}/{method}"] = [
                 (Path(runs_dir) / split / name / method / f"seed{seed}",
-                 resolve(merge(overrides, {"task": "mujoco", "method": method, "seed": seed,
-                                           "task_options": {**overrides.get("task_options", {}), "file": str(path)}})))
+                 resolve(run_layer(overrides, "mujoco", method, seed, {"file": str(path)})))
                 for seed in seeds
             ]
     return cases
 
 
-def run_task_suite(names=None, split: str = "eval", runs_dir: str | Path = "runs/task_suite", methods=METHODS,
-                   workers: int = 2, backend: str = "local", progress: bool = True, seeds=None,
-                   overrides: Mapping[str, Any] | None = None) -> dict[str, dict]:
-    """Train every job of :func:`suite_jobs` (resuming complete runs) and
+def train_suite(cases: dict[str, list], workers: int = 2, backend: str = "local",
+                progress: bool = True) -> dict[str, dict]:
+    """Train the jobs of :func:`suite_jobs` (resuming complete runs) and
     summarize each case ``"FILE/METHOD"`` (:func:`case_summary`)."""
-    cases = suite_jobs(names, split, runs_dir, methods, seeds, overrides)
     rows = run_jobs([job for jobs in cases.values() for job in jobs], workers=workers, backend=backend,
                     progress=progress)
     by_dir = {r["run_dir"]: r for r in rows}
     return {case: case_summary([by_dir[str(d)] for d, _ in jobs]) for case, jobs in cases.items()}
+
+
+def run_task_suite(names=None, split: str = "eval", runs_dir: str | Path = "runs/task_suite", methods=METHODS,
+                   workers: int = 2, backend: str = "local", progress: bool = True, seeds=None,
+                   overrides: Mapping[str, Any] | None = None) -> dict[str, dict]:
+    """:func:`suite_jobs`, trained and summarized by :func:`train_suite`."""
+    return train_suite(suite_jobs(names, split, runs_dir, methods, seeds, overrides), workers, backend, progress)
 
 
 def verdict(case: str, summary: dict) -> bool:
