@@ -7,14 +7,18 @@ control, on seeds 100-104 (``--split eval``, the default) or 0-4
 Usage::
 
     python benchmarks/task_suite.py --json OUT.json [--tasks pusher_reach puck_goals ...]
-        [--split eval|tune] [--seeds 105-109] [--methods memory feedforward] [--workers 2] [--backend local|ray]
+        [--split eval|tune] [--seeds 105-109] [--methods memory feedforward] [--algorithm mdgps|badmm]
+        [--workers 2] [--backend local|ray]
         [--runs DIR] [--set KEY=VALUE ...] [--markdown docs/results.md]
     python benchmarks/task_suite.py --json OUT.json --from-json --markdown docs/results.md
 
 The JSON holds per case (``FILE/METHOD``) the all-success and stable rates
 and per run the conditions succeeding at every iteration; run folders go to
 ``--runs`` and are reused when complete, so an interrupted benchmark resumes.
-``--set`` layers settings above the task-file defaults for every run (a
+``--methods`` names roles: the memory policy and the feedforward control,
+trained by ``--algorithm`` (default mdgps, the task files' recommended
+method: ``mdgps`` and ``mdgps_feedforward``; badmm: ``memory`` and
+``feedforward``). ``--set`` layers settings above the task-file defaults for every run (a
 setting to try, on tuning seeds: e.g. ``--split tune --seeds 50-69 --methods
 memory --set badmm.max_policy_weight=0.05``); the report records them under
 ``settings``. ``--markdown`` rewrites the generated block of docs/results.md
@@ -32,7 +36,7 @@ from pathlib import Path
 from memgps.errors import ConfigError
 from memgps.experiments.robustness import benchmark_report, write_results_section
 from memgps.experiments.task_suite import (
-    CHECKING, METHODS, SECTION_BEGIN, SECTION_END, SPLITS, SUITE, render_markdown, suite_jobs, train_suite, verdict,
+    ALGORITHM, CHECKING, METHODS, SECTION_BEGIN, SECTION_END, SPLITS, SUITE, render_markdown, suite_jobs, train_suite, verdict,
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -46,6 +50,8 @@ def main() -> None:
     parser.add_argument("--markdown", help="write the report into the generated block of this file (docs/results.md)")
     parser.add_argument("--tasks", nargs="+", choices=[*SUITE, *CHECKING], default=None)
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument("--algorithm", choices=["mdgps", "badmm"], default=ALGORITHM,
+                        help=f"what trains the two roles (default {ALGORITHM})")
     parser.add_argument("--split", choices=sorted(SPLITS), default="eval")
     parser.add_argument("--seeds", help="override the split's seeds, e.g. 105-109 (memgps sweep syntax)")
     parser.add_argument("--workers", type=int, default=2)
@@ -62,7 +68,7 @@ def main() -> None:
         seeds = parse_seeds(args.seeds) if args.seeds else list(SPLITS[args.split])
         overrides = parse_set(args.set)
         try:  # bad settings stop here, with the setting named, before any run starts
-            jobs = suite_jobs(args.tasks, args.split, args.runs, args.methods, seeds, overrides)
+            jobs = suite_jobs(args.tasks, args.split, args.runs, args.methods, seeds, overrides, args.algorithm)
         except ConfigError as exc:
             raise SystemExit(f"--set: {exc}") from exc
         start = time.perf_counter()
@@ -70,7 +76,8 @@ def main() -> None:
         contiguous = seeds == list(range(min(seeds), max(seeds) + 1))
         report = benchmark_report(cases, time.perf_counter() - start, split=args.split,
                                   seeds=f"{min(seeds)}-{max(seeds)}" if contiguous else seeds,
-                                  workers=args.workers, backend=args.backend, settings=overrides)
+                                  workers=args.workers, backend=args.backend, settings=overrides,
+                                  algorithm=args.algorithm)
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)
     if args.markdown:

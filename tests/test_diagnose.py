@@ -373,3 +373,12 @@ def test_a_stuck_badmm_teacher_that_left_its_kl_allowance_unused_is_named_held_b
     _teacher_causes(g, 0, None, config, None, 0.2, 0.05, series, used, True, checks, None)
     assert g.measurements["unused_step_iterations"] == 0
     assert "likely holding them toward the policy" in " ".join(g.findings)
+
+
+def test_the_step_ceiling_of_an_mdgps_run_is_the_smaller_of_its_two():
+    from memgps.experiments.config import resolve
+    from memgps.experiments.diagnose import _step_ceiling
+
+    assert _step_ceiling(resolve({"task": "nav2d", "method": "mdgps", "mdgps": {"max_step_mult": 2.0}})) == 2.0
+    assert _step_ceiling(resolve({"task": "nav2d", "method": "mdgps"})) == 10.0  # trajopt's
+    assert _step_ceiling(resolve({"task": "nav2d", "method": "memory", "mdgps": {"max_step_mult": 2.0}})) == 10.0

@@ -179,9 +179,49 @@ def test_mc_cost_includes_the_memory_writes():
     assert np.all(total > physical)
 
 
+def test_teacher_cost_rule_judges_each_teacher_by_its_own_step():
+    algorithm, cfg = make_algorithm(mdgps={"step_rule": "teacher_cost"})
+    cost, dynamics = action_cost_model(algorithm)
+    # Under the model of the action cost, L(c) is c's k_t[0].
+    previous_policy = [3.0, 3.0, 3.0, 3.0]
+    algorithm.previous = _Previous(cost, dynamics, algorithm.controllers, constant_action(algorithm, previous_policy))
+    algorithm.controllers = constant_action(algorithm, [2.0, 2.0, 2.5, 1.0])  # predicted gains 1, 1, 0.5, 2
+    # The constant term of the current model moves each teacher's estimate by
+    # T * c0: + 0, 0.6, 0.4, 1.0; so the delivered gains are 1, 0.4, 0.1, 1.
+    T = algorithm.controllers.T
+    current_model = QuadraticTerm(cost.C, cost.c, cost.cc + np.array([0.0, 0.6, 0.4, 1.0])[:, None] / T)
+    algorithm.step_mult = np.ones(4)
+    # The policy's linearization now plays no part: a wild one changes nothing.
+    gains = algorithm.adapt_step_size(current_model, dynamics, constant_action(algorithm, [50.0] * 4))
+    # r = pred / (2 (pred - actual)): 1 / 0 -> 5 (clipped), 1 / 1.2, 0.5 / 0.8, 2 / 2
+    expected = np.clip([5.0, 1 / 1.2, 0.5 / 0.8, 1.0], cfg.trajopt.min_step_mult, cfg.mdgps.max_step_mult)
+    np.testing.assert_allclose(algorithm.step_mult, expected)
+    assert gains == pytest.approx((np.mean([1, 1, 0.5, 2]), np.mean([1, 0.4, 0.1, 1])))
+
+
+def test_mdgps_ceiling_is_the_smaller_of_its_own_and_trajopts():
+    for mdgps_ceiling, trajopt_ceiling, expected in ((2.0, 10.0, 2.0), (10.0, 3.0, 3.0)):
+        algorithm, _ = make_algorithm(mdgps={"step_rule": "teacher_cost", "max_step_mult": mdgps_ceiling},
+                                      trajopt={"max_step_mult": trajopt_ceiling})
+        cost, dynamics = action_cost_model(algorithm)
+        algorithm.previous = _Previous(cost, dynamics, algorithm.controllers, constant_action(algorithm, [3.0] * 4))
+        algorithm.controllers = constant_action(algorithm, [2.0] * 4)  # delivered as predicted: factor 5
+        algorithm.step_mult = np.ones(4)
+        algorithm.adapt_step_size(cost, dynamics, constant_action(algorithm, [3.0] * 4))
+        np.testing.assert_allclose(algorithm.step_mult, expected)
+        # The reference rule is held below the same ceiling.
+        algorithm.mdgps = type(algorithm.mdgps)(step_rule="laplace", max_step_mult=mdgps_ceiling)
+        algorithm.controllers = constant_action(algorithm, [2.0] * 4)
+        algorithm.adapt_step_size(cost, dynamics, constant_action(algorithm, [2.0] * 4))
+        np.testing.assert_allclose(algorithm.step_mult, expected)
+
+
 def test_step_rule_setting_is_checked():
-    with pytest.raises(ConfigError, match=r"mdgps.step_rule must be one of 'laplace', 'mc'; got 'exact'"):
+    with pytest.raises(ConfigError,
+                       match=r"mdgps.step_rule must be one of 'laplace', 'mc', 'teacher_cost'; got 'exact'"):
         resolve({"method": "mdgps", "mdgps": {"step_rule": "exact"}})
+    with pytest.raises(ConfigError, match=r"mdgps.max_step_mult"):
+        resolve({"method": "mdgps", "mdgps": {"max_step_mult": 0.0}})
 
 
 # --------------------------------------------------------------------------- #

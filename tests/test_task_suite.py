@@ -36,6 +36,8 @@ def test_the_paper_tasks_keep_a_constant_policy_step_size_and_the_reference_step
     config = resolve({"task": task, "method": "memory", "task_options": options})
     assert config.policy.learning_rate_decay == 1.0
     assert config.badmm.step_measure == "cost_and_policy_kl"
+    mdgps = resolve({"task": task, "method": "mdgps", "task_options": options}).mdgps
+    assert mdgps.step_rule == "laplace" and mdgps.max_step_mult >= 1e6  # the reference's, measured so
 
 
 def test_model_gains_are_gear_over_inertia():
@@ -91,7 +93,7 @@ def test_task_suite_meets_issue_25s_bar(seeds, tmp_path):
 
 def test_suite_jobs_layer_overrides_above_the_file_defaults(tmp_path):
     cases = suite_jobs(["puck_goals"], "tune", tmp_path, ("memory",), seeds=[3, 4],
-                       overrides={"iterations": 7, "memory": {"action_cost": 0.5}})
+                       overrides={"iterations": 7, "memory": {"action_cost": 0.5}}, algorithm="badmm")
     (case, jobs), = cases.items()
     assert case == "puck_goals/memory"
     assert [d for d, _ in jobs] == [tmp_path / "tune" / "puck_goals" / "memory" / f"seed{s}" for s in (3, 4)]
@@ -104,6 +106,22 @@ def test_suite_jobs_layer_overrides_above_the_file_defaults(tmp_path):
         assert config.task_options["file"] == str(SUITE["puck_goals"])
     plain = suite_jobs(["puck_goals"], "tune", tmp_path, ("memory",), seeds=[3])["puck_goals/memory"][0][1]
     assert plain.iterations == FILE_TASK_DEFAULTS["iterations"]
+
+
+def test_the_suite_trains_both_roles_with_mdgps_by_default_and_its_task_file_step_rule(tmp_path):
+    cases = suite_jobs(["puck_goals"], "tune", tmp_path, seeds=[3])
+    assert list(cases) == ["puck_goals/memory", "puck_goals/feedforward"]
+    for case, method in (("puck_goals/memory", "mdgps"), ("puck_goals/feedforward", "mdgps_feedforward")):
+        (run_dir, config), = cases[case]
+        assert config.method == method and run_dir == tmp_path / "tune" / "puck_goals" / method / "seed3"
+        assert config.mdgps.step_rule == FILE_TASK_DEFAULTS["mdgps"]["step_rule"] == "teacher_cost"
+        assert config.mdgps.max_step_mult == FILE_TASK_DEFAULTS["mdgps"]["max_step_mult"]
+    badmm = suite_jobs(["puck_goals"], "tune", tmp_path, seeds=[3], algorithm="badmm")
+    assert [jobs[0][1].method for jobs in badmm.values()] == ["memory", "feedforward"]
+    from memgps.experiments.config import ConfigError
+
+    with pytest.raises(ConfigError, match="algorithm must be one of badmm, mdgps; got 'ppo'"):
+        suite_jobs(["puck_goals"], "tune", tmp_path, seeds=[3], algorithm="ppo")
 
 
 @pytest.mark.parametrize("overrides, key", [({"seed": 1}, "seed"), ({"method": "trajopt"}, "method"),

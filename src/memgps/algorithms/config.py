@@ -348,14 +348,32 @@ class MDGPSConfig:
     The KL step's size and bounds are ``trajopt``'s.
 
     Attributes:
-        step_rule: how the KL step multiplier, one for all conditions,
-            adapts from the gain the previous C-step predicted and the gain
-            that followed (both averaged over the conditions): ``"laplace"``
-            compares Laplace estimates under the local models, the previous
-            policy linearization against the previous C-step's teachers
-            (predicted) and against the current policy linearization
-            (actual); ``"mc"`` starts both gains from the previous samples'
-            mean cost and takes the actual one to the current samples' mean cost.
+        step_rule: how the KL step multiplier adapts from the gain the
+            previous C-step predicted and the gain that followed:
+            ``"laplace"`` (the reference's) compares Laplace estimates under
+            the local models, the previous policy linearization against the
+            previous C-step's teachers (predicted) and against the current
+            policy linearization (actual), averaged over the conditions, one
+            multiplier for all; ``"mc"`` starts both gains from the previous
+            samples' mean cost and takes the actual one to the current
+            samples' mean cost; ``"teacher_cost"`` judges each teacher by its
+            own step, one multiplier per condition: the previous policy
+            linearization against the teacher under the previous model
+            (predicted) and under the model fitted to the teacher's own
+            samples (actual), trajectory optimization's rule. Task files use
+            ``"teacher_cost"``: under ``"laplace"`` the slot arm's multiplier
+            fell to its floor within 9-12 iterations (the policy
+            linearization's estimate under the new model is noisy) and its
+            teachers ended 2-3.5 cm from the right slot (docs/tasks/mujoco_task.md).
+        max_step_mult: a ceiling of the step multiplier in MDGPS runs
+            beside ``trajopt.max_step_mult`` (the smaller applies; the default,
+            :data:`MAX_KL_STEP`, adds none): a teacher moves at most
+            ``kl_step * max_step_mult * T`` nats from the policy's
+            linearization in one iteration. Task files use 2: with
+            ``"teacher_cost"`` and 10, teachers that had reached their goals
+            kept stepping about 300 nats from the policy and the puck's, the
+            gravity arm's and the Reacher's policies flickered (5, 4 and 8 of
+            20 tuning runs stable, against 10, 10, 10 of 10 at 2).
         ent_reg_schedule: the policy's variance penalty over the run, as
             ``badmm.ent_reg_schedule``; the reference's MDGPS trains with a
             constant 0 (the policy's variance is then the reciprocal of the
@@ -371,14 +389,17 @@ class MDGPSConfig:
         policy_prior: the linearization's GMM prior.
     """
 
-    step_rule: Literal["laplace", "mc"] = "laplace"
+    step_rule: Literal["laplace", "mc", "teacher_cost"] = "laplace"
+    max_step_mult: float = MAX_KL_STEP
     ent_reg_schedule: tuple[float, ...] = (0.0,)
     policy_averaging: float = 0.5
     policy_prior: PolicyPriorConfig = field(default_factory=PolicyPriorConfig)
 
     def __post_init__(self) -> None:
         check_finite(self)
-        check_choice(self, "step_rule", ("laplace", "mc"))
+        check_choice(self, "step_rule", ("laplace", "mc", "teacher_cost"))
+        check_positive(self, "max_step_mult")
+        check_at_most(self, "max_step_mult", MAX_KL_STEP, "as trajopt.max_step_mult")
         require(self, "policy_averaging", 0.0 <= self.policy_averaging < 1.0, "in [0, 1)")
         require(self, "ent_reg_schedule", len(self.ent_reg_schedule) > 0 and all(v >= 0 for v in self.ent_reg_schedule),
                 "a non-empty list of numbers >= 0")

@@ -24,15 +24,21 @@ fitted to the new teachers (the policy sees ``[o; h]``). One iteration:
    (``mu_p = K_t x + k_t``, ``P_t`` the teacher's precision, every sample
    weighted alike), and set its variance in closed form.
 
-**Step rule** (one multiplier for all conditions). With ``L(c | model)`` the
-Laplace estimate of controller ``c``'s expected cost under a local model,
-averaged over the conditions: the previous C-step predicted the gain
-``L(pibar_prev | prev) - L(p_prev | prev)`` and delivered
-``L(pibar_prev | prev) - L(pibar | cur)`` (``"laplace"``), or, with
-``"mc"``, ``J_prev - L(p_prev | prev)`` and ``J_prev - J`` with ``J`` the
-samples' mean cost. The multiplier becomes ``clip(r, 0.1, 5) step_mult``
-with ``r = predicted / (2 (predicted - actual))``, clipped to
-``[min_step_mult, max_step_mult]`` (:func:`~memgps.core.lqr.adapt_step_multiplier`).
+**Step rule.** With ``L(c | model)`` the Laplace estimate of controller
+``c``'s expected cost under a local model: the previous C-step predicted the
+gain ``L(pibar_prev | prev) - L(p_prev | prev)`` and delivered
+``L(pibar_prev | prev) - L(pibar | cur)`` (``"laplace"``, the reference's),
+or, with ``"mc"``, ``J_prev - L(p_prev | prev)`` and ``J_prev - J`` with
+``J`` the samples' mean cost; both average over the conditions and move one
+multiplier for all of them. ``"teacher_cost"`` judges each condition's
+teacher by its own step, as trajectory optimization does: predicted
+``L(pibar_prev | prev) - L(p_prev | prev)``, delivered
+``L(pibar_prev | prev) - L(p_prev | cur)`` (the teacher under the model
+fitted to its own samples), one multiplier per condition. The multiplier
+becomes ``clip(r, 0.1, 5) step_mult`` with ``r = predicted / (2 (predicted -
+actual))``, clipped to ``[min_step_mult, max_step_mult]``
+(:func:`~memgps.core.lqr.adapt_step_multiplier`); ``max_step_mult`` is the
+smaller of ``trajopt.max_step_mult`` and ``mdgps.max_step_mult``.
 
 Reused from :class:`~memgps.algorithms.badmm.BADMMAlgorithm` (this class is
 its subclass): the sampling, the cost and dynamics models, the policy
@@ -204,13 +210,21 @@ class MDGPSAlgorithm(BADMMAlgorithm):
         not replaced since the last iteration (a fresh condition has no
         previous step to judge by); ``sample_cost (M,)`` is the current
         samples' mean cost (``step_rule = "mc"`` only). Updates ``step_mult``
-        and returns the predicted and actual gains (None if every condition
-        is fresh)."""
+        and returns the predicted and actual gains, averaged over the kept
+        conditions (None if every condition is fresh)."""
         prev = self.previous
         kept = np.setdiff1d(np.arange(self.step_mult.shape[0]), self.fresh)
         if kept.size == 0:
             return None
+        bounds = {"min_multiplier": self.trajopt.min_step_mult,
+                  "max_multiplier": min(self.trajopt.max_step_mult, self.mdgps.max_step_mult)}
         predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers)  # the previous C-step's teachers
+        if self.mdgps.step_rule == "teacher_cost":  # per condition: each teacher judged by its own step
+            start = laplace_cost(prev.cost, prev.dynamics, prev.policy)
+            actual = laplace_cost(cost, dynamics, self.controllers)
+            updated = np.asarray(adapt_step_multiplier(start, predicted, actual, self.step_mult, **bounds), dtype=float)
+            self.step_mult[kept] = updated[kept]
+            return float(np.mean((start - predicted)[kept])), float(np.mean((start - actual)[kept]))
         if self.mdgps.step_rule == "laplace":
             start = laplace_cost(prev.cost, prev.dynamics, prev.policy)
             actual = laplace_cost(cost, dynamics, policy_lin)
@@ -219,10 +233,8 @@ class MDGPSAlgorithm(BADMMAlgorithm):
                 raise ValueError('mdgps.step_rule = "mc" needs the current samples\' mean cost (sample_cost)')
             start, actual = self.previous_sample_cost, np.asarray(sample_cost, dtype=float)
         start, predicted, actual = (float(np.mean(a[kept])) for a in (start, predicted, actual))
-        c = self.trajopt
-        self.step_mult = np.asarray(adapt_step_multiplier(start, predicted, actual, self.step_mult,
-                                                          min_multiplier=c.min_step_mult,
-                                                          max_multiplier=c.max_step_mult), dtype=float)
+        self.step_mult = np.asarray(adapt_step_multiplier(start, predicted, actual, self.step_mult, **bounds),
+                                    dtype=float)
         return start - predicted, start - actual
 
 

@@ -282,7 +282,7 @@ def cmd_methods(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from memgps.experiments.sweep import parse_seeds, run_sweep, sweep_task
+    from memgps.experiments.sweep import default_sweep_methods, parse_seeds, run_sweep, sweep_task
 
     try:
         seeds = parse_seeds(args.seeds)
@@ -295,7 +295,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out or f"runs/sweep-{label}")
     summary = run_sweep(
         task=task,
-        methods=list(dict.fromkeys(args.methods)),  # a method named twice runs once
+        methods=list(dict.fromkeys(args.methods or default_sweep_methods(task))),  # a method named twice runs once
         seeds=seeds,
         out_dir=out,
         overrides=overrides,
@@ -378,7 +378,8 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train one method on one task")
     train.add_argument("--task", default=None, help=task_help)
     train.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
-    train.add_argument("--method", choices=list(METHODS), default=None, help="default: memory")
+    train.add_argument("--method", choices=list(METHODS), default=None,
+                       help="default: the task's (memory, the paper's BADMM; mdgps for a --task-file)")
     train.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     train.add_argument("--out", help="run folder (default runs/TASK-METHOD-seedN)")
     train.add_argument(
@@ -397,7 +398,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep = sub.add_parser("sweep", help="train several methods and seeds, in parallel, and compare")
     sweep.add_argument("--task", default=None, help=task_help)
     sweep.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
-    sweep.add_argument("--methods", nargs="+", choices=list(METHODS), default=["memory", "feedforward"])
+    sweep.add_argument("--methods", nargs="+", choices=list(METHODS), default=None,
+                       help="default: the task's method and its feedforward control (memory feedforward; "
+                            "mdgps mdgps_feedforward for a --task-file)")
     sweep.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
     sweep.add_argument("--workers", type=_integer_at_least(1), default=2, help="parallel runs (local backend)")
     sweep.add_argument("--backend", choices=["local", "ray"], default="local", help="process pool or Ray")

@@ -33,6 +33,7 @@ import tomli_w
 
 from memgps.algorithms.registry import METHODS
 from memgps.algorithms.config import (
+    MAX_KL_STEP,
     BADMMConfig,
     DynamicsConfig,
     MDGPSConfig,
@@ -62,7 +63,9 @@ class RunConfig:
     Attributes:
         task: registered task name (``memgps tasks`` lists them).
         method: a registered method (:mod:`memgps.algorithms.registry`;
-            ``memgps methods`` lists them): ``"memory"`` (BADMM GPS with
+            ``memgps methods`` lists them); when none is given, the task's
+            (:attr:`memgps.tasks.registry.TaskEntry.method`: ``"memory"`` for
+            the registered tasks, ``"mdgps"`` for task files). ``"memory"`` (BADMM GPS with
             memory states, the paper's method), ``"feedforward"`` (the same
             without memory), ``"lstm"`` (the same BADMM loop training an LSTM
             policy on the physical system by backpropagation through time),
@@ -172,7 +175,7 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
         overrides: command-line values (nested dicts), highest priority.
         file: a TOML file.
     """
-    from memgps.tasks.registry import generalization_defaults, task_defaults
+    from memgps.tasks.registry import default_method, generalization_defaults, task_defaults
 
     layers: list[Mapping[str, Any]] = []
     if file is not None:
@@ -183,16 +186,17 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
     for layer in layers:
         user = merge(user, layer)
     task = user.get("task", RunConfig.task)
-    method = user.get("method", RunConfig.method)
-    for key, value in (("task", task), ("method", method)):
-        if not isinstance(value, str):
-            raise ConfigError(f"{key} must be a string (a registered {key}'s name); got {value!r}")
+    if not isinstance(task, str):
+        raise ConfigError(f"task must be a string (a registered task's name); got {task!r}")
     options = user.get("task_options")
     if options is not None and not isinstance(options, Mapping):
         raise ConfigError(f"task_options must be a table of the task's options; got {options!r}")
     if task == FILE_TASK and not (options and "file" in options):
         raise ConfigError(f"--task {FILE_TASK} needs task_options.file, a task file; use --task-file FILE")
     task_layer, options_layer = task_defaults(task, options)
+    method = user.get("method", default_method(task))
+    if not isinstance(method, str):
+        raise ConfigError(f"method must be a string (a registered method's name); got {method!r}")
     if task == FILE_TASK and isinstance(options.get("file"), str):
         check_training_table(options_layer, f"task file {options['file']!r}")
     method_layer = METHODS[method].defaults if method in METHODS else {}  # else an error below
@@ -302,6 +306,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "mdgps": to_dict(MDGPSConfig()),
     "policy.learning_rate_decay": 1.0,
     "badmm.step_measure": "cost_and_policy_kl",
+    "mdgps.max_step_mult": MAX_KL_STEP,  # no ceiling beyond trajopt.max_step_mult (the default)
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only

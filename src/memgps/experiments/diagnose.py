@@ -775,7 +775,7 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
             g.suggest(1 if not improving else 2, _horizon(task, "the teachers are still approaching at the last step"))
         _exploration(g, task)
     floor = _share_at(iterations, m, "step_mult", config.trajopt.min_step_mult, below=True)
-    ceiling = _share_at(iterations, m, "step_mult", config.trajopt.max_step_mult, below=False)
+    ceiling = _share_at(iterations, m, "step_mult", _step_ceiling(config), below=False)
     g.measurements["step_floor_share"], g.measurements["step_ceiling_share"] = floor, ceiling
     if floor is not None and floor >= STEP_FLOOR_SHARE and not improving:
         if badmm_like:
@@ -806,7 +806,7 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
                                 "more samples for the local dynamics", integer=True))
     if ceiling is not None and ceiling >= STEP_CEILING_SHARE and improving:
         g.add("step_size", f"they improve at the largest KL step allowed (multiplier at its ceiling "
-              f"{config.trajopt.max_step_mult:g}): larger steps or more iterations")
+              f"{_step_ceiling(config):g}): larger steps or more iterations")
         g.suggest(1, _times("trajopt.kl_step", config.trajopt.kl_step, 5, "larger teacher steps"))
         g.suggest(2, _times("iterations", config.iterations, 2, "the teachers were still improving", integer=True))
     if not any(c in g.causes for c in ("torque_limits", "still_approaching", "step_size")) and improving:
@@ -820,6 +820,16 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
         g.suggest(2, _raise_to("trajopt.kl_step", config.trajopt.kl_step, KL_STEP_TRY, "larger teacher steps"))
         if badmm_like:
             checks.append(f"do the teachers alone reach it? {_command(config, source, 'trajopt')}")
+
+
+def _step_ceiling(config) -> float:
+    """The largest step multiplier of the run: ``trajopt.max_step_mult``, and
+    for mirror-descent GPS also ``mdgps.max_step_mult`` (the smaller applies)."""
+    from memgps.algorithms.registry import MDGPS, METHODS
+
+    if METHODS[config.method].algorithm == MDGPS:
+        return min(config.trajopt.max_step_mult, config.mdgps.max_step_mult)
+    return config.trajopt.max_step_mult
 
 
 def _mirror_descent_method(name: str) -> str | None:

@@ -298,6 +298,19 @@ def sweep_task(task: str | None, overrides: Mapping[str, Any] | None, config_fil
     return resolve(dict(overrides or {}), config_file).task
 
 
+def default_sweep_methods(task: str) -> list[str]:
+    """The methods a sweep of ``task`` runs when none are named: the task's
+    method (:func:`memgps.tasks.registry.default_method`) and its feedforward
+    control (the same algorithm and network without memory states,
+    :data:`memgps.experiments.robustness.ALGORITHMS`)."""
+    from memgps.experiments.robustness import ALGORITHMS
+    from memgps.tasks.registry import default_method
+
+    method = default_method(task)
+    controls = {roles["memory"]: roles["feedforward"] for roles in ALGORITHMS.values()}
+    return [method, controls[method]] if method in controls else [method]
+
+
 def run_sweep(
     *,
     task: str | None,

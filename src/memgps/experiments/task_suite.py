@@ -4,7 +4,8 @@ tasks nobody tuned them for?
 Every file of :data:`SUITE` is a memory task (a cue at the first step only,
 3-4 conditions) on its own model, without a ``[training]`` table, so it
 trains with :data:`memgps.tasks.registry.FILE_TASK_DEFAULTS`. A *case* is a
-file and a method: ``memory`` must be stable on all conditions (every
+file and a role, trained by one algorithm (:data:`ALGORITHM`, mirror-descent
+GPS by default): ``memory`` must be stable on all conditions (every
 condition succeeds at each of the last 3 iterations, as in
 :mod:`memgps.experiments.robustness`), and ``feedforward``, the control,
 must fail a condition on every seed (else the task does not need memory).
@@ -21,7 +22,7 @@ from typing import Any
 
 from memgps.errors import ConfigError
 from memgps.experiments.config import resolve
-from memgps.experiments.robustness import case_summary, run_layer
+from memgps.experiments.robustness import ALGORITHMS, case_summary, run_layer
 from memgps.experiments.sweep import run_jobs
 
 EXAMPLES = Path(__file__).resolve().parents[3] / "examples"
@@ -39,6 +40,14 @@ CHECKING = {
 """Files kept for checking only: never trained while settings were chosen."""
 SPLITS = {"eval": range(100, 105), "tune": range(0, 5)}
 METHODS = ("memory", "feedforward")
+"""The two roles of a case: the memory policy, and the feedforward control."""
+ALGORITHM = "mdgps"
+"""The algorithm the suite trains by default (a key of
+:data:`memgps.experiments.robustness.ALGORITHMS`): mirror-descent GPS, the
+task files' recommended method (``--method mdgps``; its task-file defaults
+are :data:`memgps.tasks.registry.FILE_TASK_DEFAULTS`' ``mdgps`` table).
+``"badmm"`` trains the paper's BADMM (``--method memory`` and
+``feedforward``)."""
 MEMORY_BAR = 0.8
 """Issue 25: memory stable on all conditions on at least 4 of 5 seeds."""
 
@@ -58,9 +67,12 @@ SUITE_KEYS = ("task", "method", "seed")
 
 
 def suite_jobs(names=None, split: str = "eval", runs_dir: str | Path = "runs/task_suite", methods=METHODS,
-               seeds=None, overrides: Mapping[str, Any] | None = None) -> dict[str, list]:
-    """``{"FILE/METHOD": [(run folder, resolved config), ...]}``, one job per
-    seed of ``split`` (``seeds`` overrides the split's). ``overrides`` are
+               seeds=None, overrides: Mapping[str, Any] | None = None,
+               algorithm: str = ALGORITHM) -> dict[str, list]:
+    """``{"FILE/ROLE": [(run folder, resolved config), ...]}``, one job per
+    seed of ``split`` (``seeds`` overrides the split's); ``methods`` are roles
+    of :data:`METHODS`, run as ``algorithm``'s methods (run folders
+    ``RUNS/SPLIT/FILE/METHOD/seedN`` name the method run). ``overrides`` are
     settings for every run, layered above the task-file defaults (the
     benchmark's ``--set``; :func:`~memgps.experiments.robustness.run_layer`);
     their ``task_options`` merge with the suite's ``file``. Raises
@@ -69,6 +81,8 @@ def suite_jobs(names=None, split: str = "eval", runs_dir: str | Path = "runs/tas
     :func:`~memgps.experiments.config.resolve`, for an unknown setting."""
     if split not in SPLITS:
         raise ConfigError(f"split must be one of {', '.join(SPLITS)}; got {split!r}")
+    if algorithm not in ALGORITHMS:
+        raise ConfigError(f"algorithm must be one of {', '.join(ALGORITHMS)}; got {algorithm!r}")
     overrides = dict(overrides or {})
     taken = [key for key in SUITE_KEYS if key in overrides]
     taken += ["task_options.file"] if "file" in overrides.get("task_options", {}) else []
@@ -77,8 +91,9 @@ def suite_jobs(names=None, split: str = "eval", runs_dir: str | Path = "runs/tas
     seeds = list(SPLITS[split] if seeds is None else seeds)
     cases = {}
     for name, path in suite_files(names).items():
-        for method in methods:
-            cases[f"{name}/{method}"] = [
+        for role in methods:
+            method = ALGORITHMS[algorithm][role]
+            cases[f"{name}/{role}"] = [
                 (Path(runs_dir) / split / name / method / f"seed{seed}",
                  resolve(run_layer(overrides, "mujoco", method, seed, {"file": str(path)})))
                 for seed in seeds
@@ -98,9 +113,10 @@ def train_suite(cases: dict[str, list], workers: int = 2, backend: str = "local"
 
 def run_task_suite(names=None, split: str = "eval", runs_dir: str | Path = "runs/task_suite", methods=METHODS,
                    workers: int = 2, backend: str = "local", progress: bool = True, seeds=None,
-                   overrides: Mapping[str, Any] | None = None) -> dict[str, dict]:
+                   overrides: Mapping[str, Any] | None = None, algorithm: str = ALGORITHM) -> dict[str, dict]:
     """:func:`suite_jobs`, trained and summarized by :func:`train_suite`."""
-    return train_suite(suite_jobs(names, split, runs_dir, methods, seeds, overrides), workers, backend, progress)
+    return train_suite(suite_jobs(names, split, runs_dir, methods, seeds, overrides, algorithm), workers, backend,
+                       progress)
 
 
 def verdict(case: str, summary: dict) -> bool:
@@ -117,8 +133,11 @@ SECTION_END = "<!-- task-suite:end -->"
 def render_markdown(report: dict) -> str:
     """The summary table and per-run success counts of a report."""
     settings = f"settings beyond the defaults: `{report['settings']}`; " if report.get("settings") else ""
+    algorithm = report.get("algorithm", "badmm")  # reports before the algorithm was recorded ran BADMM
+    methods = ", ".join(f"{role} `{method}`" for role, method in ALGORITHMS[algorithm].items())
     lines = [
-        f"Split `{report['split']}` (seeds {report['seeds']}); every file without a `[training]` table; "
+        f"Split `{report['split']}` (seeds {report['seeds']}); {algorithm.upper()} ({methods}); "
+        f"every file without a `[training]` table; "
         f"{settings}{report.get('machine', '')}.",
         "",
         "| task file | method | runs | all conditions at the last iteration | stable (last 3) | bar | | wall s median |",

@@ -71,6 +71,9 @@ class TaskEntry:
             and a policy). Fresh draws helped nav2d, whose teachers converge
             in a few iterations, and hurt the arm tasks and the Reacher file,
             whose teachers need many (docs/generalization.md): 0 unless measured.
+        method: the method a run of this task trains when none is given
+            (``--method``): ``"memory"``, the paper's BADMM, for the paper's
+            tasks; ``"mdgps"`` for task files (:data:`FILE_TASK_DEFAULTS`).
     """
 
     name: str
@@ -85,6 +88,7 @@ class TaskEntry:
     reproduce: bool = True
     generalization: Mapping[str, Any] = field(default_factory=dict)
     fresh_share: float = 0.0
+    method: str = "memory"
 
     def read_options(self, options: Mapping[str, Any] | None = None):
         """``options`` as the task's options dataclass (errors name ``task_options.KEY``)."""
@@ -124,6 +128,11 @@ def task_defaults(name: str, task_options: Mapping[str, Any] | None = None) -> t
     entry = get_task_entry(name)
     extra = {} if entry.options_defaults is None else _load(entry.options_defaults)(dict(task_options or {}))
     return dict(entry.defaults), extra
+
+
+def default_method(name: str) -> str:
+    """The method task ``name`` trains when none is given (:attr:`TaskEntry.method`)."""
+    return get_task_entry(name).method
 
 
 def generalization_defaults(name: str) -> tuple[dict[str, Any], float]:
@@ -219,6 +228,7 @@ FILE_TASK_DEFAULTS = {
     "memory": {"dim": 4, "action_cost": 0.1, "initial_action_var": 0.01},
     "badmm": {"max_policy_weight": 0.1, "step_measure": "cost"},
     "policy": {"hidden_sizes": [40, 40], "learning_rate_decay": 0.1},
+    "mdgps": {"step_rule": "teacher_cost", "max_step_mult": 2.0},
 }
 """The settings of every task file without a ``[training]`` table: one set,
 chosen on the tuning seeds 0-4 of five task files on five models (a 7-joint
@@ -348,6 +358,7 @@ for _entry in (
         description="a MuJoCo memory task declared in a TOML file (memgps train --task-file FILE)",
         reproduce=False,
         defaults=FILE_TASK_DEFAULTS,
+        method="mdgps",
         options_defaults="memgps.tasks.task_file:training_defaults",
         distribution="memgps.tasks.task_file:distribution",
     ),
