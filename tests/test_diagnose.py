@@ -382,3 +382,10 @@ def test_the_step_ceiling_of_an_mdgps_run_is_the_smaller_of_its_two():
     assert _step_ceiling(resolve({"task": "nav2d", "method": "mdgps", "mdgps": {"max_step_mult": 2.0}})) == 2.0
     assert _step_ceiling(resolve({"task": "nav2d", "method": "mdgps"})) == 10.0  # trajopt's
     assert _step_ceiling(resolve({"task": "nav2d", "method": "memory", "mdgps": {"max_step_mult": 2.0}})) == 10.0
+
+
+def test_a_feedforward_run_gets_the_memory_method_of_its_own_algorithm_proposed():
+    from memgps.experiments.diagnose import _with_memory
+
+    assert _with_memory("feedforward") == "memory" and _with_memory("mdgps_feedforward") == "mdgps"
+    assert _with_memory("lstm") == "memory"  # BADMM's

@@ -71,21 +71,22 @@ def test_verdicts():
 
 NOT_MET_RELIABLY = pytest.mark.xfail(
     strict=False,
-    reason="issue 25's bar is not met reliably (docs/results.md): memory stable per file at 0.75-0.95 over four "
-           "evaluations of these defaults; seeds 100-104 miss it on two machines (the slot arm 3 of 5 on both, the "
-           "Pusher 3 of 5 on the second), round 6's seeds 125-129 meet it on the first and miss it on the second "
-           "(the Reacher 3 of 5). The runs' course depends on the CPU's round-off, so which seeds pass does too")
+    reason="issue 25's bar is not met reliably (docs/results.md): with mirror-descent GPS, the task files' method, "
+           "memory is stable per file on 8-10 of the 10 evaluation seeds run on the second machine; seeds 100-104 "
+           "meet it there (29 of 30), round 7's seeds 130-134 miss it (the gravity arm 3 of 5: late flickers). The "
+           "runs' course depends on the CPU's round-off, so which seeds pass does too")
 
 
 @pytest.mark.slow
 @NOT_MET_RELIABLY
 @pytest.mark.parametrize("seeds", [pytest.param(range(100, 105), id="seeds100-104"),
-                                   pytest.param(range(125, 130), id="round6-seeds125-129")])
+                                   pytest.param(range(130, 135), id="round7-seeds130-134")])
 def test_task_suite_meets_issue_25s_bar(seeds, tmp_path):
-    """Every suite file, without a [training] table: memory stable on at
-    least 4 of 5 seeds, feedforward failing a condition on each: on the
-    evaluation seeds of round 6, and on the issue's seeds 100-104 (spent on
-    round 1, re-run with today's defaults)."""
+    """Every suite file, without a [training] table, trained by the task
+    files' method (mirror-descent GPS): memory stable on at least 4 of 5
+    seeds, feedforward failing a condition on each: on the evaluation seeds
+    of round 7, and on the issue's seeds 100-104 (spent on round 1, re-run
+    with today's defaults)."""
     cases = run_task_suite(list(SUITE), "eval", tmp_path, progress=False, seeds=seeds)
     failed = {case: summary["stable_rate"] for case, summary in cases.items() if not verdict(case, summary)}
     assert not failed, failed

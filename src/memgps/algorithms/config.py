@@ -373,7 +373,7 @@ class MDGPSConfig:
             ``"teacher_cost"`` and 10, teachers that had reached their goals
             kept stepping about 300 nats from the policy and the puck's, the
             gravity arm's and the Reacher's policies flickered (5, 4 and 8 of
-            20 tuning runs stable, against 10, 10, 10 of 10 at 2).
+            20 tuning runs stable, against 20, 19 and 18 at 2).
         ent_reg_schedule: the policy's variance penalty over the run, as
             ``badmm.ent_reg_schedule``; the reference's MDGPS trains with a
             constant 0 (the policy's variance is then the reciprocal of the

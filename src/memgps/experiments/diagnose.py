@@ -606,7 +606,7 @@ def _diagnose(run_dir: str, config, source: str | None, results: dict, task, lay
             g.findings.append(f"teachers: reach the goal ({teacher_distance[m]:.4g})")
         if kind == "memory_needed" and no_memory:
             g.add("no_memory", "policy: it has no memory, and the task needs it")
-            g.suggest(0, Suggestion("method", "memory", config.method, "a policy with memory states"))
+            g.suggest(0, Suggestion("method", _with_memory(config.method), config.method, "a policy with memory states"))
         if reaches is not False and has_policy:  # (a policy cannot be expected to do better than its teachers)
             _policy_causes(g, m, diagnostics, config, distance[m], thresholds[m], stalled)
             if layout.memory_dim and policy_memory is not None:
@@ -830,6 +830,17 @@ def _step_ceiling(config) -> float:
     if METHODS[config.method].algorithm == MDGPS:
         return min(config.trajopt.max_step_mult, config.mdgps.max_step_mult)
     return config.trajopt.max_step_mult
+
+
+def _with_memory(name: str) -> str:
+    """The method training an MLP with memory states by the same algorithm as
+    method ``name`` (``feedforward`` -> ``memory``, ``mdgps_feedforward`` ->
+    ``mdgps``); ``memory`` if that algorithm has none."""
+    from memgps.algorithms.registry import METHODS
+
+    algorithm = METHODS[name].algorithm
+    return next((m.name for m in METHODS.values() if m.algorithm == algorithm and m.policy == "mlp" and m.memory),
+                "memory")
 
 
 def _mirror_descent_method(name: str) -> str | None:

@@ -236,6 +236,15 @@ Pusher arm, a puck on two slides, a 3-link arm through slots in a wall, a
 2-link arm under gravity, the Reacher; docs/tasks/mujoco_task.md, "Settings
 that transfer"), none tuned for one file. Against the library defaults:
 
+* the method: a task file trains mirror-descent GPS when no ``--method`` is
+  given (:attr:`TaskEntry.method`), with ``mdgps.step_rule``
+  ``"teacher_cost"`` and ``mdgps.max_step_mult`` 2 (see
+  :class:`~memgps.algorithms.config.MDGPSConfig`): on tuning seeds 30-69 of
+  the five files 189 of 200 runs stable, against 183 with BADMM; the Pusher
+  40 of 40, against 33, whose BADMM teachers were held short of a goal by
+  the pull toward the policy. The BADMM settings below are for ``--method
+  memory``.
+
 * ``badmm.step_measure`` ``"cost"`` (``"cost_and_policy_kl"``) and
   ``trajopt.min_step_mult`` 0.1 (0.01): the reference's step rule judges a
   teacher's step on its cost *plus* its KL to a policy that changes in every
