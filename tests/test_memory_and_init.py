@@ -180,3 +180,32 @@ def test_imports_flow_down_the_layers():
                 if rel.as_posix() == "experiments/plots.py" and name == "memgps.experiments.runner":
                     bad.append(f"{rel} imports {name}")
     assert not bad, bad
+
+
+def test_condition_codes_are_centred_and_equally_far_apart():
+    from memgps.core.memory import condition_codes
+
+    codes = condition_codes(3, 4, 2.0)
+    assert codes.shape == (3, 4)
+    np.testing.assert_allclose(codes.mean(axis=0), 0.0, atol=1e-12)
+    gaps = [np.linalg.norm(codes[a] - codes[b]) for a in range(3) for b in range(a + 1, 3)]
+    np.testing.assert_allclose(gaps, 2.0 * np.sqrt(2.0))
+    assert np.all(condition_codes(6, 4, 1.0)[4:] == 0.0)  # beyond dH: no code of their own
+    assert np.all(condition_codes(3, 4, 0.0) == 0.0)
+
+
+def test_initial_teachers_write_their_codes_at_step_zero_only():
+    from memgps.algorithms.local_models import initial_teachers, layout_for
+    from memgps.core.memory import condition_codes
+    from memgps.tasks.registry import build_task
+
+    task = build_task("nav2d")
+    layout = layout_for(task, 4)
+    plain = initial_teachers(task, layout, 0.01)
+    coded = initial_teachers(task, layout, 0.01, initial_codes=2.0)
+    dU = layout.action_dim
+    np.testing.assert_array_equal(coded.k[:, 0, dU:], condition_codes(task.num_conditions, 4, 2.0))
+    np.testing.assert_array_equal(coded.k[:, 1:], plain.k[:, 1:])
+    np.testing.assert_array_equal(coded.k[:, 0, :dU], plain.k[:, 0, :dU])
+    for name in ("K", "covar", "precision"):
+        np.testing.assert_array_equal(getattr(coded, name), getattr(plain, name))

@@ -157,16 +157,23 @@ class MemoryConfig:
         noise_var: ``sigma^2`` of the memory dynamics ``h' = h + a + N(0, sigma^2 I)``
             (the paper: 1e-6), in the samples and in the teachers' model; at
             most 1e6, as ``initial_action_var``.
+        initial_codes: 0, or the scale of a distinct memory code each
+            condition's initial teacher writes at step 0, where the cue is
+            seen (:func:`memgps.core.memory.condition_codes`: centred unit
+            vectors, ``initial_codes * sqrt(2)`` apart), so that the
+            conditions' memories start apart instead of at one point; the
+            teachers are free to change them. 0 (none) is the paper's start.
     """
 
     dim: int = 4
     action_cost: float = 1e-3
     initial_action_var: float = 0.1
     noise_var: float = 1e-6
+    initial_codes: float = 0.0
 
     def __post_init__(self) -> None:
         check_finite(self)
-        check_non_negative(self, "dim", "action_cost")
+        check_non_negative(self, "dim", "action_cost", "initial_codes")
         check_positive(self, "initial_action_var", "noise_var")
         check_at_most(self, "initial_action_var", MAX_VARIANCE, "a variance")
         check_at_most(self, "noise_var", MAX_VARIANCE, "a variance")

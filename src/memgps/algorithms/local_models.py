@@ -22,7 +22,9 @@ from memgps.core.lqr import (
     forward_pass,
     solve_kl_constrained,
 )
-from memgps.core.memory import MEMORY_NOISE, MemoryLayout, augment_cost, augment_dynamics, pad_controller
+from memgps.core.memory import (
+    MEMORY_NOISE, MemoryLayout, augment_cost, augment_dynamics, condition_codes, pad_controller,
+)
 from memgps.sampling import SampleBatch, sample_teachers
 from memgps.tasks.base import Task
 
@@ -194,13 +196,21 @@ def layout_for(task: Task, memory_dim: int, memory_noise: float = MEMORY_NOISE) 
     return MemoryLayout(task.state_dim, task.obs_dim, task.action_dim, memory_dim, memory_noise)
 
 
-def initial_teachers(task: Task, layout: MemoryLayout, memory_action_var: float) -> LinearGaussianController:
+def initial_teachers(task: Task, layout: MemoryLayout, memory_action_var: float,
+                     initial_codes: float = 0.0) -> LinearGaussianController:
     """Each condition's initial physical teacher (``task.initial_controller``),
     padded to the augmented system with memory writes of variance
-    ``memory_action_var``; ``(M, ...)``."""
-    return LinearGaussianController.stack(
+    ``memory_action_var``; ``(M, ...)``. With ``initial_codes > 0`` each
+    condition's teacher writes its own code at step 0, where the cue is seen
+    (:func:`~memgps.core.memory.condition_codes`, ``memory.initial_codes``)."""
+    teachers = LinearGaussianController.stack(
         [pad_controller(task.initial_controller(m), layout, memory_action_var) for m in range(task.num_conditions)]
     )
+    if layout.memory_dim == 0 or initial_codes == 0.0:
+        return teachers
+    k = teachers.k.copy()
+    k[:, 0, layout.action_dim:] += condition_codes(task.num_conditions, layout.memory_dim, initial_codes)
+    return LinearGaussianController(teachers.K, k, teachers.covar, teachers.chol, teachers.precision)
 
 
 def teacher_samples(task: Task, controllers: LinearGaussianController, layout: MemoryLayout, sampling,

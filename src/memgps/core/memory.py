@@ -158,6 +158,18 @@ def augment_dynamics(
     return LinearGaussianDynamics(Fm, fv, covar, x0_mean, x0_covar)
 
 
+def condition_codes(num_conditions: int, memory_dim: int, scale: float) -> np.ndarray:
+    """Distinct memory codes ``(M, dH)``, one per condition: the first
+    ``min(M, dH)`` conditions get ``scale`` times the unit vectors ``e_m``
+    centred on their mean (pairwise ``scale * sqrt(2)`` apart, mean zero);
+    conditions beyond ``dH`` get zeros. ``scale = 0`` gives zeros."""
+    codes = np.zeros((num_conditions, memory_dim))
+    n = min(num_conditions, memory_dim)
+    codes[np.arange(n), np.arange(n)] = 1.0
+    codes[:n] -= codes[:n].mean(axis=0)
+    return scale * codes
+
+
 def pad_controller(
     controller: LinearGaussianController, layout: MemoryLayout, memory_action_var: float
 ) -> LinearGaussianController:

@@ -225,7 +225,7 @@ teachers' write noise stays near its initial level for the whole run, and at
 FILE_TASK_DEFAULTS = {
     "iterations": 45,
     "trajopt": {"kl_step": 1.0, "min_step_mult": 0.1},
-    "memory": {"dim": 4, "action_cost": 0.1, "initial_action_var": 0.01},
+    "memory": {"dim": 4, "action_cost": 0.1, "initial_action_var": 0.01, "initial_codes": 2.0},
     "badmm": {"max_policy_weight": 0.1, "step_measure": "cost"},
     "policy": {"hidden_sizes": [40, 40], "learning_rate_decay": 0.1},
     "mdgps": {"step_rule": "teacher_cost", "max_step_mult": 2.0},
@@ -244,6 +244,14 @@ that transfer"), none tuned for one file. Against the library defaults:
   40 of 40, against 33, whose BADMM teachers were held short of a goal by
   the pull toward the policy. The BADMM settings below are for ``--method
   memory``.
+* ``memory.initial_codes`` 2 (0): each condition's initial teacher writes
+  its own code at step 0, so that the conditions' memories start apart.
+  The late losses left under MDGPS were policies whose memory of one
+  condition tipped into a neighbour's code (0.07 of the memory's size
+  apart on a BADMM run): with the codes 196 of 200 tuning runs stable
+  (seeds 30-69), against 189. Under BADMM (``--method memory``) the codes
+  turned its late losses into teachers stopping short (seeds 50-69: Pusher
+  11, slots 18 of 20, against 15 and 16).
 
 * ``badmm.step_measure`` ``"cost"`` (``"cost_and_policy_kl"``) and
   ``trajopt.min_step_mult`` 0.1 (0.01): the reference's step rule judges a
