@@ -71,21 +71,21 @@ def test_verdicts():
 
 NOT_MET_RELIABLY = pytest.mark.xfail(
     strict=False,
-    reason="issue 25's bar is not met reliably (docs/results.md): with mirror-descent GPS, the task files' method, "
-           "memory is stable per file on 8-10 of the 10 evaluation seeds run on the second machine; seeds 100-104 "
-           "meet it there (29 of 30), round 7's seeds 130-134 miss it (the gravity arm 3 of 5: late flickers). The "
-           "runs' course depends on the CPU's round-off, so which seeds pass does too")
+    reason="issue 25's bar is not met reliably (docs/results.md): with the task files' defaults (mirror-descent "
+           "GPS, initial memory codes) memory is stable on 58 of the 60 evaluation runs on the second machine; round "
+           "8's seeds 135-139 meet it (30 of 30), the issue's seeds 100-104 miss it (the Reacher 3 of 5: two flickers "
+           "in the last three iterations). The runs' course depends on the CPU's round-off, so which seeds pass does too")
 
 
 @pytest.mark.slow
 @NOT_MET_RELIABLY
 @pytest.mark.parametrize("seeds", [pytest.param(range(100, 105), id="seeds100-104"),
-                                   pytest.param(range(130, 135), id="round7-seeds130-134")])
+                                   pytest.param(range(135, 140), id="round8-seeds135-139")])
 def test_task_suite_meets_issue_25s_bar(seeds, tmp_path):
     """Every suite file, without a [training] table, trained by the task
     files' method (mirror-descent GPS): memory stable on at least 4 of 5
     seeds, feedforward failing a condition on each: on the evaluation seeds
-    of round 7, and on the issue's seeds 100-104 (spent on round 1, re-run
+    of round 8, and on the issue's seeds 100-104 (spent on round 1, re-run
     with today's defaults)."""
     cases = run_task_suite(list(SUITE), "eval", tmp_path, progress=False, seeds=seeds)
     failed = {case: summary["stable_rate"] for case, summary in cases.items() if not verdict(case, summary)}
