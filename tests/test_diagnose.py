@@ -224,9 +224,10 @@ def test_a_policy_without_memory_on_a_memory_task(tmp_path):
 
 
 def test_the_policy_findings_are_the_runs_own_diagnostics(tmp_path):
-    """A short memory run: what a failing condition's findings quote is what
-    results.json recorded, and the memory of a condition is compared with the others'."""
-    run, _ = train(tmp_path, puck_file(tmp_path, "cue"), "memory", 3)
+    """A short run of the task files' method (mirror-descent GPS with
+    memory): what a failing condition's findings quote is what results.json
+    recorded, and the memory of a condition is compared with the others'."""
+    run, _ = train(tmp_path, puck_file(tmp_path, "cue"), "mdgps", 3)
     report = diagnose(run)
     last = json.loads((run / "results.json").read_text())["iterations"][-1]["diagnostics"]
     assert report.memory.startswith(("the conditions' memories separate", "some conditions' memories merge"))
