@@ -258,7 +258,7 @@ def test_diagnose_a_full_run_of_each_suite_task(task_file, tmp_path):
     out = tmp_path / "run"
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        assert cli_main(["train", "--task-file", str(task_file), "--method", "memory", "--seed", "0",
+        assert cli_main(["train", "--task-file", str(task_file), "--seed", "0",  # the task files' method
                          "--out", str(out), "--no-plots", "--no-progress"]) == 0
     report = diagnose(out)
     assert report.task_kind == "memory_needed"
