@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 from memgps.errors import ConfigError
-from memgps.experiments.robustness import benchmark_report, write_results_section
+from memgps.experiments.robustness import ALGORITHMS, benchmark_report, write_results_section
 from memgps.experiments.task_suite import (
     ALGORITHM, CHECKING, METHODS, SECTION_BEGIN, SECTION_END, SPLITS, SUITE, render_markdown, suite_jobs, train_suite, verdict,
 )
@@ -50,7 +50,7 @@ def main() -> None:
     parser.add_argument("--markdown", help="write the report into the generated block of this file (docs/results.md)")
     parser.add_argument("--tasks", nargs="+", choices=[*SUITE, *CHECKING], default=None)
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
-    parser.add_argument("--algorithm", choices=["mdgps", "badmm"], default=ALGORITHM,
+    parser.add_argument("--algorithm", choices=sorted(ALGORITHMS), default=ALGORITHM,
                         help=f"what trains the two roles (default {ALGORITHM})")
     parser.add_argument("--split", choices=sorted(SPLITS), default="eval")
     parser.add_argument("--seeds", help="override the split's seeds, e.g. 105-109 (memgps sweep syntax)")

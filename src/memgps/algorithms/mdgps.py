@@ -216,26 +216,31 @@ class MDGPSAlgorithm(BADMMAlgorithm):
         kept = np.setdiff1d(np.arange(self.step_mult.shape[0]), self.fresh)
         if kept.size == 0:
             return None
-        bounds = {"min_multiplier": self.trajopt.min_step_mult,
-                  "max_multiplier": min(self.trajopt.max_step_mult, self.mdgps.max_step_mult)}
+        rule = self.mdgps.step_rule
         predicted = laplace_cost(prev.cost, prev.dynamics, self.controllers)  # the previous C-step's teachers
-        if self.mdgps.step_rule == "teacher_cost":  # per condition: each teacher judged by its own step
-            start = laplace_cost(prev.cost, prev.dynamics, prev.policy)
-            actual = laplace_cost(cost, dynamics, self.controllers)
-            updated = np.asarray(adapt_step_multiplier(start, predicted, actual, self.step_mult, **bounds), dtype=float)
-            self.step_mult[kept] = updated[kept]
-            return float(np.mean((start - predicted)[kept])), float(np.mean((start - actual)[kept]))
-        if self.mdgps.step_rule == "laplace":
-            start = laplace_cost(prev.cost, prev.dynamics, prev.policy)
-            actual = laplace_cost(cost, dynamics, policy_lin)
-        else:
+        if rule == "mc":
             if sample_cost is None:
                 raise ValueError('mdgps.step_rule = "mc" needs the current samples\' mean cost (sample_cost)')
             start, actual = self.previous_sample_cost, np.asarray(sample_cost, dtype=float)
-        start, predicted, actual = (float(np.mean(a[kept])) for a in (start, predicted, actual))
-        self.step_mult = np.asarray(adapt_step_multiplier(start, predicted, actual, self.step_mult, **bounds),
+        else:  # both start from the previous policy linearization
+            start = laplace_cost(prev.cost, prev.dynamics, prev.policy)
+            judged = self.controllers if rule == "teacher_cost" else policy_lin
+            actual = laplace_cost(cost, dynamics, judged)
+        if rule != "teacher_cost":  # one multiplier for all conditions, from the gains averaged over them
+            start, predicted, actual = (np.full(self.step_mult.shape, np.mean(a[kept]))
+                                        for a in (start, predicted, actual))
+        # Replaced conditions get a number too; the caller starts them afresh.
+        self.step_mult = np.asarray(adapt_step_multiplier(start, predicted, actual, self.step_mult,
+                                                          min_multiplier=self.trajopt.min_step_mult,
+                                                          max_multiplier=step_ceiling(self.trajopt, self.mdgps)),
                                     dtype=float)
-        return start - predicted, start - actual
+        return float(np.mean((start - predicted)[kept])), float(np.mean((start - actual)[kept]))
+
+
+def step_ceiling(trajopt: TrajOptConfig, mdgps: MDGPSConfig) -> float:
+    """The largest KL step multiplier of an MDGPS run: the smaller of
+    ``trajopt.max_step_mult`` and ``mdgps.max_step_mult``."""
+    return min(trajopt.max_step_mult, mdgps.max_step_mult)
 
 
 def total_sample_costs(physical_costs: np.ndarray, samples: SampleBatch, memory_action_cost: float) -> np.ndarray:

@@ -119,6 +119,19 @@ def get_method(name: str) -> Method:
     return METHODS[name]
 
 
+def counterpart(name: str, *, algorithm: str | None = None, policy: str | None = None,
+                memory: bool | None = None) -> str | None:
+    """The registered method like method ``name`` but trained by
+    ``algorithm``, training ``policy``, with or without ``memory`` (each
+    defaulting to ``name``'s own), or None if none is registered:
+    ``counterpart("memory", memory=False)`` is ``"feedforward"``,
+    ``counterpart("memory", algorithm=MDGPS)`` is ``"mdgps"``."""
+    method = get_method(name)
+    want = (method.algorithm if algorithm is None else algorithm, method.policy if policy is None else policy,
+            method.memory if memory is None else memory)
+    return next((m.name for m in METHODS.values() if (m.algorithm, m.policy, m.memory) == want), None)
+
+
 BADMM = "memgps.algorithms.badmm:BADMMAlgorithm"
 MDGPS = "memgps.algorithms.mdgps:MDGPSAlgorithm"
 MDGPS_DEFAULTS: dict[str, Any] = {

@@ -823,12 +823,13 @@ def _teacher_causes(g: _Condition, m: int, task, config, teacher, td: float, thr
 
 
 def _step_ceiling(config) -> float:
-    """The largest step multiplier of the run: ``trajopt.max_step_mult``, and
-    for mirror-descent GPS also ``mdgps.max_step_mult`` (the smaller applies)."""
+    """The largest step multiplier of the run (:func:`memgps.algorithms.mdgps.step_ceiling`
+    for mirror-descent GPS, ``trajopt.max_step_mult`` otherwise)."""
+    from memgps.algorithms.mdgps import step_ceiling
     from memgps.algorithms.registry import MDGPS, METHODS
 
     if METHODS[config.method].algorithm == MDGPS:
-        return min(config.trajopt.max_step_mult, config.mdgps.max_step_mult)
+        return step_ceiling(config.trajopt, config.mdgps)
     return config.trajopt.max_step_mult
 
 
@@ -836,23 +837,17 @@ def _with_memory(name: str) -> str:
     """The method training an MLP with memory states by the same algorithm as
     method ``name`` (``feedforward`` -> ``memory``, ``mdgps_feedforward`` ->
     ``mdgps``); ``memory`` if that algorithm has none."""
-    from memgps.algorithms.registry import METHODS
+    from memgps.algorithms.registry import counterpart
 
-    algorithm = METHODS[name].algorithm
-    return next((m.name for m in METHODS.values() if m.algorithm == algorithm and m.policy == "mlp" and m.memory),
-                "memory")
+    return counterpart(name, policy="mlp", memory=True) or "memory"
 
 
 def _mirror_descent_method(name: str) -> str | None:
     """The registered MDGPS method training the same policy as BADMM method
     ``name`` (``memory`` -> ``mdgps``), or None (none, or not a BADMM method)."""
-    from memgps.algorithms.registry import BADMM, MDGPS, METHODS
+    from memgps.algorithms.registry import BADMM, MDGPS, METHODS, counterpart
 
-    method = METHODS[name]
-    if method.algorithm != BADMM:
-        return None
-    return next((m.name for m in METHODS.values()
-                 if m.algorithm == MDGPS and m.policy == method.policy and m.memory == method.memory), None)
+    return counterpart(name, algorithm=MDGPS) if METHODS[name].algorithm == BADMM else None
 
 
 def _saturation(task, U: np.ndarray) -> float | None:

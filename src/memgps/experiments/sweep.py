@@ -301,14 +301,14 @@ def sweep_task(task: str | None, overrides: Mapping[str, Any] | None, config_fil
 def default_sweep_methods(task: str) -> list[str]:
     """The methods a sweep of ``task`` runs when none are named: the task's
     method (:func:`memgps.tasks.registry.default_method`) and its feedforward
-    control (the same algorithm and network without memory states,
-    :data:`memgps.experiments.robustness.ALGORITHMS`)."""
-    from memgps.experiments.robustness import ALGORITHMS
+    control, the same algorithm and network without memory states (if one
+    is registered)."""
+    from memgps.algorithms.registry import counterpart
     from memgps.tasks.registry import default_method
 
     method = default_method(task)
-    controls = {roles["memory"]: roles["feedforward"] for roles in ALGORITHMS.values()}
-    return [method, controls[method]] if method in controls else [method]
+    control = counterpart(method, memory=False)
+    return [method] if control is None or control == method else [method, control]
 
 
 def run_sweep(

@@ -104,7 +104,7 @@ def suite_jobs(names=None, split: str = "eval", runs_dir: str | Path = "runs/tas
 def train_suite(cases: dict[str, list], workers: int = 2, backend: str = "local",
                 progress: bool = True) -> dict[str, dict]:
     """Train the jobs of :func:`suite_jobs` (resuming complete runs) and
-    summarize each case ``"FILE/METHOD"`` (:func:`case_summary`)."""
+    summarize each case ``"FILE/ROLE"`` (:func:`case_summary`)."""
     rows = run_jobs([job for jobs in cases.values() for job in jobs], workers=workers, backend=backend,
                     progress=progress)
     by_dir = {r["run_dir"]: r for r in rows}
