@@ -171,6 +171,12 @@ def test_runs_on_drawn_conditions_get_the_tasks_generalization_settings():
     rwr = resolve({"task": "nav2d", "train_conditions": 16, "method": "rwr"})
     assert rwr.fresh_conditions == 0 and rwr.iterations == 50  # no teachers to start afresh; its own iterations
     assert resolve({"task": "peg_region", "train_conditions": 8}).fresh_conditions == 0  # fresh draws hurt it
+    # A task file's codes follow the cue on drawn conditions, one axis per condition on its own.
+    annulus = {"task": "mujoco", "task_options": {"file": str(ANNULUS)}}
+    drawn_file = resolve({**annulus, "train_conditions": 16})
+    assert drawn_file.memory.code_basis == "first_observation" and drawn_file.policy.hidden_sizes == (80, 80)
+    own_file = resolve(annulus)
+    assert own_file.memory.code_basis == "conditions" and own_file.policy.hidden_sizes == (40, 40)
 
 
 def test_fresh_conditions_need_drawn_conditions_and_teachers(tmp_path):

@@ -7,12 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from memgps.algorithms.config import MemoryConfig
 from memgps.core.costs import ActionCost, StateCost, quadratize
 from memgps.core.dynamics import LinearGaussianDynamics
 from memgps.core.initialization import double_integrator_guess, init_lqr, init_pd
 from memgps.core.lingauss import LinearGaussianController, sample_noise
 from memgps.core.lqr import forward_pass
 from memgps.core.memory import MemoryLayout, augment_cost, augment_dynamics, memory_rollout, pad_controller
+from memgps.errors import ConfigError
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 CORE_TESTS = ("test_lqr.py", "test_costs.py", "test_dynamics.py", "test_core_equivalence.py")
@@ -201,11 +205,54 @@ def test_initial_teachers_write_their_codes_at_step_zero_only():
 
     task = build_task("nav2d")
     layout = layout_for(task, 4)
-    plain = initial_teachers(task, layout, 0.01)
-    coded = initial_teachers(task, layout, 0.01, initial_codes=2.0)
+    plain = initial_teachers(task, layout, MemoryConfig(initial_action_var=0.01))
+    coded = initial_teachers(task, layout, MemoryConfig(initial_action_var=0.01, initial_codes=2.0))
     dU = layout.action_dim
     np.testing.assert_array_equal(coded.k[:, 0, dU:], condition_codes(task.num_conditions, 4, 2.0))
     np.testing.assert_array_equal(coded.k[:, 1:], plain.k[:, 1:])
     np.testing.assert_array_equal(coded.k[:, 0, :dU], plain.k[:, 0, :dU])
     for name in ("K", "covar", "precision"):
         np.testing.assert_array_equal(getattr(coded, name), getattr(plain, name))
+
+
+def test_observation_codes_are_a_linear_function_of_the_first_observation():
+    from memgps.core.memory import observation_codes
+
+    rng = np.random.default_rng(3)
+    cues = rng.uniform(-1.0, 1.0, size=(16, 2))  # a 2-d cue drawn from a continuum
+    obs = np.column_stack([cues, np.full(16, 0.5), 100.0 * cues[:, 0] + 3.0])  # a constant and a rescaled copy
+    codes = observation_codes(obs, 4, 2.0)
+    assert codes.shape == (16, 4)
+    np.testing.assert_allclose(np.sqrt(np.mean(np.sum(codes**2, axis=1))), 2.0)  # RMS norm = scale
+    np.testing.assert_allclose(codes.mean(axis=0), 0.0, atol=1e-12)
+    # Affine in the cue: least squares on [cue, 1] leaves no residual, and the rank is the cue's (2).
+    design = np.column_stack([cues, np.ones(16)])
+    fit, *_ = np.linalg.lstsq(design, codes, rcond=None)
+    np.testing.assert_allclose(design @ fit, codes, atol=1e-10)
+    np.testing.assert_allclose(codes[:, 2:], 0.0, atol=1e-12)
+    # Distinct cues get distinct codes; identical ones identical codes.
+    twice = observation_codes(np.vstack([obs, obs[:1]]), 4, 2.0)
+    np.testing.assert_allclose(twice[0], twice[-1])
+    assert min(np.linalg.norm(codes[a] - codes[b]) for a in range(16) for b in range(a)) > 1e-3
+    # Nothing varies, or no scale: no codes.
+    assert np.all(observation_codes(np.ones((5, 3)), 4, 2.0) == 0.0)
+    assert np.all(observation_codes(obs, 4, 0.0) == 0.0)
+    with pytest.raises(ValueError, match=r"\(M, dO\)"):
+        observation_codes(obs[0], 4, 2.0)
+
+
+def test_first_observation_codes_reach_the_initial_teachers():
+    from memgps.algorithms.local_models import first_observations, initial_teachers, layout_for
+    from memgps.core.memory import observation_codes
+    from memgps.tasks.registry import build_task
+
+    task = build_task("mujoco", {"file": str(EXAMPLES / "reacher_cue.toml")})
+    layout = layout_for(task, 4)
+    memory = MemoryConfig(initial_action_var=0.01, initial_codes=2.0, code_basis="first_observation")
+    coded = initial_teachers(task, layout, memory)
+    expected = observation_codes(first_observations(task), 4, 2.0)
+    np.testing.assert_array_equal(coded.k[:, 0, layout.action_dim:], expected)
+    # The Reacher's 4 targets on a square: the cue spans 2 axes, the codes 2.
+    assert np.linalg.matrix_rank(expected, tol=1e-9) == 2
+    with pytest.raises(ConfigError, match="code_basis"):
+        MemoryConfig(code_basis="cue")

@@ -163,6 +163,16 @@ class MemoryConfig:
             vectors, ``initial_codes * sqrt(2)`` apart), so that the
             conditions' memories start apart instead of at one point; the
             teachers are free to change them. 0 (none) is the paper's start.
+        code_basis: what the codes of ``initial_codes`` are built from.
+            ``"conditions"``: one axis per condition
+            (:func:`memgps.core.memory.condition_codes`; the first ``dH``
+            conditions only), for a few distinct conditions.
+            ``"first_observation"``: a linear function of each condition's
+            step-0 observation, standardized (its principal axes;
+            :func:`memgps.core.memory.observation_codes`), for conditions
+            drawn from a continuum, where similar cues should get similar
+            codes and there are more conditions than memory states (task
+            files on drawn conditions; docs/generalization.md).
     """
 
     dim: int = 4
@@ -170,10 +180,12 @@ class MemoryConfig:
     initial_action_var: float = 0.1
     noise_var: float = 1e-6
     initial_codes: float = 0.0
+    code_basis: Literal["conditions", "first_observation"] = "conditions"
 
     def __post_init__(self) -> None:
         check_finite(self)
         check_non_negative(self, "dim", "action_cost", "initial_codes")
+        check_choice(self, "code_basis", ("conditions", "first_observation"))
         check_positive(self, "initial_action_var", "noise_var")
         check_at_most(self, "initial_action_var", MAX_VARIANCE, "a variance")
         check_at_most(self, "noise_var", MAX_VARIANCE, "a variance")

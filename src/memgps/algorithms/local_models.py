@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from memgps.algorithms.config import DynamicsConfig, TrajOptConfig
+from memgps.algorithms.config import DynamicsConfig, MemoryConfig, TrajOptConfig
 from memgps.core.costs import quadratize
 from memgps.core.dynamics import DynamicsPriorGMM, GMMPrior, LinearGaussianDynamics, fit_dynamics
 from memgps.core.lingauss import LinearGaussianController
@@ -23,7 +23,7 @@ from memgps.core.lqr import (
     solve_kl_constrained,
 )
 from memgps.core.memory import (
-    MEMORY_NOISE, MemoryLayout, augment_cost, augment_dynamics, condition_codes, pad_controller,
+    MEMORY_NOISE, MemoryLayout, augment_cost, augment_dynamics, condition_codes, observation_codes, pad_controller,
 )
 from memgps.sampling import SampleBatch, sample_teachers
 from memgps.tasks.base import Task
@@ -196,21 +196,35 @@ def layout_for(task: Task, memory_dim: int, memory_noise: float = MEMORY_NOISE) 
     return MemoryLayout(task.state_dim, task.obs_dim, task.action_dim, memory_dim, memory_noise)
 
 
-def initial_teachers(task: Task, layout: MemoryLayout, memory_action_var: float,
-                     initial_codes: float = 0.0) -> LinearGaussianController:
+def initial_teachers(task: Task, layout: MemoryLayout, memory: MemoryConfig) -> LinearGaussianController:
     """Each condition's initial physical teacher (``task.initial_controller``),
     padded to the augmented system with memory writes of variance
-    ``memory_action_var``; ``(M, ...)``. With ``initial_codes > 0`` each
-    condition's teacher writes its own code at step 0, where the cue is seen
-    (:func:`~memgps.core.memory.condition_codes`, ``memory.initial_codes``)."""
+    ``memory.initial_action_var``; ``(M, ...)``. With ``memory.initial_codes
+    > 0`` each condition's teacher writes its own code at step 0, where the
+    cue is seen: :func:`~memgps.core.memory.condition_codes` or, with
+    ``memory.code_basis = "first_observation"``,
+    :func:`~memgps.core.memory.observation_codes` of the conditions' step-0
+    observations."""
     teachers = LinearGaussianController.stack(
-        [pad_controller(task.initial_controller(m), layout, memory_action_var) for m in range(task.num_conditions)]
+        [pad_controller(task.initial_controller(m), layout, memory.initial_action_var)
+         for m in range(task.num_conditions)]
     )
-    if layout.memory_dim == 0 or initial_codes == 0.0:
+    if layout.memory_dim == 0 or memory.initial_codes == 0.0:
         return teachers
+    if memory.code_basis == "first_observation":
+        codes = observation_codes(first_observations(task), layout.memory_dim, memory.initial_codes)
+    else:
+        codes = condition_codes(task.num_conditions, layout.memory_dim, memory.initial_codes)
     k = teachers.k.copy()
-    k[:, 0, layout.action_dim:] += condition_codes(task.num_conditions, layout.memory_dim, initial_codes)
+    k[:, 0, layout.action_dim:] += codes
     return LinearGaussianController(teachers.K, k, teachers.covar, teachers.chol, teachers.precision)
+
+
+def first_observations(task: Task) -> np.ndarray:
+    """Every condition's observation at step 0 ``(M, dO)`` (physical, without memory)."""
+    system = task.make_system(task.num_conditions)
+    system.reset(np.arange(task.num_conditions))
+    return np.asarray(system.observation(0), dtype=float)
 
 
 def teacher_samples(task: Task, controllers: LinearGaussianController, layout: MemoryLayout, sampling,

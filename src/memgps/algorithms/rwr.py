@@ -122,7 +122,7 @@ class RWRAlgorithm:
         run ``config``, starting at zero mean with the initial teachers'
         exploration variance (averaged over conditions and time) though it
         has no teachers."""
-        teachers = initial_teachers(task, layout, config.memory.initial_action_var, config.memory.initial_codes)
+        teachers = initial_teachers(task, layout, config.memory)
         variance = np.diagonal(teachers.covar, axis1=-2, axis2=-1).mean(axis=(0, 1))
         policy = make_policy(policy_kind, layout, config.policy, config.seed, config.torch_threads, variance=variance)
         return cls(task, policy, memory_action_cost=config.memory.action_cost, config=config.rwr,

@@ -90,7 +90,7 @@ class TrajOptAlgorithm:
     @classmethod
     def build(cls, config, task: Task, layout: MemoryLayout, policy_kind: None = None) -> TrajOptAlgorithm:
         """The algorithm of the run ``config`` (see :mod:`memgps.algorithms.registry`)."""
-        return cls(task, initial_teachers(task, layout, config.memory.initial_action_var, config.memory.initial_codes),
+        return cls(task, initial_teachers(task, layout, config.memory),
                    memory_action_cost=config.memory.action_cost, trajopt=config.trajopt, dynamics=config.dynamics,
                    seed=config.seed, layout=layout, sampling=config.sampling)
 

@@ -170,6 +170,35 @@ def condition_codes(num_conditions: int, memory_dim: int, scale: float) -> np.nd
     return scale * codes
 
 
+def observation_codes(first_observations: np.ndarray, memory_dim: int, scale: float) -> np.ndarray:
+    """Memory codes ``(M, dH)`` that are a linear function of what each
+    condition shows at step 0, for conditions drawn from a continuum.
+
+    ``first_observations (M, dO)`` are the conditions' step-0 observations.
+    Every dimension that varies over the conditions is standardized, and the
+    codes are the conditions' coordinates on the ``min(dH, rank)`` principal
+    axes of the standardized observations (zeros beyond), rescaled to a
+    root-mean-square norm of ``scale``. Conditions that look alike at step 0
+    get nearby codes, so a policy that writes them interpolates between
+    training conditions; :func:`condition_codes` gives every condition its
+    own axis instead, and conditions beyond ``dH`` none. Dimensions that do
+    not vary, and ``scale = 0``, give zeros.
+    """
+    obs = np.asarray(first_observations, dtype=float)
+    if obs.ndim != 2:
+        raise ValueError(f"first_observations must be (M, dO); got shape {obs.shape}")
+    codes = np.zeros((obs.shape[0], memory_dim))
+    centred = obs - obs.mean(axis=0)
+    spread = centred.std(axis=0)
+    varies = spread > 1e-9 * max(1.0, float(np.abs(obs).max(initial=0.0)))
+    if scale == 0.0 or memory_dim == 0 or not varies.any():
+        return codes
+    left, singular, _ = np.linalg.svd(centred[:, varies] / spread[varies], full_matrices=False)
+    n = min(memory_dim, int(np.sum(singular > 1e-9 * singular[0])))
+    codes[:, :n] = left[:, :n] * singular[:n]
+    return scale * codes / np.sqrt(np.mean(np.sum(codes**2, axis=1)))
+
+
 def pad_controller(
     controller: LinearGaussianController, layout: MemoryLayout, memory_action_var: float
 ) -> LinearGaussianController:

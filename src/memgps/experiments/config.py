@@ -308,6 +308,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "badmm.step_measure": "cost_and_policy_kl",
     "mdgps.max_step_mult": MAX_KL_STEP,  # no ceiling beyond trajopt.max_step_mult (the default)
     "memory.initial_codes": 0.0,
+    "memory.code_basis": "conditions",
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only

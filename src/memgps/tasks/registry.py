@@ -222,6 +222,26 @@ network, and memory writes explored with variance 1e-3, not 0.1: the
 teachers' write noise stays near its initial level for the whole run, and at
 0.1 it drowned the cue's code (docs/robustness.md, docs/tasks/cubby.md)."""
 
+FILE_TASK_GENERALIZATION = {
+    "memory": {"code_basis": "first_observation"},
+    "policy": {"hidden_sizes": [80, 80]},
+}
+"""A task file's settings on drawn conditions (``train_conditions > 0``),
+above :data:`FILE_TASK_DEFAULTS`; measured on the Reacher annulus file
+(examples/reacher_annulus.toml, tuning seeds 0-3; docs/generalization.md):
+
+* ``memory.code_basis`` ``"first_observation"``: the initial memory codes
+  are a linear function of what each condition shows at step 0 (the cue),
+  not one axis per condition, which leaves every condition beyond the
+  memory's size without a code: 16 drawn targets, 49 of 64 solved at the
+  end against 38, unseen targets 0.235 against 0.16 (median).
+* ``policy.hidden_sizes`` 2 x 80 (2 x 40): one network for many
+  conditions. 32 drawn targets, 45 iterations, seeds 0-1: 58 of 64 solved
+  at the end against 44. 64 drawn targets: 222 of 256 solved and unseen
+  0.545 (median), against 153 and 0.385 with 2 x 40 and the 30 iterations
+  the file then set; 2 x 128 did no better (0.53).
+"""
+
 FILE_TASK_DEFAULTS = {
     "iterations": 45,
     "trajopt": {"kl_step": 1.0, "min_step_mult": 0.1},
@@ -375,6 +395,7 @@ for _entry in (
         description="a MuJoCo memory task declared in a TOML file (memgps train --task-file FILE)",
         reproduce=False,
         defaults=FILE_TASK_DEFAULTS,
+        generalization=FILE_TASK_GENERALIZATION,
         method="mdgps",
         options_defaults="memgps.tasks.task_file:training_defaults",
         distribution="memgps.tasks.task_file:distribution",
