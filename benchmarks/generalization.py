@@ -45,14 +45,12 @@ import sys
 import time
 from pathlib import Path
 
-from memgps.algorithms.registry import counterpart
 from memgps.experiments.config import resolve
 from memgps.experiments.generalization import evaluate_run
 from memgps.experiments.robustness import ALGORITHMS, run_layer, write_results_section
 from memgps.experiments.runner import environment
-from memgps.experiments.sweep import parse_seeds, run_jobs
+from memgps.experiments.sweep import default_sweep_methods, parse_seeds, run_jobs
 from memgps.settings import merge
-from memgps.tasks.registry import default_method
 
 sys.path.insert(0, str(Path(__file__).parent))
 from robustness import add_set_argument, parse_set  # noqa: E402  (the robustness benchmark's --set)
@@ -79,13 +77,13 @@ END = "<!-- generalization:end -->"
 def case_method(task: str, role: str, algorithm: str | None = None) -> str:
     """The method a case of ``role`` (``"memory"`` or ``"feedforward"``) on
     ``task`` runs: ``algorithm``'s (a key of ``ALGORITHMS``), or with None the
-    task's own method (``memgps train`` without ``--method``) and its
-    feedforward control: BADMM for nav2d and peg_region, mirror-descent GPS
-    for task files."""
+    task's own method and its feedforward control, what ``memgps sweep``
+    runs without ``--methods`` (BADMM for nav2d and peg_region, mirror-descent
+    GPS for task files)."""
     if algorithm is not None:
         return ALGORITHMS[algorithm][role]
-    own = default_method(task)
-    return own if role == "memory" else counterpart(own, memory=False)
+    memory, control = default_sweep_methods(task)
+    return memory if role == "memory" else control
 
 
 def case_jobs(name: str, split: str, runs: Path, overrides: dict, seeds=None, algorithm: str | None = None) -> list:
@@ -117,7 +115,9 @@ def run_cases(names, split: str, runs: Path, overrides: dict, seeds=None, worker
                             "interval_95": report["interval_95"], "training_success": row["success"],
                             "wall_s": row.get("wall_s")})
         rates = [r["unseen_success"] for r in per_run if r["status"] == "complete"]
-        out[name] = {"runs": len(per_run), "median": statistics.median(rates) if rates else None,
+        first = jobs[0][1]  # the case's runs differ in their seed only
+        out[name] = {"method": first.method, "train_conditions": first.train_conditions, "runs": len(per_run),
+                     "median": statistics.median(rates) if rates else None,
                      "lowest": min(rates) if rates else None, "per_run": per_run}
     return out
 
@@ -164,7 +164,8 @@ def render_markdown(report: dict) -> str:
         bar_text = "-" if bar is None else bar if isinstance(bar, str) else \
             f"median >= {bar[0]:.2f}" + (f", none below {bar[1]:.2f}" if bar[1] else "")
         fmt = (lambda v: "-" if v is None else f"{v:.2f}")
-        lines.append(f"| `{name}` | {CASES[name][3] or 'its own'} | {case['runs']} | {fmt(case['median'])} | {fmt(case['lowest'])} "
+        K = case.get("train_conditions", CASES[name][3])  # reports before 2026-12-25 did not record it
+        lines.append(f"| `{name}` | {K or 'its own'} | {case['runs']} | {fmt(case['median'])} | {fmt(case['lowest'])} "
                      f"| {bar_text} | {verdict(name, case) if report['split'] == 'eval' else '-'} |")
     lines += ["", "| case | seed: unseen success (training conditions solved at the end) |", "|---|---|"]
     for name, case in report["cases"].items():

@@ -213,6 +213,20 @@ def test_the_benchmark_verdict_follows_the_bar():
     assert bench.verdict("nav2d_feedforward", {**case, "per_run": [{"unseen_success": 0.3}]}) == "met"
 
 
+def test_the_benchmark_runs_each_tasks_own_method_and_reports_the_ks_it_ran():
+    bench = _benchmark()
+    assert [bench.case_method(task, role) for task, role in
+            (("nav2d", "memory"), ("nav2d", "feedforward"), ("mujoco", "memory"), ("mujoco", "feedforward"))] == \
+        ["memory", "feedforward", "mdgps", "mdgps_feedforward"]
+    assert bench.case_method("mujoco", "memory", "badmm") == "memory"
+    run = {"seed": 0, "status": "complete", "unseen_success": 0.5, "training_success": [True, False]}
+    case = {"runs": 1, "median": 0.5, "lowest": 0.5, "per_run": [run]}
+    report = {"split": "tune", "cases": {"reacher_memory": {**case, "train_conditions": 64}}}
+    assert "| `reacher_memory` | 64 | 1 |" in bench.render_markdown(report)  # --set train_conditions=64
+    report["cases"]["reacher_memory"] = case  # a report from before K was recorded: the case's own
+    assert f"| `reacher_memory` | {bench.CASES['reacher_memory'][3]} | 1 |" in bench.render_markdown(report)
+
+
 @pytest.fixture(scope="module")
 def generalization(tmp_path_factory):
     import os

@@ -128,8 +128,7 @@ class BADMMAlgorithm:
         """The algorithm of the run ``config``, training a fresh network of
         ``policy_kind`` (see :mod:`memgps.algorithms.registry`)."""
         policy = make_policy(policy_kind, layout, config.policy, config.seed, config.torch_threads)
-        teachers = initial_teachers(task, layout, config.memory)
-        return cls(task, policy, teachers,
+        return cls(task, policy, initial_teachers(task, layout, config.memory),
                    memory_action_cost=config.memory.action_cost, config=getattr(config, cls.SETTINGS),
                    trajopt=config.trajopt,
                    dynamics=config.dynamics, iterations=config.iterations, seed=config.seed, layout=layout,
