@@ -3,13 +3,12 @@ drawn from a task's distribution, evaluated on conditions never trained on.
 
 Each case is a task, a role (the memory policy or the feedforward control,
 trained by the task's own method unless ``--algorithm`` names one: BADMM
-for nav2d and peg_region, mirror-descent GPS for the task file) and a
-number ``K`` of training conditions; run
-``k`` trains with run seed ``k`` on ``K`` conditions drawn with that seed
-(``train_conditions``; 0: the task's own conditions, peg_region's four holes,
-which generalized better than 4, 8 or 9 drawn or gridded ones), with the
+for nav2d, mirror-descent GPS for peg_region and the task file) and a
+number ``K`` of training conditions; run ``k`` trains with run seed ``k``
+on ``K`` conditions drawn with that seed (``train_conditions``), with the
 task's settings for drawn conditions (nav2d: fresh draws, more weight
-decay; task files: memory codes from the cue), then its delivered policy is rolled out from 200
+decay, starts spread over the annulus; peg_region and task files: memory codes from the cue, a 2 x 80
+network), then its delivered policy is rolled out from 200
 conditions drawn from the evaluation stream with seed ``k``
 (:func:`memgps.experiments.generalization.evaluate_run`). The report holds,
 per case, every run's success rate on the unseen conditions, the median over
@@ -20,8 +19,8 @@ complete with the same resolved config, so an interrupted benchmark resumes.
 |---|---|---|---|---|
 | ``nav2d_memory`` | nav2d memory | 16 | 100-109 | 0-9 |
 | ``nav2d_feedforward`` | nav2d feedforward (the control) | 16 | 100-109 | 0-9 |
-| ``peg_region_memory`` | peg_region memory | 0 (its 4 holes) | 100-104 | 0-4 |
-| ``peg_region_feedforward`` | peg_region feedforward | 0 (its 4 holes) | 100-104 | 0-4 |
+| ``peg_region_memory`` | peg_region memory | 32 | 100-104 | 0-4 |
+| ``peg_region_feedforward`` | peg_region feedforward | 32 | 100-104 | 0-4 |
 | ``reacher_memory`` | examples/reacher_annulus.toml memory | 256 | 100-104 | 0-4 |
 | ``reacher_feedforward`` | the same, feedforward | 256 | 100-104 | 0-4 |
 
@@ -31,10 +30,13 @@ Usage::
         [--seeds 100-104] [--workers 2] [--backend local|ray] [--runs DIR] [--set KEY=VALUE ...]
         [--markdown docs/results.md]
     python benchmarks/generalization.py --timing --json OUT.json      # seconds per iteration against K
+    python benchmarks/generalization.py --combine OLD.json NEW.json --json OUT.json --markdown docs/results.md
 
 ``--markdown`` rewrites the generated block of docs/results.md (between its
-``generalization:begin`` and ``generalization:end`` markers).
-"""
+``generalization:begin`` and ``generalization:end`` markers). ``--combine``
+runs nothing: it writes one report of several evaluation reports, each case
+from the last that holds it and naming that file, so that the block shows
+every case as last measured."""
 
 from __future__ import annotations
 
@@ -61,8 +63,8 @@ CASES = {
     # name: (task, method, task_options, K, evaluation seeds, tuning seeds)
     "nav2d_memory": ("nav2d", "memory", {}, 16, range(100, 110), range(0, 10)),
     "nav2d_feedforward": ("nav2d", "feedforward", {}, 16, range(100, 110), range(0, 10)),
-    "peg_region_memory": ("peg_region", "memory", {}, 0, range(100, 105), range(0, 5)),
-    "peg_region_feedforward": ("peg_region", "feedforward", {}, 0, range(100, 105), range(0, 5)),
+    "peg_region_memory": ("peg_region", "memory", {}, 32, range(100, 105), range(0, 5)),
+    "peg_region_feedforward": ("peg_region", "feedforward", {}, 32, range(100, 105), range(0, 5)),
     "reacher_memory": ("mujoco", "memory", {"file": ANNULUS}, 256, range(100, 105), range(0, 5)),
     "reacher_feedforward": ("mujoco", "feedforward", {"file": ANNULUS}, 256, range(100, 105), range(0, 5)),
 }
@@ -78,8 +80,8 @@ def case_method(task: str, role: str, algorithm: str | None = None) -> str:
     """The method a case of ``role`` (``"memory"`` or ``"feedforward"``) on
     ``task`` runs: ``algorithm``'s (a key of ``ALGORITHMS``), or with None the
     task's own method and its feedforward control, what ``memgps sweep``
-    runs without ``--methods`` (BADMM for nav2d and peg_region, mirror-descent
-    GPS for task files)."""
+    runs without ``--methods`` (BADMM for nav2d, mirror-descent GPS for
+    peg_region and task files)."""
     if algorithm is not None:
         return ALGORITHMS[algorithm][role]
     memory, control = default_sweep_methods(task)
@@ -155,6 +157,12 @@ def verdict(name: str, case: dict) -> str:
     return "met" if ok else "**not met**"
 
 
+def training_conditions_of(case: dict) -> int | None:
+    """How many conditions a case's runs trained on, read from the runs
+    (reports before ffd5cba did not record ``train_conditions``)."""
+    return next((len(r["training_success"]) for r in case["per_run"] if "training_success" in r), None)
+
+
 def render_markdown(report: dict) -> str:
     lines = [f"Split `{report['split']}`; settings beyond the defaults: `{json.dumps(report.get('settings') or {})}`; "
              f"{EVALUATION_CONDITIONS} unseen conditions per run.", "",
@@ -164,9 +172,14 @@ def render_markdown(report: dict) -> str:
         bar_text = "-" if bar is None else bar if isinstance(bar, str) else \
             f"median >= {bar[0]:.2f}" + (f", none below {bar[1]:.2f}" if bar[1] else "")
         fmt = (lambda v: "-" if v is None else f"{v:.2f}")
-        K = case.get("train_conditions", CASES[name][3])  # reports before 2026-12-25 did not record it
+        K = case.get("train_conditions", training_conditions_of(case))
         lines.append(f"| `{name}` | {K or 'its own'} | {case['runs']} | {fmt(case['median'])} | {fmt(case['lowest'])} "
                      f"| {bar_text} | {verdict(name, case) if report['split'] == 'eval' else '-'} |")
+    if report.get("sources"):
+        by_source: dict[str, list[str]] = {}
+        for name, source in report["sources"].items():
+            by_source.setdefault(source, []).append(f"`{name}`")
+        lines += ["", "From: " + "; ".join(f"{', '.join(names)}: `{source}`" for source, names in by_source.items()) + "."]
     lines += ["", "| case | seed: unseen success (training conditions solved at the end) |", "|---|---|"]
     for name, case in report["cases"].items():
         cells = ", ".join(f"{r['seed']}: {r['unseen_success']:.2f} ({sum(r['training_success'])}/{len(r['training_success'])})"
@@ -175,17 +188,38 @@ def render_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def combine_reports(paths) -> dict:
+    """One report of the evaluation split from several: each case from the
+    last of ``paths`` that holds it, with the file it came from
+    (``sources``), so that results.md can show every case as last measured."""
+    cases, sources = {}, {}
+    for path in paths:
+        report = json.loads(Path(path).read_text())
+        if report["split"] != "eval":
+            raise SystemExit(f"--combine takes evaluation reports; {path} is split {report['split']!r}")
+        if report.get("settings"):
+            raise SystemExit(f"--combine takes reports of the default settings; {path} sets {report['settings']}")
+        for name, case in report["cases"].items():
+            cases[name], sources[name] = case, Path(path).name
+    order = [name for name in CASES if name in cases]
+    return {"split": "eval", "settings": {}, "cases": {n: cases[n] for n in order},
+            "sources": {n: sources[n] for n in order}}
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", required=True)
     parser.add_argument("--timing", action="store_true", help="measure seconds per iteration against K instead")
     parser.add_argument("--from-json", action="store_true", help="do not run: read --json and render it")
+    parser.add_argument("--combine", nargs="+", metavar="REPORT",
+                        help="do not run: write to --json the evaluation reports' cases, each from the last report "
+                             "that holds it, and render them")
     parser.add_argument("--markdown", help="write the report into the generated block of this file")
     parser.add_argument("--cases", nargs="+", choices=sorted(CASES), default=list(CASES))
     parser.add_argument("--split", choices=["eval", "tune"], default="eval")
     parser.add_argument("--algorithm", choices=sorted(ALGORITHMS), default=None,
                         help="the GPS variant that trains the cases' policies (default: each task's own method, "
-                             "BADMM for nav2d and peg_region, mirror-descent GPS for the task file)")
+                             "BADMM for nav2d, mirror-descent GPS for peg_region and the task file)")
     parser.add_argument("--seeds", help="override the cases' seeds, e.g. 100-104")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--backend", choices=["local", "ray"], default="local")
@@ -196,6 +230,8 @@ def main(argv=None) -> dict:
         report = {"timing": timing(), "environment": environment()}
     elif args.from_json:
         report = json.loads(Path(args.json).read_text())
+    elif args.combine:
+        report = combine_reports(args.combine)
     else:
         overrides = parse_set(args.set)
         t0 = time.perf_counter()

@@ -379,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--task", default=None, help=task_help)
     train.add_argument("--task-file", default=None, metavar="FILE", help=file_help)
     train.add_argument("--method", choices=list(METHODS), default=None,
-                       help="default: the task's (memory, the paper's BADMM; mdgps for a --task-file)")
+                       help="default: the task's (memory, the paper's BADMM; mdgps for peg_region and a --task-file)")
     train.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     train.add_argument("--out", help="run folder (default runs/TASK-METHOD-seedN)")
     train.add_argument(

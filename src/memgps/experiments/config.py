@@ -44,8 +44,8 @@ from memgps.algorithms.config import (
 )
 from memgps.errors import ConfigError
 from memgps.policies.config import PolicyConfig
-from memgps.settings import check_integer, close_match_hint, merge, plain, read_dataclass, read_toml, require
-from memgps.tasks.registry import FILE_TASK, NOT_TRAINING_DEFAULTS
+from memgps.settings import check_choice, check_integer, close_match_hint, merge, plain, read_dataclass, read_toml, require
+from memgps.tasks.registry import CONDITION_DRAWS, FILE_TASK, NOT_TRAINING_DEFAULTS
 
 __all__ = ["RunConfig", "ConfigError", "resolve", "load_config", "save_config", "from_dict", "to_dict"]
 
@@ -64,8 +64,8 @@ class RunConfig:
         task: registered task name (``memgps tasks`` lists them).
         method: a registered method (:mod:`memgps.algorithms.registry`;
             ``memgps methods`` lists them); when none is given, the task's
-            (:attr:`memgps.tasks.registry.TaskEntry.method`: ``"memory"`` for
-            the registered tasks, ``"mdgps"`` for task files). ``"memory"`` (BADMM GPS with
+            (:attr:`memgps.tasks.registry.TaskEntry.method`: ``"mdgps"`` for
+            ``peg_region`` and task files, ``"memory"`` for the other registered tasks). ``"memory"`` (BADMM GPS with
             memory states, the paper's method), ``"feedforward"`` (the same
             without memory), ``"lstm"`` (the same BADMM loop training an LSTM
             policy on the physical system by backpropagation through time),
@@ -95,6 +95,18 @@ class RunConfig:
             this is not, :func:`resolve` makes it the task's share of
             ``train_conditions`` (``TaskEntry.fresh_share``: an eighth on
             nav2d, none elsewhere; docs/generalization.md).
+        condition_draws: how the ``train_conditions`` (and fresh ones) are
+            drawn. ``"independent"``: independent draws from the
+            distribution. ``"spread"``: each in turn the one of 16
+            independent draws farthest from the conditions held (the ones
+            drawn before it, and with fresh draws the ones that stay), in
+            coordinates where the distribution is uniform
+            (:meth:`~memgps.tasks.base.ConditionDistribution.spread_coordinates`),
+            so that the training set covers the distribution without wide
+            gaps: a policy is least reliable far from every condition it was
+            trained on (nav2d's on drawn starts, docs/generalization.md).
+            The unseen conditions of ``memgps evaluate`` are always drawn
+            independently.
         fresh_until: the fraction of the iterations during which fresh
             conditions are drawn; the rest train teachers and policy on the
             last set, so that the delivered policy is trained on teachers
@@ -117,6 +129,7 @@ class RunConfig:
     task_options: Mapping[str, Any] = field(default_factory=dict)
     train_conditions: int = 0
     fresh_conditions: int = 0
+    condition_draws: typing.Literal["independent", "spread"] = "independent"
     fresh_until: float = 0.67
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
@@ -139,6 +152,9 @@ class RunConfig:
         check_integer(self, "fresh_conditions", minimum=0)
         require(self, "fresh_until", isinstance(self.fresh_until, (int, float)) and 0.0 < self.fresh_until <= 1.0,
                 "a fraction of the iterations in (0, 1]")
+        check_choice(self, "condition_draws", CONDITION_DRAWS)
+        require(self, "condition_draws", self.condition_draws == "independent" or self.train_conditions > 0,
+                "'independent' unless train_conditions > 0 (it says how drawn conditions are drawn)")
         require(self, "fresh_conditions", self.fresh_conditions <= self.train_conditions,
                 f"at most train_conditions ({self.train_conditions}): fresh draws replace drawn conditions")
         object.__setattr__(self, "task_options", types.MappingProxyType(dict(self.task_options)))
@@ -247,7 +263,8 @@ def run_task_options(config: RunConfig) -> dict[str, Any]:
         return dict(config.task_options)
     from memgps.tasks.registry import draw_conditions
 
-    return draw_conditions(config.task, config.train_conditions, config.seed, config.task_options)
+    return draw_conditions(config.task, config.train_conditions, config.seed, config.task_options,
+                           design=config.condition_draws)
 
 
 def build_run_task(config: RunConfig):
@@ -309,6 +326,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "mdgps.max_step_mult": MAX_KL_STEP,  # no ceiling beyond trajopt.max_step_mult (the default)
     "memory.initial_codes": 0.0,
     "memory.code_basis": "conditions",
+    "condition_draws": "independent",
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only

@@ -74,10 +74,11 @@ def evaluate_policy(config, policy, layout, conditions: int = DEFAULT_CONDITIONS
 
 def conditions_met(config):
     """The task of every condition the run ``config`` trained on: its drawn
-    conditions and, with ``fresh_conditions``, every fresh draw."""
+    conditions and, with ``fresh_conditions``, every fresh draw (replayed as
+    the run drew them)."""
     from memgps.experiments.config import run_task_options
-    from memgps.experiments.runner import refreshes_before
-    from memgps.tasks.registry import build_task, fresh_draws, task_distribution
+    from memgps.experiments.runner import fresh_slots, refreshes_before
+    from memgps.tasks.registry import build_task, replace_conditions, task_distribution
 
     options = run_task_options(config)
     fresh = [i for i in range(config.iterations) if refreshes_before(config, i)]
@@ -86,7 +87,9 @@ def conditions_met(config):
     key = task_distribution(config.task, options).key
     met = list(options[key])
     for i in fresh:
-        met += fresh_draws(config.task, options, config.fresh_conditions, config.seed, i)
+        slots = fresh_slots(config, i)
+        options = replace_conditions(config.task, options, slots, config.seed, i, config.condition_draws)
+        met += [options[key][slot] for slot in slots]
     return build_task(config.task, {**options, key: met})
 
 

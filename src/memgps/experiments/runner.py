@@ -155,6 +155,13 @@ def open_run(
             yield Run(config, folder, progress=progress, plots=plots)
 
 
+def fresh_slots(config: RunConfig, iteration: int) -> list[int]:
+    """The conditions replaced by fresh draws before ``iteration`` (when
+    :func:`refreshes_before`): ``fresh_conditions`` of them, in turn."""
+    F, M = config.fresh_conditions, config.train_conditions
+    return sorted(((iteration - 1) * F + j) % M for j in range(F))
+
+
 def refreshes_before(config: RunConfig, iteration: int) -> bool:
     """Whether fresh conditions are drawn before ``iteration`` of a run
     (``fresh_conditions``, during the first ``fresh_until`` of the iterations)."""
@@ -305,9 +312,10 @@ class Run:
         first ``fresh_until`` of the iterations."""
         from memgps.tasks.registry import replace_conditions
 
-        F, M = self.config.fresh_conditions, self.task.num_conditions
-        slots = sorted(((iteration - 1) * F + j) % M for j in range(F))
-        self.task_options = replace_conditions(self.config.task, self.task_options, slots, self.config.seed, iteration)
+        M = self.task.num_conditions
+        slots = fresh_slots(self.config, iteration)
+        self.task_options = replace_conditions(self.config.task, self.task_options, slots, self.config.seed, iteration,
+                                               self.config.condition_draws)
         self.task = build_task(self.config.task, self.task_options)
         self.algorithm.replace_conditions(self.task, slots, self.rng)
         self.results["conditions"] = self.task.condition_names()

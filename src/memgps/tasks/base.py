@@ -222,6 +222,35 @@ class ConditionDistribution(ABC):
     def coordinates(self, task: Task) -> np.ndarray:
         """``(M, 2)``: where each condition of ``task`` lies."""
 
+    def spread_coordinates(self, entries: list, task_options: Mapping) -> np.ndarray | None:
+        """``(n, d)``: the ``entries`` (of :attr:`key`) in coordinates where the
+        distribution is about uniform over a unit cube, in which the training
+        conditions of ``condition_draws = "spread"`` are kept apart
+        (:func:`farthest_choices`); None: the distribution does not declare
+        them, and its conditions can only be drawn independently."""
+        return None
+
+
+def farthest_choices(candidates: np.ndarray, kept: np.ndarray, count: int) -> list[int]:
+    """Greedy farthest-point choice: ``count`` row indices of ``candidates``
+    ``(N, d)``, each in turn the candidate farthest (the largest Euclidean
+    distance to its nearest) from ``kept`` ``(k, d)`` and the ones chosen
+    before it; with nothing kept the first pick is candidate 0. Ties go to
+    the lower index, so the choice is a function of the inputs."""
+    candidates = np.asarray(candidates, dtype=float)
+    if not 0 <= count <= len(candidates):
+        raise ValueError(f"cannot choose {count} of {len(candidates)} candidates")
+    nearest = np.full(len(candidates), np.inf)
+    for point in np.asarray(kept, dtype=float).reshape(-1, candidates.shape[1]):
+        nearest = np.minimum(nearest, np.linalg.norm(candidates - point, axis=1))
+    chosen: list[int] = []
+    for _ in range(count):
+        pick = int(np.argmax(nearest))
+        chosen.append(pick)
+        nearest = np.minimum(nearest, np.linalg.norm(candidates - candidates[pick], axis=1))
+        nearest[pick] = -np.inf  # chosen once
+    return chosen
+
 
 def points_in_annulus(rng: np.random.Generator, count: int, centre, min_radius: float, max_radius: float) -> np.ndarray:
     """``(count, 2)`` points around ``centre`` at uniform random angles and
@@ -257,6 +286,14 @@ class StartsInAnnulus(ConditionDistribution):
 
     def coordinates(self, task: Task) -> np.ndarray:
         return np.asarray(task.starts, dtype=float)
+
+    def spread_coordinates(self, entries: list, task_options: Mapping) -> np.ndarray:
+        """The angle on a circle of circumference 1 and the distance as a
+        fraction of the annulus' width (both uniform in :meth:`draw`)."""
+        offset = np.asarray(entries, dtype=float) - np.asarray(task_options.get(self.centre, self.default_centre), dtype=float)
+        angle = np.arctan2(offset[:, 1], offset[:, 0])
+        fraction = (np.linalg.norm(offset, axis=1) - self.min_radius) / (self.max_radius - self.min_radius)
+        return np.stack([np.cos(angle) / (2 * np.pi), np.sin(angle) / (2 * np.pi), fraction], axis=1)
 
 
 def rollout(task: Task, conditions: np.ndarray, act: ActFn) -> Rollout:

@@ -25,7 +25,7 @@ import numpy as np
 
 from memgps.errors import ConfigError
 from memgps.settings import close_match_hint, read_dataclass
-from memgps.tasks.base import Task
+from memgps.tasks.base import Task, farthest_choices
 
 FILE_TASK = "mujoco"
 """The registered task that runs a task file (``memgps train --task-file``)."""
@@ -73,7 +73,9 @@ class TaskEntry:
             whose teachers need many (docs/generalization.md): 0 unless measured.
         method: the method a run of this task trains when none is given
             (``--method``): ``"memory"``, the paper's BADMM, for the paper's
-            tasks; ``"mdgps"`` for task files (:data:`FILE_TASK_DEFAULTS`).
+            tasks and the point mass; ``"mdgps"`` for ``peg_region``
+            (:data:`PEG_REGION_GENERALIZATION`) and for task files
+            (:data:`FILE_TASK_DEFAULTS`).
     """
 
     name: str
@@ -172,35 +174,65 @@ def task_distribution(name: str, task_options: Mapping[str, Any] | None = None):
     return found(dict(task_options or {})) if callable(found) and not hasattr(found, "draw") else found
 
 
+CONDITION_DRAWS = ("independent", "spread")
+"""How a run's training conditions are drawn (``condition_draws``)."""
+
+SPREAD_CANDIDATES = 16
+"""With ``condition_draws = "spread"``: each drawn condition is the best of
+this many independent draws."""
+
+
 def draw_conditions(name: str, count: int, seed: int, task_options: Mapping[str, Any] | None = None,
-                    purpose: str = "train", index: int = 0) -> dict[str, Any]:
+                    purpose: str = "train", index: int = 0, design: str = "independent") -> dict[str, Any]:
     """``task_options`` with ``count`` conditions drawn from the task's
     distribution with ``seed`` (``purpose``: ``"train"``, ``"fresh"`` or
-    ``"evaluate"``, separate streams; ``index`` numbers the fresh draws)."""
+    ``"evaluate"``, separate streams; ``index`` numbers the fresh draws).
+    ``design``: ``"independent"`` draws; ``"spread"``, each condition in turn
+    the one of :data:`SPREAD_CANDIDATES` independent draws farthest from
+    those chosen before it in the distribution's
+    :meth:`~memgps.tasks.base.ConditionDistribution.spread_coordinates`."""
+    return _draw_options(name, task_options, None, count, seed, purpose, index, design)
+
+
+def replace_conditions(name: str, task_options: Mapping[str, Any], slots, seed: int, index: int,
+                       design: str = "independent") -> dict[str, Any]:
+    """``task_options`` (of drawn conditions) with the conditions ``slots``
+    replaced by fresh draws (stream ``"fresh"``, ``index`` the iteration);
+    with ``design = "spread"`` each is the candidate farthest from the
+    conditions that stay and from the ones placed before it."""
+    key = task_distribution(name, task_options).key
+    listed = list(task_options[key])
+    slots = list(slots)
+    kept = [entry for i, entry in enumerate(listed) if i not in slots]
+    drawn = _draw_options(name, task_options, kept, len(slots), seed, "fresh", index, design)[key]
+    for slot, new in zip(slots, drawn):
+        listed[slot] = new
+    return {**dict(task_options), key: listed}
+
+
+def _draw_options(name, task_options, kept, count, seed, purpose, index, design) -> dict[str, Any]:
+    """``task_options`` whose conditions are ``count`` drawn ones (see
+    :func:`draw_conditions`), spread away from the entries ``kept`` too."""
     distribution = task_distribution(name, task_options)
     if distribution is None:
         raise ConfigError(f"task {name!r} declares no distribution of its conditions")
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ConfigError(f"the number of conditions to draw must be an integer >= 1; got {count!r}")
-    key = [int(seed), DRAW_PURPOSES[purpose], int(count)] + ([int(index)] if index else [])
-    return distribution.draw(np.random.default_rng(np.random.SeedSequence(key)), int(count), dict(task_options or {}))
-
-
-def fresh_draws(name: str, task_options: Mapping[str, Any], count: int, seed: int, index: int) -> list:
-    """The ``count`` conditions a run with ``seed`` draws fresh before
-    iteration ``index`` (stream ``"fresh"``): entries of the distribution's ``key``."""
-    key = task_distribution(name, task_options).key
-    return list(draw_conditions(name, count, seed, task_options, purpose="fresh", index=index)[key])
-
-
-def replace_conditions(name: str, task_options: Mapping[str, Any], slots, seed: int, index: int) -> dict[str, Any]:
-    """``task_options`` (of drawn conditions) with the conditions ``slots``
-    replaced by :func:`fresh_draws` (``index`` the iteration)."""
-    key = task_distribution(name, task_options).key
-    listed = list(task_options[key])
-    for slot, new in zip(slots, fresh_draws(name, task_options, len(slots), seed, index)):
-        listed[slot] = new
-    return {**dict(task_options), key: listed}
+    if design not in CONDITION_DRAWS:
+        raise ConfigError(f"condition_draws must be one of {', '.join(map(repr, CONDITION_DRAWS))}; got {design!r}")
+    options = dict(task_options or {})
+    draws = int(count) * (SPREAD_CANDIDATES if design == "spread" else 1)
+    key = [int(seed), DRAW_PURPOSES[purpose], draws] + ([int(index)] if index else [])
+    drawn = distribution.draw(np.random.default_rng(np.random.SeedSequence(key)), draws, options)
+    if design == "independent":
+        return drawn
+    candidates = list(drawn[distribution.key])
+    where = distribution.spread_coordinates(candidates, options)
+    if where is None:
+        raise ConfigError(f"condition_draws = 'spread': the distribution of task {name!r} declares no coordinates "
+                          f"to spread its conditions in; use 'independent'")
+    kept_where = distribution.spread_coordinates(kept, options) if kept else np.zeros((0, where.shape[1]))
+    return {**drawn, distribution.key: [candidates[i] for i in farthest_choices(where, kept_where, int(count))]}
 
 
 def register_envs() -> None:
@@ -221,6 +253,27 @@ ARM_DEFAULTS = {
 network, and memory writes explored with variance 1e-3, not 0.1: the
 teachers' write noise stays near its initial level for the whole run, and at
 0.1 it drowned the cue's code (docs/robustness.md, docs/tasks/cubby.md)."""
+
+PEG_REGION_GENERALIZATION = {
+    "memory": {"code_basis": "first_observation", "initial_codes": 2.0},
+    "policy": {"hidden_sizes": [80, 80]},
+}
+"""``peg_region``'s settings on drawn holes (``train_conditions > 0``),
+above :data:`ARM_DEFAULTS`, with the task's method, mirror-descent GPS;
+measured on 32 drawn holes, tuning seeds 0-3 (docs/generalization.md):
+
+* ``memory.initial_codes`` 2 with ``memory.code_basis``
+  ``"first_observation"`` (no codes): each initial teacher writes, at step
+  0, a code that is a linear function of the hole position it is shown, so
+  that near holes start with near memories.
+* ``policy.hidden_sizes`` 2 x 80 (2 x 40): one network for many holes.
+
+With BADMM and 2 x 80 units but no codes, 32 drawn holes trained badly
+(23 and 19 of 32 solved at the end, unseen holes 0.56 and 0.38 on seeds
+0-1); with these settings, mirror-descent GPS and peg_region's 30
+iterations, every one of the 32 was solved at the end and 0.92 and 1.00 of
+200 unseen holes were reached on the same seeds.
+"""
 
 FILE_TASK_GENERALIZATION = {
     "memory": {"code_basis": "first_observation"},
@@ -347,10 +400,11 @@ for _entry in (
             "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0, "lstm_size": 20},
         },
         # On drawn starts: an eighth of them fresh each iteration for the
-        # first two thirds, and 10 x the weight decay, so that the readout of
-        # the start from memory interpolates between training starts
-        # (docs/generalization.md).
-        generalization={"policy": {"weight_decay": 0.05}},
+        # first two thirds, 10 x the weight decay, so that the readout of
+        # the start from memory interpolates between training starts, and
+        # the starts spread over the annulus, since the policy fails where
+        # the last training set left a wide gap (docs/generalization.md).
+        generalization={"policy": {"weight_decay": 0.05}, "condition_draws": "spread"},
         fresh_share=0.125,
     ),
     TaskEntry(
@@ -372,6 +426,9 @@ for _entry in (
         distribution="memgps.tasks.peg_region:DISTRIBUTION",
         reproduce=False,
         defaults={**ARM_DEFAULTS, "iterations": 30},
+        # Its drawn holes train with mirror-descent GPS and cue codes.
+        generalization=PEG_REGION_GENERALIZATION,
+        method="mdgps",
     ),
     TaskEntry(
         name="cubby",
