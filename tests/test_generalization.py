@@ -191,7 +191,7 @@ def test_a_fresh_condition_starts_from_the_policy_linearization():
     options = dict(draw_conditions("nav2d", 4, 0))
     options["starts"] = [options["starts"][0], [0.3, 1.1], options["starts"][2], [-0.9, -0.6]]
     new_task = build_task("nav2d", options)
-    algorithm.replace_conditions(new_task, [1, 3], np.random.default_rng(0))
+    algorithm.replace_conditions(new_task, [1, 3], np.random.default_rng(0), config.fresh_teacher_samples)
     after = algorithm.controllers
     for m in (0, 2):  # untouched
         np.testing.assert_array_equal(after.K[m], before.K[m])
@@ -202,6 +202,31 @@ def test_a_fresh_condition_starts_from_the_policy_linearization():
     teacher_mean = np.einsum("mij,mj->mi", after.K[[1, 3], 0], x0) + after.k[[1, 3], 0]
     np.testing.assert_allclose(teacher_mean, algorithm.policy.mean(probe.observations[:, 0, 0]), atol=1e-8)
     assert algorithm.fresh == [1, 3] and np.all(algorithm.nu[[1, 3]] == config.badmm.init_policy_weight)
+
+
+def test_a_fresh_teacher_from_more_samples_is_closer_to_the_policy():
+    from memgps.algorithms.registry import get_method
+    from memgps.experiments.runner import layout_for
+    from memgps.sampling import sample_policy
+
+    config = resolve({"task": "nav2d", "train_conditions": 4, "fresh_conditions": 0, "iterations": 2})
+    assert config.fresh_teacher_samples == 20
+    task = build_run_task(config)
+    layout = layout_for(task, config.memory_dim, config.memory.noise_var)
+    options = dict(draw_conditions("nav2d", 4, 0))
+    options["starts"] = [options["starts"][0], [0.3, 1.1], options["starts"][2], [-0.9, -0.6]]
+    new_task = build_task("nav2d", options)
+
+    def teacher_error(samples, seed):  # RMS of teacher mean - policy mean over fresh rollouts of the policy
+        algorithm = get_method("memory").build(config, task, layout)
+        algorithm.replace_conditions(new_task, [1, 3], np.random.default_rng(seed), samples)
+        teachers = algorithm.controllers
+        probe = sample_policy(new_task, algorithm.policy, layout, 10, np.random.default_rng(100), conditions=[1, 3])
+        mean = np.einsum("mtux,mntx->mntu", teachers.K[[1, 3]], probe.states) + teachers.k[[1, 3]][:, None]
+        return np.sqrt(np.mean((mean - algorithm.policy.mean(probe.observations)) ** 2))
+
+    for seed in range(3):
+        assert teacher_error(20, seed) < 0.8 * teacher_error(5, seed)
 
 
 def test_runs_on_drawn_conditions_get_the_tasks_generalization_settings():
@@ -305,7 +330,7 @@ def generalization(tmp_path_factory):
     return bench, bench.run_cases(list(bench.CASES), "eval", runs, {})
 
 
-NAV2D_SHORT = pytest.mark.xfail(strict=False, reason="nav2d misses issue 24's bar: median 0.8525, lowest 0.485 on "
+NAV2D_SHORT = pytest.mark.xfail(strict=False, reason="nav2d misses issue 24's bar: median 0.89, lowest 0.725 on "
                                 "seeds 100-109 (2026-12-25; docs/generalization.md); an XPASS says this machine met it")
 
 

@@ -95,6 +95,12 @@ class RunConfig:
             this is not, :func:`resolve` makes it the task's share of
             ``train_conditions`` (``TaskEntry.fresh_share``: an eighth on
             nav2d, none elsewhere; docs/generalization.md).
+        fresh_teacher_samples: the samples of the noisy policy a fresh
+            condition's first teacher is fitted to (the policy's
+            linearization there; 0: ``sampling.samples_per_condition``, what
+            runs before this setting did). With 5, the linearization of a
+            new start was sometimes far from the policy, and the policy's
+            next fit broke on it (nav2d, docs/generalization.md).
         condition_draws: how the ``train_conditions`` (and fresh ones) are
             drawn. ``"independent"``: independent draws from the
             distribution. ``"spread"``: each in turn the one of 16
@@ -129,6 +135,7 @@ class RunConfig:
     task_options: Mapping[str, Any] = field(default_factory=dict)
     train_conditions: int = 0
     fresh_conditions: int = 0
+    fresh_teacher_samples: int = 20
     condition_draws: typing.Literal["independent", "spread"] = "independent"
     fresh_until: float = 0.67
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
@@ -150,6 +157,7 @@ class RunConfig:
         check_integer(self, "blas_threads", minimum=1)
         check_integer(self, "train_conditions", minimum=0)
         check_integer(self, "fresh_conditions", minimum=0)
+        check_integer(self, "fresh_teacher_samples", minimum=0)
         require(self, "fresh_until", isinstance(self.fresh_until, (int, float)) and 0.0 < self.fresh_until <= 1.0,
                 "a fraction of the iterations in (0, 1]")
         check_choice(self, "condition_draws", CONDITION_DRAWS)
@@ -327,6 +335,7 @@ ADDED_SETTINGS: dict[str, Any] = {
     "memory.initial_codes": 0.0,
     "memory.code_basis": "conditions",
     "condition_draws": "independent",
+    "fresh_teacher_samples": 0,
 }
 """Settings newer than some run folders, with the value that does what the
 versions before them did (the MLP never reads the recurrent settings; only

@@ -317,7 +317,8 @@ class Run:
         self.task_options = replace_conditions(self.config.task, self.task_options, slots, self.config.seed, iteration,
                                                self.config.condition_draws)
         self.task = build_task(self.config.task, self.task_options)
-        self.algorithm.replace_conditions(self.task, slots, self.rng)
+        samples = self.config.fresh_teacher_samples or self.config.sampling.samples_per_condition
+        self.algorithm.replace_conditions(self.task, slots, self.rng, samples)
         self.results["conditions"] = self.task.condition_names()
         self.results["thresholds"] = self.task.thresholds(np.arange(M)).tolist()
 
