@@ -178,19 +178,26 @@ def test_fresh_conditions_replace_some_each_iteration_and_resume_identically(tmp
     assert len(met) == 12 and all(np.isclose(met, start).all(axis=1).any() for start in last)
 
 
-def test_a_fresh_condition_starts_from_the_policy_linearization():
+def _nav2d_algorithm_and_new_starts():
+    """A BADMM algorithm on 4 drawn nav2d starts, its layout and config, and
+    the same task with starts 1 and 3 moved (for replace_conditions)."""
     from memgps.algorithms.registry import get_method
     from memgps.experiments.runner import layout_for
-    from memgps.sampling import sample_policy
 
     config = resolve({"task": "nav2d", "train_conditions": 4, "fresh_conditions": 0, "iterations": 2})
     task = build_run_task(config)
     layout = layout_for(task, config.memory_dim, config.memory.noise_var)
-    algorithm = get_method("memory").build(config, task, layout)
-    before = algorithm.controllers
     options = dict(draw_conditions("nav2d", 4, 0))
     options["starts"] = [options["starts"][0], [0.3, 1.1], options["starts"][2], [-0.9, -0.6]]
-    new_task = build_task("nav2d", options)
+    return (lambda: get_method("memory").build(config, task, layout)), layout, config, build_task("nav2d", options)
+
+
+def test_a_fresh_condition_starts_from_the_policy_linearization():
+    from memgps.sampling import sample_policy
+
+    build, layout, config, new_task = _nav2d_algorithm_and_new_starts()
+    algorithm = build()
+    before = algorithm.controllers
     algorithm.replace_conditions(new_task, [1, 3], np.random.default_rng(0), config.fresh_teacher_samples)
     after = algorithm.controllers
     for m in (0, 2):  # untouched
@@ -205,24 +212,16 @@ def test_a_fresh_condition_starts_from_the_policy_linearization():
 
 
 def test_a_fresh_teacher_from_more_samples_is_closer_to_the_policy():
-    from memgps.algorithms.registry import get_method
-    from memgps.experiments.runner import layout_for
     from memgps.sampling import sample_policy
 
-    config = resolve({"task": "nav2d", "train_conditions": 4, "fresh_conditions": 0, "iterations": 2})
+    build, layout, config, new_task = _nav2d_algorithm_and_new_starts()
     assert config.fresh_teacher_samples == 20
-    task = build_run_task(config)
-    layout = layout_for(task, config.memory_dim, config.memory.noise_var)
-    options = dict(draw_conditions("nav2d", 4, 0))
-    options["starts"] = [options["starts"][0], [0.3, 1.1], options["starts"][2], [-0.9, -0.6]]
-    new_task = build_task("nav2d", options)
 
-    def teacher_error(samples, seed):  # RMS of teacher mean - policy mean over fresh rollouts of the policy
-        algorithm = get_method("memory").build(config, task, layout)
-        algorithm.replace_conditions(new_task, [1, 3], np.random.default_rng(seed), samples)
-        teachers = algorithm.controllers
+    def teacher_error(sample_count, seed):  # RMS of teacher mean - policy mean over fresh rollouts of the policy
+        algorithm = build()
+        algorithm.replace_conditions(new_task, [1, 3], np.random.default_rng(seed), sample_count)
         probe = sample_policy(new_task, algorithm.policy, layout, 10, np.random.default_rng(100), conditions=[1, 3])
-        mean = np.einsum("mtux,mntx->mntu", teachers.K[[1, 3]], probe.states) + teachers.k[[1, 3]][:, None]
+        mean = algorithm.controllers[[1, 3]].mean_actions(probe.states)
         return np.sqrt(np.mean((mean - algorithm.policy.mean(probe.observations)) ** 2))
 
     for seed in range(3):

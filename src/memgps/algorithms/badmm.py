@@ -243,11 +243,11 @@ class BADMMAlgorithm:
     def _new_linearization(self, m: int) -> PolicyLinearization:
         return PolicyLinearization(self.config.policy_prior, self.seed + 1000 + m)
 
-    def replace_conditions(self, task: Task, slots: list[int], rng: np.random.Generator, samples: int) -> None:
+    def replace_conditions(self, task: Task, slots: list[int], rng: np.random.Generator, sample_count: int) -> None:
         """Conditions ``slots`` of ``task`` are new: their multipliers, policy
         weights, dual warm start and step size start afresh, and their
         teachers are the current policy's linearization at them (from
-        ``samples`` samples of the noisy policy), so that a new condition
+        ``sample_count`` samples of the noisy policy), so that a new condition
         starts where the policy is, its memory code included. Their dynamics priors and
         policy linearizations start empty: the old condition's trajectories
         are no prior for the new one.
@@ -258,7 +258,7 @@ class BADMMAlgorithm:
 
         self.task = task
         s = self.sampling
-        samples = sample_policy(task, self.policy, self.layout, samples, rng, conditions=slots,
+        samples = sample_policy(task, self.policy, self.layout, sample_count, rng, conditions=slots,
                                 smooth_noise_sigma=s.smooth_noise_sigma, renormalize_noise=s.renormalize_noise)
         means = self.policy.mean(samples.observations)
         K, k, covar = self.controllers.K.copy(), self.controllers.k.copy(), self.controllers.covar.copy()

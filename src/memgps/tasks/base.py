@@ -240,9 +240,8 @@ def farthest_choices(candidates: np.ndarray, kept: np.ndarray, count: int) -> li
     candidates = np.asarray(candidates, dtype=float)
     if not 0 <= count <= len(candidates):
         raise ValueError(f"cannot choose {count} of {len(candidates)} candidates")
-    nearest = np.full(len(candidates), np.inf)
-    for point in np.asarray(kept, dtype=float).reshape(-1, candidates.shape[1]):
-        nearest = np.minimum(nearest, np.linalg.norm(candidates - point, axis=1))
+    kept = np.asarray(kept, dtype=float).reshape(-1, candidates.shape[1])
+    nearest = np.linalg.norm(candidates[:, None] - kept[None], axis=2).min(axis=1, initial=np.inf)
     chosen: list[int] = []
     for _ in range(count):
         pick = int(np.argmax(nearest))
