@@ -77,8 +77,8 @@ def conditions_met(config):
     conditions and, with ``fresh_conditions``, every fresh draw (replayed as
     the run drew them)."""
     from memgps.experiments.config import run_task_options
-    from memgps.experiments.runner import fresh_slots, refreshes_before
-    from memgps.tasks.registry import build_task, replace_conditions, task_distribution
+    from memgps.experiments.runner import refreshed_options, refreshes_before
+    from memgps.tasks.registry import build_task, task_distribution
 
     options = run_task_options(config)
     fresh = [i for i in range(config.iterations) if refreshes_before(config, i)]
@@ -87,8 +87,7 @@ def conditions_met(config):
     key = task_distribution(config.task, options).key
     met = list(options[key])
     for i in fresh:
-        slots = fresh_slots(config, i)
-        options = replace_conditions(config.task, options, slots, config.seed, i, config.condition_draws)
+        options, slots = refreshed_options(config, options, i)
         met += [options[key][slot] for slot in slots]
     return build_task(config.task, {**options, key: met})
 

@@ -162,6 +162,16 @@ def fresh_slots(config: RunConfig, iteration: int) -> list[int]:
     return sorted(((iteration - 1) * F + j) % M for j in range(F))
 
 
+def refreshed_options(config: RunConfig, task_options: dict[str, Any], iteration: int) -> tuple[dict[str, Any], list[int]]:
+    """``task_options`` after the fresh draws before ``iteration`` (when
+    :func:`refreshes_before`), and the slots they replaced: what a run does
+    and what :func:`memgps.experiments.generalization.conditions_met` replays."""
+    from memgps.tasks.registry import replace_conditions
+
+    slots = fresh_slots(config, iteration)
+    return replace_conditions(config.task, task_options, slots, config.seed, iteration, config.condition_draws), slots
+
+
 def refreshes_before(config: RunConfig, iteration: int) -> bool:
     """Whether fresh conditions are drawn before ``iteration`` of a run
     (``fresh_conditions``, during the first ``fresh_until`` of the iterations)."""
@@ -310,12 +320,8 @@ class Run:
         """Replace ``fresh_conditions`` of the conditions, in turn, by fresh
         draws (their teachers start from the current policy), during the
         first ``fresh_until`` of the iterations."""
-        from memgps.tasks.registry import replace_conditions
-
         M = self.task.num_conditions
-        slots = fresh_slots(self.config, iteration)
-        self.task_options = replace_conditions(self.config.task, self.task_options, slots, self.config.seed, iteration,
-                                               self.config.condition_draws)
+        self.task_options, slots = refreshed_options(self.config, self.task_options, iteration)
         self.task = build_task(self.config.task, self.task_options)
         samples = self.config.fresh_teacher_samples or self.config.sampling.samples_per_condition
         self.algorithm.replace_conditions(self.task, slots, self.rng, samples)

@@ -290,9 +290,9 @@ class StartsInAnnulus(ConditionDistribution):
         """The angle on a circle of circumference 1 and the distance as a
         fraction of the annulus' width (both uniform in :meth:`draw`)."""
         offset = np.asarray(entries, dtype=float) - np.asarray(task_options.get(self.centre, self.default_centre), dtype=float)
-        angle = np.arctan2(offset[:, 1], offset[:, 0])
-        fraction = (np.linalg.norm(offset, axis=1) - self.min_radius) / (self.max_radius - self.min_radius)
-        return np.stack([np.cos(angle) / (2 * np.pi), np.sin(angle) / (2 * np.pi), fraction], axis=1)
+        radius = np.linalg.norm(offset, axis=1, keepdims=True)
+        fraction = (radius - self.min_radius) / (self.max_radius - self.min_radius)
+        return np.concatenate([offset / radius / (2 * np.pi), fraction], axis=1)  # the angle's point on the circle
 
 
 def rollout(task: Task, conditions: np.ndarray, act: ActFn) -> Rollout:
