@@ -230,10 +230,11 @@ def test_a_fresh_teacher_from_more_samples_is_closer_to_the_policy():
 
 def test_runs_on_drawn_conditions_get_the_tasks_generalization_settings():
     drawn = resolve({"task": "nav2d", "train_conditions": 16})
-    assert drawn.fresh_conditions == 2 and drawn.iterations == 30 and drawn.policy.weight_decay == 0.05
-    assert drawn.condition_draws == "spread"
+    assert drawn.fresh_conditions == 2 and drawn.iterations == 45 and drawn.policy.weight_decay == 0.05
+    assert drawn.condition_draws == "spread" and drawn.fresh_until == 0.78
     plain_run = resolve({"task": "nav2d"})  # the paper's 4 starts keep their settings
     assert plain_run.fresh_conditions == 0 and plain_run.iterations == 30 and plain_run.policy.weight_decay == 5e-3
+    assert plain_run.fresh_until == 0.67
     assert plain_run.condition_draws == "independent"
     assert resolve({"task": "nav2d", "train_conditions": 16, "fresh_conditions": 0}).fresh_conditions == 0
     assert resolve({"task": "nav2d", "train_conditions": 16, "policy": {"weight_decay": 0.0}}).policy.weight_decay == 0.0
@@ -329,12 +330,8 @@ def generalization(tmp_path_factory):
     return bench, bench.run_cases(list(bench.CASES), "eval", runs, {})
 
 
-NAV2D_SHORT = pytest.mark.xfail(strict=False, reason="nav2d misses issue 24's bar: median 0.89, lowest 0.725 on "
-                                "seeds 100-109 (2026-12-25; docs/generalization.md); an XPASS says this machine met it")
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("case", [pytest.param("nav2d_memory", marks=NAV2D_SHORT), "peg_region_memory", "reacher_memory"])
+@pytest.mark.parametrize("case", ["nav2d_memory", "peg_region_memory", "reacher_memory"])
 def test_memory_generalizes_on_the_evaluation_seeds(generalization, case):
     bench, report = generalization
     summary = report[case]

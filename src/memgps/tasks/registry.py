@@ -400,11 +400,14 @@ for _entry in (
             "policy": {"hidden_sizes": [10], "train_iterations": 300, "batch_size": 0, "lstm_size": 20},
         },
         # On drawn starts: an eighth of them fresh each iteration for the
-        # first two thirds, 10 x the weight decay, so that the readout of
-        # the start from memory interpolates between training starts, and
-        # the starts spread over the annulus, since the policy fails where
-        # the last training set left a wide gap (docs/generalization.md).
-        generalization={"policy": {"weight_decay": 0.05}, "condition_draws": "spread"},
+        # first 35 of 45 iterations, 10 x the weight decay, so that the
+        # readout of the start from memory interpolates between training
+        # starts, and the starts spread over the annulus, since the policy
+        # fails where the last training set left a wide gap; the 15 extra
+        # iterations give 30 more fresh starts and keep 10 iterations on the
+        # last set (docs/generalization.md).
+        generalization={"policy": {"weight_decay": 0.05}, "condition_draws": "spread",
+                        "iterations": 45, "fresh_until": 0.78},
         fresh_share=0.125,
     ),
     TaskEntry(
