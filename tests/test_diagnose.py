@@ -304,6 +304,46 @@ def test_a_condition_held_for_most_of_the_last_third_and_lost_at_the_end_was_los
     assert "lost" not in text
 
 
+def test_a_condition_that_succeeds_at_the_end_but_failed_late_is_unsteady_tip_or_near_miss():
+    # The Reacher's seeds 101 and 102 of issue 25's round 8 (docs/results.md):
+    # all 4 targets at the last iteration, one lost at one of the two before.
+    from types import SimpleNamespace
+
+    from memgps.experiments.diagnose import _Condition, _progress, _unsteady
+
+    n, threshold = 45, 0.02
+    config = SimpleNamespace(memory=SimpleNamespace(initial_codes=0.0))
+
+    def run(distances):  # distances of one condition per iteration
+        return [{"distance": [d], "success": [d < threshold]} for d in distances]
+
+    tip = run([0.3] * 10 + [0.001] * 33 + [0.21, 0.001])  # far off at iteration 43, back at 44
+    g = _Condition()
+    _unsteady(g, 0, tip, threshold, None, config, memory_dim=4)
+    assert g.causes == ["unsteady"] and g.measurements["unsteady_tips"] == 1
+    assert "not stable" in g.findings[0] and "a tip, up to 10.5 thresholds off" in g.findings[0]
+    assert [s.setting for _, s in g.suggestions] == ["memory.initial_codes"]  # the runs without codes
+    g = _Condition()
+    _unsteady(g, 0, tip, threshold, None, SimpleNamespace(memory=SimpleNamespace(initial_codes=2.0)), memory_dim=4)
+    assert g.suggestions == [] and g.causes == ["unsteady"]
+    stalled, text = _progress(tip, np.array([True]), ["east"])
+    assert stalled is None and "not stable" in text
+
+    hover = run([0.3] * 30 + [0.03, 0.05, 0.01, 0.011, 0.012] * 3)  # near misses, at none of the last 3
+    teachers = np.r_[np.full(30, 0.001), np.linspace(0.002, 0.04, 15)][:, None]
+    g = _Condition()
+    _unsteady(g, 0, hover, threshold, teachers, config, memory_dim=4)
+    assert g.measurements["unsteady_failures"] == 6 and g.measurements["unsteady_tips"] == 0
+    assert "but at none of the last 3" in g.findings[0] and "near miss (1.5-2.5 thresholds off)" in g.findings[0]
+    assert "teachers drifted out to 2.0 thresholds" in g.findings[0] and g.suggestions == []
+    assert "not stable" not in _progress(hover, np.array([True]), ["east"])[1]
+
+    steady = run([0.3] * 10 + [0.001] * 35)
+    g = _Condition()
+    _unsteady(g, 0, steady, threshold, None, config, memory_dim=4)
+    assert g.causes == [] and g.findings == []
+
+
 @pytest.mark.parametrize("method, proposed", [("memory", "mdgps"), ("feedforward", "mdgps_feedforward"),
                                               ("hybrid", None)])
 def test_a_badmm_teacher_stuck_at_the_step_floor_gets_mirror_descent_proposed(method, proposed):

@@ -30,7 +30,9 @@ the same after step 0, or whose teachers meet one observation with
 different actions, needs memory; any other can be solved without it
 (``--method feedforward``). And it says whether the run stopped improving
 (success and distances flat over the last third of the iterations), or
-lost late a condition it had held for most of that third.
+lost late a condition it had held for most of that third; and, of the
+conditions that succeed at the end, which failed in that third all the
+same (*unsteady*: tips far off and back, or near misses at the threshold).
 
 From all of that it picks the one or two settings most likely to help, with
 the values to try, as the lines to add to a task file's ``[training]`` table
@@ -235,6 +237,24 @@ to their goals under the same cost. (A puck whose action weight was raised 200-f
 NEAR_MISS = 2.0
 """A condition missed by less than twice its threshold is a near miss."""
 
+TIP_RATIO = 3.0
+"""A condition that succeeds at the end but failed at iterations of the
+last third is *unsteady*; a failure there farther than this many
+thresholds from the goal is a *tip* (the Reacher's seed 101 of issue 25's
+round 8, docs/results.md: two conditions 10.4 and 10.6 thresholds off at
+one iteration each, within half a threshold at every other of the last
+15; on the task files such tips were a condition's memory tipping into
+another's on the policy's own rollout), one closer a near miss at the edge
+of the threshold (seeds 102 and 103: one condition 1.0-2.6 and 1.0-1.6
+thresholds off at 6 and 4 of the last 15, the others within 0.15 at the
+end, and that condition's teachers drifting out to 2.2 and 1.6
+thresholds over the same iterations)."""
+
+CODES_TRY = 2.0
+"""The ``memory.initial_codes`` to try when a condition tips: with it the
+task files' memory runs were stable on 196 of 200 tuning runs against 189
+and on 30 of 30 fresh evaluation runs (round 8, docs/results.md)."""
+
 KL_STEP_TRY = 1.0
 """The ``trajopt.kl_step`` to try when the teachers reach but the policy
 drifts from them or merges conditions: with it and twice the iterations,
@@ -307,8 +327,10 @@ class ConditionDiagnosis:
             ``still_learning``, ``short_run``, ``teacher_stuck``), then the
             policy's (``no_memory``, ``drift``, ``loose_imitation``,
             ``near_miss``), then the memory's (``memory_merged``,
-            ``memory_silent``); ``unexplained`` when none of them applies. Only a failing condition has any; the
-            policy's and the memory's only when its teachers reach.
+            ``memory_silent``); ``unexplained`` when none of them applies. Only a failing condition has these; the
+            policy's and the memory's only when its teachers reach. A
+            condition that succeeds at the end but failed at iterations of
+            the last third has ``unsteady`` (:data:`TIP_RATIO`).
         findings: the same in plain words, one sentence each.
         measurements: the numbers behind them.
     """
@@ -597,6 +619,7 @@ def _diagnose(run_dir: str, config, source: str | None, results: dict, task, lay
     for m in range(M):
         g = gathered[m]
         if success[m]:
+            _unsteady(g, m, iterations, thresholds[m], teacher_series, config, layout.memory_dim)
             continue
         reaches = None if teacher_distance is None else bool(teacher_distance[m] < thresholds[m])
         if reaches is False:
@@ -637,6 +660,48 @@ def _diagnose(run_dir: str, config, source: str | None, results: dict, task, lay
         memory=_memory_summary(policy_memory, names) if layout.memory_dim else None, stalled=stalled,
         progress=progress, suggestions=suggestions, checks=tuple(dict.fromkeys(checks)), apply=apply,
     )
+
+
+def _unsteady(g: _Condition, m: int, iterations: list[dict], threshold: float, teacher_series: np.ndarray | None,
+              config, memory_dim: int) -> None:
+    """Whether condition ``m``, which succeeds at the end, failed at
+    iterations of the last third (*unsteady*), and of which kind: tips far
+    off and back, or near misses at the edge of the threshold (see
+    :data:`TIP_RATIO`)."""
+    n = len(iterations)
+    if n < STALL_MIN_ITERATIONS:
+        return
+    late, _ = _thirds(n)
+    solved = np.array([bool(it["success"][m]) for it in iterations[late]])
+    if solved.all():
+        return
+    ratio = np.array([np.nan if it["distance"][m] is None else it["distance"][m] for it in iterations[late]],
+                     dtype=float) / threshold
+    missed = ratio[~solved]
+    tips = int(np.sum(missed > TIP_RATIO))
+    where = (f"failed at {int((~solved).sum())} of the last {solved.size} iterations, "
+             f"{'including one of the last 3, so the run is not stable' if not solved[-3:].all() else 'but at none of the last 3'}")
+    g.causes.append("unsteady")
+    g.measurements.update(unsteady_failures=int((~solved).sum()), unsteady_tips=tips,
+                          unsteady_worst=float(np.nanmax(missed)))
+    if tips:
+        g.findings.append(
+            f"unsteady: it {where}; {tips} of them {'a tip' if tips == 1 else 'tips'}, up to {np.nanmax(missed):.1f} thresholds off and back at "
+            "the next iteration: the policy's memory of it tipping into another condition's on its own rollout")
+        if memory_dim and config.memory.initial_codes == 0.0:
+            g.suggest(1, Suggestion("memory.initial_codes", CODES_TRY, config.memory.initial_codes,
+                                    "a distinct memory code per condition from the start, so that they do not tip"))
+        return
+    text = (f"unsteady: it {where}, each a near miss ({np.nanmin(missed):.1f}-{np.nanmax(missed):.1f} thresholds "
+            "off): the policy holds it only at the edge of the threshold")
+    if teacher_series is not None:
+        teachers = teacher_series[late, m] / threshold
+        g.measurements["unsteady_teacher_worst"] = float(np.nanmax(teachers))
+        text += (f"; its teachers drifted out to {np.nanmax(teachers):.1f} thresholds over the same iterations, "
+                 "so the policy is as imprecise as they are there"
+                 if np.nanmax(teachers) > 0.5 else
+                 f"; its teachers stayed within {np.nanmax(teachers):.2f} thresholds: the policy is the imprecise one")
+    g.findings.append(text)
 
 
 # ------------------------------------------------------------- teachers
@@ -1227,6 +1292,9 @@ def _progress(iterations: list[dict], success: np.ndarray, names: list[str]) -> 
     counts = solved.sum(axis=1)
     history = f"success per iteration {_counts(counts)}"
     if success.all():
+        if n >= STALL_MIN_ITERATIONS and not solved[-3:].all():
+            return None, (f"every condition succeeds at the last iteration, but not at each of the last 3: the run "
+                          f"is not stable ({n} iterations; {history}); see the unsteady conditions above")
         return None, f"every condition succeeds ({n} iterations; {history})"
     if n < STALL_MIN_ITERATIONS:
         return None, f"too few iterations to tell ({n}; {history})"
