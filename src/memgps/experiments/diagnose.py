@@ -246,9 +246,14 @@ one iteration each, within half a threshold at every other of the last
 15; on the task files such tips were a condition's memory tipping into
 another's on the policy's own rollout), one closer a near miss at the edge
 of the threshold (seeds 102 and 103: one condition 1.0-2.6 and 1.0-1.6
-thresholds off at 6 and 4 of the last 15, the others within 0.15 at the
-end, and that condition's teachers drifting out to 2.2 and 1.6
-thresholds over the same iterations)."""
+thresholds off at 6 and 4 of the last 15, and that condition's teachers
+drifting out to 2.2 and 1.6 thresholds over the same iterations)."""
+
+TEACHER_DRIFT = 0.5
+"""An unsteady condition's teachers drifted with it when they ended more
+than half a threshold from the goal at an iteration of the last third
+(the Reacher's seeds 102 and 103 above: 2.2 and 1.6; the teachers of the
+conditions that held at every one of those iterations, at most 0.0-0.27)."""
 
 CODES_TRY = 2.0
 """The ``memory.initial_codes`` to try when a condition tips: with it the
@@ -679,15 +684,16 @@ def _unsteady(g: _Condition, m: int, iterations: list[dict], threshold: float, t
                      dtype=float) / threshold
     missed = ratio[~solved]
     tips = int(np.sum(missed > TIP_RATIO))
-    where = (f"failed at {int((~solved).sum())} of the last {solved.size} iterations, "
-             f"{'including one of the last 3, so the run is not stable' if not solved[-3:].all() else 'but at none of the last 3'}")
+    last_three = "but at none of the last 3" if solved[-3:].all() else "including one of the last 3, so the run is not stable"
+    where = f"failed at {int((~solved).sum())} of the last {solved.size} iterations, {last_three}"
     g.causes.append("unsteady")
     g.measurements.update(unsteady_failures=int((~solved).sum()), unsteady_tips=tips,
                           unsteady_worst=float(np.nanmax(missed)))
     if tips:
         g.findings.append(
-            f"unsteady: it {where}; {tips} of them {'a tip' if tips == 1 else 'tips'}, up to {np.nanmax(missed):.1f} thresholds off and back at "
-            "the next iteration: the policy's memory of it tipping into another condition's on its own rollout")
+            f"unsteady: it {where}; {tips} of them {'a tip' if tips == 1 else 'tips'}, up to {np.nanmax(missed):.1f} "
+            "thresholds off and back, the kind that on the task files was its memory tipping into another "
+            "condition's on the policy's own rollout")
         if memory_dim and config.memory.initial_codes == 0.0:
             g.suggest(1, Suggestion("memory.initial_codes", CODES_TRY, config.memory.initial_codes,
                                     "a distinct memory code per condition from the start, so that they do not tip"))
@@ -699,7 +705,7 @@ def _unsteady(g: _Condition, m: int, iterations: list[dict], threshold: float, t
         g.measurements["unsteady_teacher_worst"] = float(np.nanmax(teachers))
         text += (f"; its teachers drifted out to {np.nanmax(teachers):.1f} thresholds over the same iterations, "
                  "so the policy is as imprecise as they are there"
-                 if np.nanmax(teachers) > 0.5 else
+                 if np.nanmax(teachers) > TEACHER_DRIFT else
                  f"; its teachers stayed within {np.nanmax(teachers):.2f} thresholds: the policy is the imprecise one")
     g.findings.append(text)
 
