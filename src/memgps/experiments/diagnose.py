@@ -61,6 +61,7 @@ import numpy as np
 
 from memgps.core.lqr import SolveStatus
 from memgps.errors import RunFolderError
+from memgps.experiments.sweep import STABLE_LAST
 
 # --------------------------------------------------------------------------- #
 # Thresholds
@@ -677,15 +678,15 @@ def _unsteady(g: _Condition, m: int, iterations: list[dict], threshold: float, t
     if n < STALL_MIN_ITERATIONS:
         return
     late, _ = _thirds(n)
-    solved = np.array([bool(it["success"][m]) for it in iterations[late]])
+    D, solved_all = _history(iterations)
+    solved = solved_all[late, m]
     if solved.all():
         return
-    ratio = np.array([np.nan if it["distance"][m] is None else it["distance"][m] for it in iterations[late]],
-                     dtype=float) / threshold
-    missed = ratio[~solved]
+    missed = D[late, m][~solved] / threshold
     tips = int(np.sum(missed > TIP_RATIO))
-    last_three = "but at none of the last 3" if solved[-3:].all() else "including one of the last 3, so the run is not stable"
-    where = f"failed at {int((~solved).sum())} of the last {solved.size} iterations, {last_three}"
+    last = (f"but at none of the last {STABLE_LAST}" if solved[-STABLE_LAST:].all()
+            else f"including one of the last {STABLE_LAST}, so the run is not stable")
+    where = f"failed at {int((~solved).sum())} of the last {solved.size} iterations, {last}"
     g.causes.append("unsteady")
     g.measurements.update(unsteady_failures=int((~solved).sum()), unsteady_tips=tips,
                           unsteady_worst=float(np.nanmax(missed)))
@@ -1293,14 +1294,13 @@ def _progress(iterations: list[dict], success: np.ndarray, names: list[str]) -> 
     """Whether the run stopped improving while a condition fails (None: too
     few iterations to tell, or none fails), and its progress in words."""
     n = len(iterations)
-    D = np.asarray([[np.nan if v is None else v for v in it["distance"]] for it in iterations], dtype=float)
-    solved = np.array([[bool(s) for s in it["success"]] for it in iterations], dtype=bool).reshape(n, success.size)
+    D, solved = _history(iterations)
     counts = solved.sum(axis=1)
     history = f"success per iteration {_counts(counts)}"
     if success.all():
-        if n >= STALL_MIN_ITERATIONS and not solved[-3:].all():
-            return None, (f"every condition succeeds at the last iteration, but not at each of the last 3: the run "
-                          f"is not stable ({n} iterations; {history}); see the unsteady conditions above")
+        if n >= STALL_MIN_ITERATIONS and not solved[-STABLE_LAST:].all():
+            return None, (f"every condition succeeds at the last iteration, but not at each of the last {STABLE_LAST}: "
+                          f"the run is not stable ({n} iterations; {history}); see the unsteady conditions above")
         return None, f"every condition succeeds ({n} iterations; {history})"
     if n < STALL_MIN_ITERATIONS:
         return None, f"too few iterations to tell ({n}; {history})"
@@ -1323,6 +1323,14 @@ def _progress(iterations: list[dict], success: np.ndarray, names: list[str]) -> 
     if falling:
         what.append(f"the distance of {_names_of(falling, names)} was still falling")
     return False, f"still improving at the end: {' and '.join(what)} ({history})"
+
+
+def _history(iterations: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """``(iterations, M)`` each: every condition's distance after each
+    iteration (NaN where none was recorded) and whether it succeeded."""
+    D = np.asarray([[np.nan if v is None else v for v in it["distance"]] for it in iterations], dtype=float)
+    solved = np.asarray([[bool(s) for s in it["success"]] for it in iterations], dtype=bool).reshape(D.shape)
+    return D, solved
 
 
 def _names_of(indices, names: list[str]) -> str:
